@@ -210,8 +210,19 @@ def _state_template(scenario: Scenario) -> SimulationState:
     return jax.eval_shape(build, scenario.law, scenario.particles, position)
 
 
-def _snapshot(state: SimulationState, network: ContactNetwork, kinetic_energy: jax.Array) -> Snapshot:
+def _snapshot(
+    state: SimulationState, network: ContactNetwork, kinetic_energy: jax.Array, diagnostics: ChunkDiagnostics | None = None
+) -> Snapshot:
+    """The snapshot of `state`; the boundary torques are the chunk means of `diagnostics` (NaN without)."""
     motion = state.motion
+    torques = (
+        {}
+        if diagnostics is None
+        else {
+            "moving_boundary_torque_Nm": float(diagnostics.moving_boundary_torque_Nm),
+            "resting_boundary_torque_Nm": float(diagnostics.resting_boundary_torque_Nm),
+        }
+    )
     return Snapshot(
         time_s=float(state.time_s),
         step=int(state.step),
@@ -220,6 +231,7 @@ def _snapshot(state: SimulationState, network: ContactNetwork, kinetic_energy: j
         angular_velocity_rad_per_s=np.asarray(motion.angular_velocity_rad_per_s),
         kinetic_energy_J=float(kinetic_energy),
         contacts=Contacts.touching(network),
+        **torques,
     )
 
 
@@ -358,7 +370,7 @@ def _advance(
             wall_clock_due = time.monotonic() - last_checkpoint >= schedule.checkpoint_interval_wall_s
             with _writing(run, state):
                 if schedule.snapshot_after(chunks_done):
-                    append_snapshot(run.paths.run, _snapshot(state, network, diagnostics.kinetic_energy_J))
+                    append_snapshot(run.paths.run, _snapshot(state, network, diagnostics.kinetic_energy_J, diagnostics))
                     snapshot_count += 1
                 progress = RunProgress(chunks_done=chunks_done, snapshot_count=snapshot_count)
                 if schedule.checkpoint_after(chunks_done) or wall_clock_due or interrupted.is_set():

@@ -112,6 +112,12 @@ class ChunkDiagnostics:
         nonfinite: a position, velocity or force became NaN or Inf.
         needed_pairs, needed_per_cell: what the last build needed (for growth).
         rebuilds: contact-list builds so far.
+        wall_force_N: (W, 3) force of each analytic wall on the particles, mean over the chunk's steps (N).
+        moving_boundary_torque_Nm: axial torque (about z) on the free particles from the moving boundary
+            (fixed particles with a nonzero wall rotation and analytic-wall contacts with a nonzero surface
+            velocity), mean over the chunk's steps (N m).
+        resting_boundary_torque_Nm: the same from the resting boundary (N m). In a steady state the two
+            balance; their sum is the rate of change of the free particles' axial angular momentum.
     """
 
     kinetic_energy_J: Array
@@ -123,6 +129,30 @@ class ChunkDiagnostics:
     needed_pairs: Array
     needed_per_cell: Array
     rebuilds: Array
+    wall_force_N: Array
+    moving_boundary_torque_Nm: Array
+    resting_boundary_torque_Nm: Array
+
+
+@pytree_dataclass
+class BoundaryLoad:
+    """What the boundary does to the particles in one force evaluation (W walls).
+
+    Attributes:
+        wall_force_N: (W, 3) total force of each analytic wall on the particles (N).
+        moving_torque_Nm: () axial torque on the free particles from the moving boundary (N m).
+        resting_torque_Nm: () the same from the resting boundary (N m).
+    """
+
+    wall_force_N: Array
+    moving_torque_Nm: Array
+    resting_torque_Nm: Array
+
+
+def axial_moment_Nm(position_m: Array, force_N: Array, torque_Nm: Array) -> Array:
+    """z component of the moment about the z axis of forces (N, 3) acting on particles at `position_m`
+    with contact torques `torque_Nm` about their centres: (x × F)_z + T_z, shape (N,) (N m)."""
+    return position_m[:, 0] * force_N[:, 1] - position_m[:, 1] * force_N[:, 0] + torque_Nm[:, 2]
 
 
 def _mask_contact(kinematics: ContactKinematics, active: Array) -> ContactKinematics:
@@ -176,14 +206,18 @@ def wall_forces(
     motion: Motion,
     wall_history: tuple[ContactHistory, ...],
     time_step_s: float,
-) -> tuple[Array, Array, tuple[ContactHistory, ...], Array, Array]:
+) -> tuple[Array, Array, tuple[ContactHistory, ...], Array, Array, BoundaryLoad]:
     """Forces and torques (N, 3) from the walls on free particles, new histories,
-    the number of touching wall contacts and the largest wall overlap (m)."""
+    the number of touching wall contacts, the largest wall overlap (m), and the
+    walls' load (their forces; their axial torques split into moving and resting
+    parts by whether the wall's surface moves at the contact)."""
     force = jnp.zeros_like(motion.position_m)
     torque = jnp.zeros_like(motion.position_m)
     histories = []
     touching = jnp.int32(0)
     largest_overlap = jnp.zeros((), motion.position_m.dtype)
+    wall_totals = []
+    moving_torque = resting_torque = jnp.zeros((), motion.position_m.dtype)
     for wall, history in zip(walls, wall_history):
         distance, normal, surface_velocity = wall.contact(motion.position_m)
         kinematics = sphere_wall_kinematics(
@@ -192,12 +226,20 @@ def wall_forces(
         kinematics = _mask_contact(kinematics, ~particles.fixed)
         forces = law.evaluate(kinematics, history, time_step_s)
         wall_force = forces.force_on_i_N(normal)
+        wall_torque = contact_torque(particles.radius_m, kinematics.overlap_m, normal, wall_force)
         force = force + wall_force
-        torque = torque + contact_torque(particles.radius_m, kinematics.overlap_m, normal, wall_force)
+        torque = torque + wall_torque
         histories.append(forces.history)
         touching = touching + jnp.sum(kinematics.overlap_m > 0.0, dtype=jnp.int32)
         largest_overlap = jnp.maximum(largest_overlap, jnp.max(kinematics.overlap_m))
-    return force, torque, tuple(histories), touching, largest_overlap
+        wall_totals.append(jnp.sum(wall_force, axis=0))
+        moment = axial_moment_Nm(motion.position_m, wall_force, wall_torque)
+        moving = jnp.any(surface_velocity != 0.0, axis=-1)
+        moving_torque = moving_torque + jnp.sum(jnp.where(moving, moment, 0.0))
+        resting_torque = resting_torque + jnp.sum(jnp.where(moving, 0.0, moment))
+    wall_force_total = jnp.stack(wall_totals) if wall_totals else jnp.zeros((0, 3), motion.position_m.dtype)
+    load = BoundaryLoad(wall_force_N=wall_force_total, moving_torque_Nm=moving_torque, resting_torque_Nm=resting_torque)
+    return force, torque, tuple(histories), touching, largest_overlap, load
 
 
 def kinetic_energy_J(particles: Particles, motion: Motion) -> Array:
@@ -213,6 +255,24 @@ class _StepStatistics:
     max_overlap_over_min_radius: Array
     wall_contact_count: Array
     nonfinite: Array
+    boundary: BoundaryLoad
+
+
+def _layer_load(particles: Particles, motion: Motion, pair_force_N: Array, pair_torque_Nm: Array, walls: BoundaryLoad) -> BoundaryLoad:
+    """Add the fixed particles' axial torques on the free particles to the walls' load.
+
+    A fixed particle k exerts on the free particles minus the axial moment of the
+    pair forces it receives, −[(x_k × F_k)_z + T_k,z]: the two forces of a pair
+    act at the same contact point (fixed–fixed pairs are never in the list).
+    """
+    moment = -axial_moment_Nm(motion.position_m, pair_force_N, pair_torque_Nm)
+    moving = particles.fixed & (particles.wall_rotation_rad_per_s != 0.0)
+    resting = particles.fixed & ~moving
+    return replace(
+        walls,
+        moving_torque_Nm=walls.moving_torque_Nm + jnp.sum(jnp.where(moving, moment, 0.0)),
+        resting_torque_Nm=walls.resting_torque_Nm + jnp.sum(jnp.where(resting, moment, 0.0)),
+    )
 
 
 def _evaluate(
@@ -226,9 +286,10 @@ def _evaluate(
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...], ContactNetwork, _StepStatistics]:
     """Forces at the current positions; returns the motion with new accelerations."""
     force, torque, contacts, network = pair_forces(system.space, law, particles, motion, contacts, time_step_s)
-    force_w, torque_w, wall_history, wall_touching, wall_overlap = wall_forces(
+    force_w, torque_w, wall_history, wall_touching, wall_overlap, wall_load = wall_forces(
         system.walls, law, particles, motion, wall_history, time_step_s
     )
+    boundary = _layer_load(particles, motion, force, torque, wall_load)
     force, torque = force + force_w, torque + torque_w
     free = ~particles.fixed[:, None]
     gravity = jnp.asarray(system.gravity_m_per_s2, force.dtype)
@@ -240,6 +301,7 @@ def _evaluate(
         max_overlap_over_min_radius=max_overlap / jnp.min(particles.radius_m),
         wall_contact_count=wall_touching,
         nonfinite=~(jnp.all(jnp.isfinite(motion.position_m)) & jnp.all(jnp.isfinite(force)) & jnp.all(jnp.isfinite(torque))),
+        boundary=boundary,
     )
     return motion, contacts, wall_history, network, statistics
 
@@ -390,7 +452,7 @@ def compiled_chunk(system: System, num_steps: int) -> Callable:
 
     def chunk(state: SimulationState, law: ContactLaw, particles: Particles):
         def body(carry, _):
-            state, largest, nonfinite, _, _ = carry
+            state, largest, nonfinite, _, _, boundary_sum = carry
             state, (network, statistics) = step(state, law, particles)
             carry = (
                 state,
@@ -398,6 +460,7 @@ def compiled_chunk(system: System, num_steps: int) -> Callable:
                 nonfinite | statistics.nonfinite,
                 network,
                 statistics.wall_contact_count,
+                jax.tree_util.tree_map(jnp.add, boundary_sum, statistics.boundary),
             )
             return carry, None
 
@@ -410,8 +473,12 @@ def compiled_chunk(system: System, num_steps: int) -> Callable:
             jnp.zeros((), bool),
             empty_network,
             jnp.zeros((), statistics_shape.wall_contact_count.dtype),
+            jax.tree_util.tree_map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), statistics_shape.boundary),
         )
-        (state, largest, nonfinite, network, wall_count), _ = jax.lax.scan(body, initial, None, length=num_steps)
+        (state, largest, nonfinite, network, wall_count, boundary_sum), _ = jax.lax.scan(
+            body, initial, None, length=num_steps
+        )
+        boundary = jax.tree_util.tree_map(lambda total: total / num_steps, boundary_sum)
         contacts = state.contacts
         diagnostics = ChunkDiagnostics(
             kinetic_energy_J=kinetic_energy_J(particles, state.motion),
@@ -423,6 +490,9 @@ def compiled_chunk(system: System, num_steps: int) -> Callable:
             needed_pairs=contacts.needed_pairs,
             needed_per_cell=contacts.needed_per_cell,
             rebuilds=contacts.rebuilds,
+            wall_force_N=boundary.wall_force_N,
+            moving_boundary_torque_Nm=boundary.moving_torque_Nm,
+            resting_boundary_torque_Nm=boundary.resting_torque_Nm,
         )
         return state, network, diagnostics
 

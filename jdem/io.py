@@ -1,15 +1,18 @@
 """Run files: the HDF5 trajectory of a `jdem run`, its XDMF sidecar, and safe file replacement.
 
-Schema (version 1; the full table with units is in docs/output_schema.md).
+Schema (version 2; the full table with units is in docs/output_schema.md).
 T = snapshots, N = particles, K = touching contacts summed over all snapshots,
 F = the run's float type (float64 or float32, `[run] precision`).
 
-    /                         attrs: format = "jdem-run", schema_version = 1,
+    /                         attrs: format = "jdem-run", schema_version = 2,
                               config_toml (the full config, every default filled in),
                               run_id, scenario, jdem_version, time_step_s, collision_time_s
     /time                     (T,)       float64  s
     /step                     (T,)       int64
     /diagnostics/kinetic_energy (T,)     float64  J   (free particles, translational + rotational)
+    /diagnostics/moving_boundary_torque (T,)  float64  N m  axial torque on the free particles from the
+                              moving boundary, mean over the chunk that ends at the snapshot (NaN at t = 0)
+    /diagnostics/resting_boundary_torque (T,) float64  N m  the same from the resting boundary
     /particles/position       (T, N, 3)  F        m
     /particles/velocity       (T, N, 3)  F        m/s
     /particles/angular_velocity (T, N, 3) F       rad/s
@@ -40,7 +43,8 @@ lock, so a reader that keeps the file open cannot make the run fail (such a
 reader should open it in SWMR mode, as `open_run` does when it must).
 
 Readers check `format` and `schema_version`: a file of a newer schema is
-refused with the version it needs. A truncated or corrupt file raises
+refused with the version it needs. Version 1 files (no boundary torques) are
+read with NaN torques, and a resumed version 1 run keeps its version 1 layout. A truncated or corrupt file raises
 `CorruptFileError` (a `ConfigError`: `jdem` exits with code 2).
 """
 
@@ -62,7 +66,7 @@ if TYPE_CHECKING:  # the reader needs h5py and numpy only, not JAX
     from jdem.engine import ContactNetwork
 
 FORMAT = "jdem-run"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 LIBVER = ("v110", "v110")  # the oldest format with SWMR; readable by HDF5 >= 1.10
 
 # (dataset under /particles, Snapshot attribute, units), each (T, N, 3)
@@ -76,7 +80,10 @@ SCALAR_SERIES = (
     ("time", "time_s", "s", np.float64),
     ("step", "step", "1", np.int64),
     ("diagnostics/kinetic_energy", "kinetic_energy_J", "J", np.float64),
+    ("diagnostics/moving_boundary_torque", "moving_boundary_torque_Nm", "N m", np.float64),
+    ("diagnostics/resting_boundary_torque", "resting_boundary_torque_Nm", "N m", np.float64),
 )
+SINCE_VERSION_2 = frozenset({"diagnostics/moving_boundary_torque", "diagnostics/resting_boundary_torque"})
 # (dataset under /contacts, Contacts attribute, units, row shape, dtype or None for the run's float type), each (K, ...)
 CONTACT_FIELDS = (
     ("pairs", "pairs", "1", (2,), np.int32),
@@ -130,7 +137,8 @@ class Contacts:
 
 @dataclasses.dataclass(frozen=True)
 class Snapshot:
-    """One snapshot: time (s), step, particle motion (N, 3) and the touching contacts."""
+    """One snapshot: time (s), step, particle motion (N, 3), the touching contacts, and the
+    boundary's axial torques on the free particles (N m, mean over the chunk before; NaN if unknown)."""
 
     time_s: float
     step: int
@@ -139,6 +147,8 @@ class Snapshot:
     angular_velocity_rad_per_s: np.ndarray
     kinetic_energy_J: float
     contacts: Contacts
+    moving_boundary_torque_Nm: float = float("nan")
+    resting_boundary_torque_Nm: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,7 +233,7 @@ def _append(handle: h5py.File, snapshot: Snapshot, flush) -> None:
     offsets.resize(committed + 2, axis=0)
     offsets[committed + 1] = end
     for name, attribute, _, dtype in SCALAR_SERIES:
-        if name != COMMIT_MARKER:
+        if name != COMMIT_MARKER and name in handle:  # a version 1 file has no torques
             _append_rows(handle[name], np.asarray([getattr(snapshot, attribute)], dtype))
     flush()
     _append_rows(handle[COMMIT_MARKER], np.asarray([snapshot.time_s], np.float64))
@@ -338,6 +348,8 @@ class RunFile:
     def _check_lengths(self) -> None:
         count = self.snapshot_count
         for name in series_names():
+            if name in SINCE_VERSION_2 and name not in self._handle:
+                continue
             rows = self._handle[name].shape[0]
             if rows < count:
                 raise CorruptFileError(self.path, f"{name} has {rows} rows, fewer than the {count} snapshots")
@@ -354,7 +366,11 @@ class RunFile:
                 **{attribute: self._handle[f"contacts/{name}"][rows] for name, attribute, *_ in CONTACT_FIELDS}
             )
             motion = {attribute: self._handle[f"particles/{name}"][index] for name, attribute, _ in PARTICLE_SERIES}
-            scalars = {attribute: self._handle[name][index].item() for name, attribute, *_ in SCALAR_SERIES}
+            scalars = {
+                attribute: self._handle[name][index].item()
+                for name, attribute, *_ in SCALAR_SERIES
+                if name in self._handle
+            }
         except OSError as error:
             raise CorruptFileError(self.path, f"snapshot {index} is unreadable ({error})") from None
         return Snapshot(contacts=contacts, **motion, **scalars)

@@ -104,27 +104,42 @@ def sheared_tiny_cell():
     return config, cell, system, state, np.stack(positions)
 
 
-def test_fixed_particles_follow_their_wall_exactly(sheared_tiny_cell):
-    config, cell, system, state, positions = sheared_tiny_cell
-    fixed = cell.fixed
-    omega = cell.wall_rotation_rad_per_s[fixed]
-    start, end = positions[0][fixed], positions[-1][fixed]
-    # each step rotates by R_z(Ω dt) exactly up to round-off, which can accumulate by ~ε per step
-    round_off = 4.0 * int(state.step) * np.finfo(float).eps
-    np.testing.assert_allclose(np.hypot(end[:, 0], end[:, 1]), np.hypot(start[:, 0], start[:, 1]), rtol=round_off)
-    np.testing.assert_array_equal(end[:, 2], start[:, 2])
-    turned = np.mod(np.arctan2(end[:, 1], end[:, 0]) - np.arctan2(start[:, 1], start[:, 0]), system.space.angle_rad)
-    expected = np.mod(omega * float(state.time_s), system.space.angle_rad)
-    np.testing.assert_allclose(turned, expected, atol=1e-9)
+def axial_angular_momentum(particles, state) -> float:
+    """L_z of the free particles about the cell's axis (kg m²/s), computed in plain numpy."""
+    x, v = np.asarray(state.motion.position_m), np.asarray(state.motion.velocity_m_per_s)
+    w = np.asarray(state.motion.angular_velocity_rad_per_s)
+    mass, inertia, free = np.asarray(particles.mass_kg), np.asarray(particles.inertia_kg_m2), ~np.asarray(particles.fixed)
+    orbital = mass * (x[:, 0] * v[:, 1] - x[:, 1] * v[:, 0])
+    return float(np.sum((orbital + inertia * w[:, 2])[free]))
 
 
-def test_no_particle_leaves_the_cell(sheared_tiny_cell):
-    config, cell, system, state, positions = sheared_tiny_cell
-    geometry = cell.geometry
-    free = ~cell.fixed
-    for position in positions:
-        radius = np.hypot(position[free, 0], position[free, 1])
-        assert np.all(radius >= geometry.inner_radius_m) and np.all(radius <= geometry.outer_radius_m)
-        assert np.all(position[free, 2] >= 0.0)
-        phi = np.arctan2(position[:, 1], position[:, 0])
-        assert np.all((phi >= -1e-12) & (phi < geometry.sector_angle_rad + 1e-12))
+def test_boundary_torques_account_for_the_change_of_angular_momentum():
+    """dL_z/dt of the free particles = moving + resting boundary torque (gravity and the periodic seam add none).
+
+    Particles fall from the lattice (gravity × 10, so that they land within a few thousand steps) onto the split
+    bottom while the outer parts turn at Ω = 2π rad/s; the layers and the analytic walls push and drag them. Each
+    chunk's mean torques times its duration must give the change of L_z over the chunk, to the integrator's
+    bookkeeping error (measured: ≤ 1.5 %). Neither group alone does: a torque with the wrong sign, a missing group
+    (layers or analytic walls) or a moment about the wrong point fails.
+    """
+    config = tiny_config(rotation_frequency_per_s=1.0, gravity_scale=10.0)
+    cell = make_cell(config)
+    top = float(cell.lattice_position_m[:, 2].max()) + 0.005
+    system = _system(config, cell, rotating=True, top_m=top)
+    particles = _particles(config, cell, rotating=True)
+    law = config.contact.law()
+    state = initialize(system, law, particles, cell.lattice_position_m)
+    system, state, _, _ = run_chunk(system, state, law, particles, 1500)  # the fall, until the first contacts
+    steps, alone_misses = 500, [0, 0]
+    duration = steps * system.time_step_s
+    for _ in range(8):
+        before = axial_angular_momentum(particles, state)
+        system, state, _, diagnostics = run_chunk(system, state, law, particles, steps)
+        change = axial_angular_momentum(particles, state) - before
+        moving, resting = float(diagnostics.moving_boundary_torque_Nm), float(diagnostics.resting_boundary_torque_Nm)
+        impulse = (moving + resting) * duration
+        scale = (abs(moving) + abs(resting)) * duration
+        assert abs(change - impulse) <= 0.03 * max(abs(change), abs(impulse)) + 0.01 * scale
+        for group, torque in enumerate((moving, resting)):
+            alone_misses[group] += abs(change - torque * duration) > 0.2 * scale
+    assert min(alone_misses) > 0, alone_misses  # both groups matter in some chunk

@@ -58,6 +58,7 @@ class SettledBed:
     chunks: int
     relative_kinetic_energy: float
     wall_load_over_weight: float
+    chunk_mean_wall_force_over_weight: np.ndarray
     lowest_centre_over_radius: float
     volume_fraction: float
     contacts: int
@@ -78,13 +79,14 @@ def settled_bed() -> SettledBed:
         system, state, network, diagnostics = run_chunk(system, state, scene.law, scene.particles, STEPS_PER_CHUNK)
         if float(diagnostics.kinetic_energy_J) < REST_THRESHOLD * energy_scale_J:
             break
-    force, _, _, _, _ = wall_forces(system.walls, scene.law, scene.particles, state.motion, state.wall_history, 0.0)
+    force, *_ = wall_forces(system.walls, scene.law, scene.particles, state.motion, state.wall_history, 0.0)
     z = np.asarray(state.motion.position_m)[:, 2]
     bed_height = float(np.max(z + radius))
     return SettledBed(
         chunks=chunk,
         relative_kinetic_energy=float(diagnostics.kinetic_energy_J) / energy_scale_J,
         wall_load_over_weight=float(np.sum(np.asarray(force)[:, 2])) / weight_N,
+        chunk_mean_wall_force_over_weight=np.asarray(diagnostics.wall_force_N)[0] / weight_N,
         lowest_centre_over_radius=float(np.min(z / radius)),
         volume_fraction=float(np.sum(4.0 / 3.0 * np.pi * radius**3)) / (WIDTH_M**2 * bed_height),
         contacts=int(diagnostics.contact_count),
@@ -99,3 +101,11 @@ def test_bed_comes_to_rest_and_the_wall_carries_its_weight(settled_bed: SettledB
     assert settled_bed.lowest_centre_over_radius > 0.9, settled_bed
     assert settled_bed.contacts > 2 * COUNT, settled_bed
     assert 0.45 < settled_bed.volume_fraction < 0.7, settled_bed
+
+
+def test_chunk_mean_wall_force_is_the_weight_of_the_bed_at_rest(settled_bed: SettledBed) -> None:
+    """`ChunkDiagnostics.wall_force_N` (mean over the last chunk's steps) of the one wall: (0, 0, Σ m g) within 1 %."""
+    force = settled_bed.chunk_mean_wall_force_over_weight
+    assert force.shape == (3,)
+    assert abs(force[2] - 1.0) < LOAD_TOLERANCE, force
+    assert np.all(np.abs(force[:2]) < LOAD_TOLERANCE), force

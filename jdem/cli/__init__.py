@@ -19,11 +19,11 @@ EXIT_SIMULATION_ERROR = 3
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from jdem.cli import collide, contacts, export, fields, locus, profile, run, snapshot
+    from jdem.cli import collide, contacts, demo, export, fields, locus, profile, run, snapshot
 
     parser = argparse.ArgumentParser(prog="jdem", description="Differentiable DEM for cohesive powders.")
     subparsers = parser.add_subparsers(dest="command", required=True)
-    for module in (collide, run, export, snapshot, profile, fields, locus, contacts):
+    for module in (demo, collide, run, export, snapshot, profile, fields, locus, contacts):
         module.register(subparsers)
     return parser
 

@@ -1,0 +1,231 @@
+"""The paper's study in one command: the termination locus for several adhesion strengths.
+
+    .venv/bin/python experiments/paper_study.py                      # kc/k2 = 0, 1/10, 1/5 on ring_study.toml
+    .venv/bin/python experiments/paper_study.py --ratios 0 0.1 0.2 0.4 0.6 1 --out-dir out/study
+
+For each kc/k2 it runs (or resumes, or reuses a finished) `jdem run CONFIG --set
+contact.adhesive_over_elastic=X`, then `jdem fields` over t ≥ `--from`, `jdem locus`
+(bins with shear t_av γ̇ ≥ `--min-shear-strain`, the paper's 10 s × 0.08 1/s = 0.8 by
+default) and `jdem profile`, each writing its files into `--out-dir` (kc_<X>.h5,
+kc_<X>.fields.h5, kc_<X>.locus.csv/.png, kc_<X>.profile.csv). Then it draws every
+locus with its Eq. 5 fit beside the paper's fitted curves (μ* = 0.15, p_f = 200 N/m²,
+c2 = 4, 15, 68 N/m²) in `loci.png` and writes `summary.json` and `summary.md`: per kc/k2
+the fitted μ*, c2 (p_f fixed at 200 N/m²) and χ_f c_f (p ≥ `--high-pressure-min`) with
+their standard errors and residuals against the paper's values, the volume fraction in
+the band and outside it, the band centre at the top slice, and the boundary torque
+balance over the window. Stop it at any time: a rerun continues where it stopped.
+
+Wall time here (2-core machine, float64, ring_study.toml, 1.0 s of shear): about 30 min per
+adhesion strength (filling about 8 min of it, cached for reruns), see docs/ring_cell.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from jdem.coarse_graining import ToroidalFields
+from jdem.fields_io import read_fields
+from jdem.io import open_run
+from jdem.locus import (
+    PAPER_PRESSURE_SCALE_PA,
+    fit_cohesive_locus,
+    fit_parabolic_locus,
+    limit_adhesion_ratio,
+    min_strain_rate_for_shear_per_s,
+    parabolic_locus_Pa,
+    select_locus_points,
+)
+from jdem.plots.locus import PAPER_COHESION_PA, PAPER_FRICTION
+from jdem.scenarios import parse_config
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+
+
+def jdem(*arguments: str) -> None:
+    """Run one `jdem` command (its output passes through); stop the study if it fails."""
+    command = [str(Path(sys.executable).with_name("jdem")), *arguments]
+    print("$", " ".join(command), flush=True)
+    completed = subprocess.run(command, check=False)
+    if completed.returncode != 0:
+        sys.exit(f"paper_study: `{' '.join(command)}` failed with exit code {completed.returncode}")
+
+
+def simulate(config: Path, ratio: float, run_path: Path, duration_s: float) -> None:
+    """Run, resume or reuse the run of kc/k2 = `ratio`."""
+    checkpoint = run_path.with_name(run_path.stem + ".checkpoint.h5")
+    setting = ["--set", f"contact.adhesive_over_elastic={ratio:g}"]
+    if run_path.exists():
+        with open_run(run_path) as run:
+            finished = float(run.time_s[-1]) >= duration_s * (1.0 - 1e-9) - float(run.attributes["time_step_s"])
+        if finished:
+            print(f"{run_path}: finished, reused", flush=True)
+            return
+        if checkpoint.exists():
+            jdem("run", str(config), *setting, "--out", str(run_path), "--resume")
+            return
+    jdem("run", str(config), *setting, "--out", str(run_path), "--force")
+
+
+def torque_balance(run_path: Path, start_s: float) -> dict[str, float]:
+    """Mean boundary torques (N m) over the snapshots at t ≥ start_s, and their relative imbalance."""
+    with open_run(run_path) as run:
+        time = run.time_s
+        if "diagnostics/moving_boundary_torque" not in run.dataset_names():
+            return {"moving_Nm": math.nan, "resting_Nm": math.nan, "imbalance": math.nan}
+        window = time >= start_s
+        moving = float(np.mean(run.dataset("diagnostics/moving_boundary_torque")[: time.size][window]))
+        resting = float(np.mean(run.dataset("diagnostics/resting_boundary_torque")[: time.size][window]))
+    return {"moving_Nm": moving, "resting_Nm": resting, "imbalance": (moving + resting) / max(abs(moving), 1e-300)}
+
+
+def top_band_centre(profile_csv: Path) -> dict[str, float]:
+    """R_c and W (m) of the highest slice with a fit in a `jdem profile` CSV."""
+    best: dict[str, float] = {"height_m": math.nan, "centre_m": math.nan, "width_m": math.nan, "residual_rms": math.nan}
+    with profile_csv.open() as stream:
+        for row in csv.DictReader(stream):
+            height, centre = float(row["height_m"]), float(row["fit_centre_m"])
+            if math.isfinite(centre) and not height <= best["height_m"]:
+                best = {"height_m": height, "centre_m": centre, "width_m": float(row["fit_width_m"]),
+                        "residual_rms": float(row["fit_residual_rms"])}
+    return best
+
+
+def analyse(ratio: float, fields_path: Path, min_shear_strain: float, high_pressure_min_Pa: float) -> tuple[dict, object]:
+    """The locus of one fields file: points, fits and band volume fraction."""
+    stored = read_fields(fields_path)
+    contact = parse_config(tomllib.loads(stored.setup.config_toml)).contact
+    fields = ToroidalFields(**stored.arrays)
+    min_rate = min_strain_rate_for_shear_per_s(stored.setup.averaging_time_s, min_shear_strain)
+    points = select_locus_points(fields, min_rate)
+    result: dict[str, object] = {
+        "kc_over_k2": ratio,
+        "averaging_time_s": stored.setup.averaging_time_s,
+        "min_strain_rate_per_s": min_rate,
+        "locus_bins": points.count,
+        "candidate_bins": points.candidate_count,
+        "pressure_range_Pa": [float(points.pressure_Pa.min()), float(points.pressure_Pa.max())] if points.count else None,
+        "band_volume_fraction": float(np.mean(points.volume_fraction)) if points.count else math.nan,
+        "paper_c2_Pa": PAPER_COHESION_PA.get(ratio, math.nan),
+    }
+    occupied = np.asarray(stored.arrays["volume_fraction"]) > 0.3
+    quiet = occupied & (np.asarray(stored.arrays["strain_rate_per_s"]) < 0.1 * min_rate)
+    result["static_volume_fraction"] = float(np.mean(np.asarray(stored.arrays["volume_fraction"])[quiet])) if quiet.any() else math.nan
+    try:
+        parabolic = fit_parabolic_locus(points.pressure_Pa, points.shear_stress_Pa, PAPER_PRESSURE_SCALE_PA)
+        result["eq5"] = {"mu_star": parabolic.friction, "mu_star_error": parabolic.friction_error,
+                         "c2_Pa": parabolic.cohesion_Pa, "c2_error_Pa": parabolic.cohesion_error_Pa,
+                         "rms_residual_Pa": parabolic.rms_residual_Pa, "points": parabolic.point_count}
+    except ValueError as error:
+        parabolic = None
+        result["eq5"] = {"error": str(error)}
+    chi = limit_adhesion_ratio(contact.plastic_over_elastic, contact.adhesive_over_elastic)
+    try:
+        cohesive = fit_cohesive_locus(points.pressure_Pa, points.shear_stress_Pa, chi, high_pressure_min_Pa)
+        result["high_pressure"] = {"mu_star": cohesive.friction, "chi_f_c_f_Pa": cohesive.cohesion_Pa,
+                                   "chi_f_c_f_error_Pa": cohesive.cohesion_error_Pa, "c_f_Pa": cohesive.cohesion_scale_Pa,
+                                   "rms_residual_Pa": cohesive.rms_residual_Pa, "points": cohesive.point_count}
+    except ValueError as error:
+        result["high_pressure"] = {"error": str(error)}
+    return result, (points, parabolic)
+
+
+def draw(loci: list[tuple[float, object]], path: Path) -> None:
+    """Every locus (points and Eq. 5 fit) beside the paper's fitted curves."""
+    figure = Figure(figsize=(7.5, 5.5), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    colours = ("tab:blue", "tab:orange", "tab:red", "tab:green", "tab:purple", "tab:brown")
+    highest = max((float(points.pressure_Pa.max()) for _, (points, _) in loci if points.count), default=400.0)
+    pressure = np.linspace(0.0, max(highest, 400.0), 200)
+    for colour, (ratio, (points, parabolic)) in zip(colours, loci):
+        axes.scatter(points.pressure_Pa, points.shear_stress_Pa, s=8, color=colour, alpha=0.5, edgecolors="none")
+        if parabolic is not None:
+            axes.plot(pressure, np.asarray(parabolic.predict_Pa(pressure)), "-", color=colour,
+                      label=rf"jdem $k_c/k_2$ = {ratio:g}: $\mu^*$ = {parabolic.friction:.3f}, $c_2$ = {parabolic.cohesion_Pa:.3g} N/m²")
+        if ratio in PAPER_COHESION_PA:
+            paper = np.asarray(parabolic_locus_Pa(pressure, PAPER_FRICTION, PAPER_COHESION_PA[ratio], PAPER_PRESSURE_SCALE_PA))
+            axes.plot(pressure, paper, ":", color=colour, label=rf"paper $k_c/k_2$ = {ratio:g}: $c_2$ = {PAPER_COHESION_PA[ratio]:g} N/m²")
+    axes.set_xlabel(r"pressure $p$ (N/m²)")
+    axes.set_ylabel(r"shear stress $|\tau|$ (N/m²)")
+    axes.set_xlim(0.0, None)
+    axes.set_ylim(0.0, None)
+    axes.grid(True, linewidth=0.3)
+    axes.legend(fontsize="x-small", loc="upper left")
+    axes.set_title(r"termination locus, Eq. 5 with $p_f$ = 200 N/m² (solid: jdem, dotted: paper)", fontsize="small")
+    figure.savefig(path, dpi=150)
+
+
+def markdown(results: list[dict]) -> str:
+    lines = [
+        "| kc/k2 | bins | p range (Pa) | μ* (Eq. 5) | c2 (Pa) | paper c2 | rms (Pa) | χ_f c_f (Pa), p ≥ P | ν band | ν static | R_c top (mm) | torque imbalance |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for result in results:
+        eq5, high, band = result["eq5"], result["high_pressure"], result["band"]
+        p_range = result["pressure_range_Pa"] or [math.nan, math.nan]
+        lines.append(
+            f"| {result['kc_over_k2']:g} | {result['locus_bins']} | {p_range[0]:.0f}–{p_range[1]:.0f} | "
+            f"{eq5.get('mu_star', math.nan):.3f} ± {eq5.get('mu_star_error', math.nan):.3f} | "
+            f"{eq5.get('c2_Pa', math.nan):.1f} ± {eq5.get('c2_error_Pa', math.nan):.1f} | {result['paper_c2_Pa']:g} | "
+            f"{eq5.get('rms_residual_Pa', math.nan):.2f} | {high.get('chi_f_c_f_Pa', math.nan):.1f} ± "
+            f"{high.get('chi_f_c_f_error_Pa', math.nan):.1f} | {result['band_volume_fraction']:.3f} | "
+            f"{result['static_volume_fraction']:.3f} | {band['centre_m'] * 1e3:.1f} | {result['torque']['imbalance']:+.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="paper_study", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, default=REPOSITORY / "experiments" / "ring_study.toml")
+    parser.add_argument("--ratios", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="kc/k2 values")
+    parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "study")
+    parser.add_argument("--from", dest="start_s", type=float, default=0.4, help="start of the averaging window (s)")
+    parser.add_argument("--min-shear-strain", type=float, default=0.8, help="t_av γ̇ a bin must reach (paper: 10 s × 0.08 1/s)")
+    parser.add_argument("--high-pressure-min", type=float, default=200.0, help="p (Pa) above which μ* p + χ_f c_f is fitted")
+    args = parser.parse_args(argv)
+    for ratio in args.ratios:
+        if not 0.0 <= ratio <= 10.0:
+            parser.error(f"--ratios: kc/k2 = {ratio:g} is outside 0 <= kc/k2 <= 10")
+    config = parse_config(tomllib.loads(args.config.read_text()))
+    if not 0.0 <= args.start_s < config.run.duration_s:
+        parser.error(f"--from: {args.start_s:g} s is outside 0 <= t < duration_s = {config.run.duration_s:g} s of {args.config}")
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    results, loci = [], []
+    for ratio in args.ratios:
+        stem = args.out_dir / f"kc_{ratio:g}"
+        run_path = stem.with_suffix(".h5")
+        simulate(args.config, ratio, run_path, config.run.duration_s)
+        fields_path = Path(f"{stem}.fields.h5")
+        jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
+        jdem("locus", str(fields_path), "--min-shear-strain", f"{args.min_shear_strain:g}", "--paper-curves",
+             "--out", f"{stem}.locus.csv", "--plot", f"{stem}.locus.png", "--force")
+        jdem("profile", str(run_path), "--from", f"{args.start_s:g}", "--out", f"{stem}.profile.csv",
+             "--plot", f"{stem}.profile.png", "--force")
+        result, locus = analyse(ratio, fields_path, args.min_shear_strain, args.high_pressure_min)
+        result["band"] = top_band_centre(Path(f"{stem}.profile.csv"))
+        result["torque"] = torque_balance(run_path, args.start_s)
+        results.append(result)
+        loci.append((ratio, locus))
+    draw(loci, args.out_dir / "loci.png")
+    table = markdown(results)
+    (args.out_dir / "summary.md").write_text(table)
+    (args.out_dir / "summary.json").write_text(json.dumps({"config": str(args.config), "from_s": args.start_s,
+                                                           "results": results}, indent=2, default=float))
+    print(table)
+    print(f"wrote {args.out_dir / 'loci.png'}, {args.out_dir / 'summary.md'}, {args.out_dir / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
