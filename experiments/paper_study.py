@@ -5,8 +5,8 @@
 
 For each kc/k2 it runs (or resumes, or reuses a finished) `jdem run CONFIG --set
 contact.adhesive_over_elastic=X`, then `jdem fields` over t ≥ `--from`, `jdem locus`
-(bins with shear t_av γ̇ ≥ `--min-shear-strain`, the paper's 10 s × 0.08 1/s = 0.8 by
-default) and `jdem profile`, each writing its files into `--out-dir` (kc_<X>.h5,
+(bins with γ̇ ≥ the paper's 0.08 1/s scaled by the wall speed at the split,
+`--scaled-paper-threshold`: 0.4 1/s for the study cell) and `jdem profile`, each writing its files into `--out-dir` (kc_<X>.h5,
 kc_<X>.fields.h5, kc_<X>.locus.csv/.png, kc_<X>.profile.csv). Then it draws every
 locus with its Eq. 5 fit beside the paper's fitted curves (μ* = 0.15, p_f = 200 N/m²,
 c2 = 4, 15, 68 N/m²) in `loci.png` and writes `summary.json` and `summary.md`: per kc/k2
@@ -42,8 +42,8 @@ from jdem.locus import (
     fit_cohesive_locus,
     fit_parabolic_locus,
     limit_adhesion_ratio,
-    min_strain_rate_for_shear_per_s,
     parabolic_locus_Pa,
+    scaled_min_strain_rate_per_s,
     select_locus_points,
 )
 from jdem.plots.locus import PAPER_COHESION_PA, PAPER_FRICTION
@@ -101,12 +101,13 @@ def top_band_centre(profile_csv: Path) -> dict[str, float]:
     return best
 
 
-def analyse(ratio: float, fields_path: Path, min_shear_strain: float, high_pressure_min_Pa: float) -> tuple[dict, object]:
+def analyse(ratio: float, fields_path: Path, high_pressure_min_Pa: float) -> tuple[dict, object]:
     """The locus of one fields file: points, fits and band volume fraction."""
     stored = read_fields(fields_path)
-    contact = parse_config(tomllib.loads(stored.setup.config_toml)).contact
+    config = parse_config(tomllib.loads(stored.setup.config_toml))
+    contact, ring = config.contact, config.ring
     fields = ToroidalFields(**stored.arrays)
-    min_rate = min_strain_rate_for_shear_per_s(stored.setup.averaging_time_s, min_shear_strain)
+    min_rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, ring.split_radius_m * ring.length_scale)
     points = select_locus_points(fields, min_rate)
     result: dict[str, object] = {
         "kc_over_k2": ratio,
@@ -191,7 +192,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="kc/k2 values")
     parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "study")
     parser.add_argument("--from", dest="start_s", type=float, default=0.4, help="start of the averaging window (s)")
-    parser.add_argument("--min-shear-strain", type=float, default=0.8, help="t_av γ̇ a bin must reach (paper: 10 s × 0.08 1/s)")
     parser.add_argument("--high-pressure-min", type=float, default=200.0, help="p (Pa) above which μ* p + χ_f c_f is fitted")
     args = parser.parse_args(argv)
     for ratio in args.ratios:
@@ -208,11 +208,11 @@ def main(argv: list[str] | None = None) -> int:
         simulate(args.config, ratio, run_path, config.run.duration_s)
         fields_path = Path(f"{stem}.fields.h5")
         jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
-        jdem("locus", str(fields_path), "--min-shear-strain", f"{args.min_shear_strain:g}", "--paper-curves",
+        jdem("locus", str(fields_path), "--scaled-paper-threshold", "--paper-curves",
              "--out", f"{stem}.locus.csv", "--plot", f"{stem}.locus.png", "--force")
         jdem("profile", str(run_path), "--from", f"{args.start_s:g}", "--out", f"{stem}.profile.csv",
              "--plot", f"{stem}.profile.png", "--force")
-        result, locus = analyse(ratio, fields_path, args.min_shear_strain, args.high_pressure_min)
+        result, locus = analyse(ratio, fields_path, args.high_pressure_min)
         result["band"] = top_band_centre(Path(f"{stem}.profile.csv"))
         result["torque"] = torque_balance(run_path, args.start_s)
         results.append(result)

@@ -75,6 +75,25 @@ def min_strain_rate_for_shear_per_s(averaging_time_s: float, shear_strain: float
     return shear_strain / averaging_time_s
 
 
+PAPER_ROTATION_FREQUENCY_PER_S = 0.01  # f_o of the paper's run (Sect. 2.4)
+PAPER_SPLIT_RADIUS_M = 85e-3  # Rs of the paper's cell
+
+
+def scaled_min_strain_rate_per_s(rotation_frequency_per_s: float, split_radius_m: float) -> float:
+    """The paper's γ̇_c = 0.08 s⁻¹ carried over to another cell: scaled by the wall speed at the split.
+
+    The strain rate in the band is about ½ Ω_o Rs / (√π W) (the erf profile's steepest slope, Eq. 4's ½),
+    with the band width W set by the particle size and H/Rs rather than by Ω_o or Rs; so a bin that has
+    sheared "enough" relative to the band's core in the paper's cell (0.08 s⁻¹, about half the band's peak
+    rate there) corresponds to γ̇_c = 0.08 s⁻¹ · (f_o Rs) / (0.01 s⁻¹ · 85 mm) in a cell turning at f_o
+    with split radius Rs.
+    """
+    if rotation_frequency_per_s <= 0.0 or split_radius_m <= 0.0:
+        raise ValueError("the rotation frequency and the split radius must be positive")
+    wall_speed_ratio = rotation_frequency_per_s * split_radius_m / (PAPER_ROTATION_FREQUENCY_PER_S * PAPER_SPLIT_RADIUS_M)
+    return PAPER_MIN_STRAIN_RATE_PER_S * wall_speed_ratio
+
+
 def select_locus_points(fields: ToroidalFields, min_strain_rate_per_s: float) -> LocusPoints:
     """The occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s), in grid order."""
     valid = np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)

@@ -16,6 +16,7 @@ from jdem.locus import (
     fit_parabolic_locus,
     limit_adhesion_ratio,
     min_strain_rate_for_shear_per_s,
+    scaled_min_strain_rate_per_s,
     parabolic_locus_Pa,
     select_locus_points,
 )
@@ -43,6 +44,15 @@ def test_shear_length_threshold_of_the_paper():
     assert min_strain_rate_for_shear_per_s(10.0, 0.8) == pytest.approx(PAPER_MIN_STRAIN_RATE_PER_S)
     with pytest.raises(ValueError):
         min_strain_rate_for_shear_per_s(0.0, 1.0)
+
+
+def test_scaled_threshold_is_the_papers_at_the_papers_wall_speed_and_scales_with_it():
+    assert scaled_min_strain_rate_per_s(0.01, 0.085) == pytest.approx(PAPER_MIN_STRAIN_RATE_PER_S, rel=1e-12)
+    # the study cell: 10x faster, half the split radius: 5x the wall speed at the split
+    assert scaled_min_strain_rate_per_s(0.1, 0.0425) == pytest.approx(0.4, rel=1e-12)
+    assert scaled_min_strain_rate_per_s(0.2, 0.02) == pytest.approx(0.08 * 0.2 * 0.02 / (0.01 * 0.085), rel=1e-12)
+    with pytest.raises(ValueError):
+        scaled_min_strain_rate_per_s(0.0, 0.085)
 
 
 def test_parabolic_fit_of_exact_data_recovers_the_parameters():

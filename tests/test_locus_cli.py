@@ -126,6 +126,16 @@ def test_the_threshold_from_the_shear_strain_and_a_free_pressure_scale(fields_fi
     assert "(fitted)" in printed and "p_f fitted" in printed
 
 
+def test_the_scaled_paper_threshold_follows_the_runs_wall_speed(fields_file: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "locus.csv"
+    ring = ADHESIVE_TABLE["ring"]
+    rate = 0.08 * ring["rotation_frequency_per_s"] * ring["split_radius_m"] / (0.01 * 0.085)
+    assert main(["locus", str(fields_file), "--scaled-paper-threshold", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    np.testing.assert_allclose(read_rows(out), expected_rows(rate), rtol=1e-8)
+    assert f"at strain rate >= {rate:.4g} 1/s" in printed
+
+
 def test_the_stiffness_ratios_can_be_overridden(fields_file: Path, capsys) -> None:
     assert main(["locus", str(fields_file), "--k1-over-k2", "0.5", "--kc-over-k2", "0.2"]) == 0
     assert f"chi_f = {1 / 6:.4g} for k1/k2 = 0.5, kc/k2 = 0.2" in capsys.readouterr().out

@@ -1,18 +1,19 @@
 """`jdem demo`: the main job end to end on a small default, in a few minutes.
 
-A tiny cohesive ring cell (`jdem/presets/demo.toml`: 400 free particles,
-kc/k2 = 1/5, f_o = 0.1 1/s, 0.4 s of shear) is filled, sheared, averaged into
+A tiny cohesive ring cell (`jdem/presets/demo.toml`: 250 free particles,
+H/Rs ≈ 0.5, kc/k2 = 1/5, f_o = 0.2 1/s, 0.4 s of shear) is filled, sheared, averaged into
 (r, z) fields, and its termination locus fitted and drawn, by the same
 commands a user would type, each printed before it runs:
 
     jdem run OUT/demo.toml --out OUT/run.h5
     jdem fields OUT/run.h5 --from T/2 --out OUT/fields.h5
-    jdem locus OUT/fields.h5 --min-strain-rate G --paper-curves --out OUT/locus.csv --plot OUT/locus.png
+    jdem locus OUT/fields.h5 --scaled-paper-threshold --paper-curves --out OUT/locus.csv --plot OUT/locus.png
     jdem snapshot OUT/run.h5 --plot OUT/snapshot.png
     jdem profile OUT/run.h5 --out OUT/profile.csv --plot OUT/profile.png
 
-The strain-rate threshold G is the paper's 0.08 1/s scaled by the rotation rate
-(f_o / 0.01 1/s): the same shear per turn of the outer wall. `--set KEY=VALUE`
+The strain-rate threshold is the paper's 0.08 1/s scaled by the wall speed at the
+split, f_o Rs / (0.01 1/s · 85 mm) (`jdem locus --scaled-paper-threshold`), unless
+`--min-strain-rate G` is given. `--set KEY=VALUE`
 changes the config as for `jdem run` (it is written to OUT/demo.toml with the
 changes); Ctrl-C stops the run with a checkpoint and `jdem demo --resume`
 continues it. Existing outputs are not overwritten without `--force`.
@@ -29,10 +30,8 @@ import tomli_w
 from jdem.cli.run import EXIT_INTERRUPTED, SET_EXAMPLE, parse_assignment, with_overrides
 from jdem.config import load_toml
 from jdem.errors import ConfigError
-from jdem.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.scenarios import parse_config
 
-PAPER_ROTATION_FREQUENCY_PER_S = 0.01
 OUTPUTS = ("demo.toml", "run.h5", "fields.h5", "locus.csv", "locus.png", "snapshot.png", "profile.csv", "profile.png")
 
 
@@ -47,7 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     mode.add_argument("--force", action="store_true", help="overwrite the outputs of an earlier demo")
     mode.add_argument("--resume", action="store_true", help="continue an interrupted demo run, then redo the analysis")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=f"override a config key ({SET_EXAMPLE})")
-    parser.add_argument("--min-strain-rate", type=float, metavar="G", help="locus threshold (1/s); default 0.08 × f_o / 0.01")
+    parser.add_argument(
+        "--min-strain-rate", type=float, metavar="G", help="locus threshold (1/s); default 0.08 x f_o Rs / (0.01 1/s x 85 mm)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(handler=handle)
 
@@ -82,11 +83,12 @@ def handle(args: argparse.Namespace) -> int:
                           f"--out-dir {out} already holds {', '.join(existing)} (use --force to overwrite, --resume to continue)")
     if args.resume and not (out / "run.h5").exists():
         raise ConfigError("--resume", str(out / "run.h5"), "an interrupted demo run to continue (none found)")
-    rate = args.min_strain_rate
-    if rate is None:
-        rate = PAPER_MIN_STRAIN_RATE_PER_S * config.ring.rotation_frequency_per_s / PAPER_ROTATION_FREQUENCY_PER_S
-    elif not rate >= 0.0:
-        raise ConfigError("--min-strain-rate", rate, ">= 0 1/s")
+    if args.min_strain_rate is None:
+        threshold = ["--scaled-paper-threshold"]
+    elif args.min_strain_rate >= 0.0:
+        threshold = ["--min-strain-rate", f"{args.min_strain_rate:g}"]
+    else:
+        raise ConfigError("--min-strain-rate", args.min_strain_rate, ">= 0 1/s")
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / "demo.toml"
     if not args.resume:
@@ -98,7 +100,7 @@ def handle(args: argparse.Namespace) -> int:
     steps = (
         ["run", str(config_path), "--out", run_file, *run_mode, *progress],
         ["fields", run_file, "--from", start, "--out", fields_file, "--force", *progress],
-        ["locus", fields_file, "--min-strain-rate", f"{rate:g}", "--paper-curves", "--out", str(out / "locus.csv"),
+        ["locus", fields_file, *threshold, "--paper-curves", "--out", str(out / "locus.csv"),
          "--plot", str(out / "locus.png"), "--force"],
         ["snapshot", run_file, "--plot", str(out / "snapshot.png"), "--force"],
         ["profile", run_file, "--from", start, "--out", str(out / "profile.csv"), "--plot", str(out / "profile.png"), "--force"],

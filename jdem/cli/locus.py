@@ -2,9 +2,12 @@
 
 The bins that have sheared enough (paper Sect. 3.2–3.3, spec section 9):
 occupied bins with a valid strain rate γ̇ ≥ γ̇_c, where γ̇_c is
-`--min-strain-rate` (default the paper's 0.08 1/s) or, with
+`--min-strain-rate` (default the paper's 0.08 1/s); with
 `--min-shear-strain S`, S / t_av (the shear t_av γ̇ a bin accumulates over the
-window, t_av the time between the first and the last snapshot averaged).
+window, t_av the time between the first and the last snapshot averaged); or with
+`--scaled-paper-threshold` the paper's 0.08 1/s scaled by the wall speed at the
+split, f_o Rs / (0.01 1/s · 85 mm), from the run's config (for reduced or faster
+cells; `jdem.locus.scaled_min_strain_rate_per_s`).
 
 Fits (`jdem.locus`, least squares, standard errors from the covariance, rms
 residual):
@@ -47,6 +50,7 @@ from jdem.locus import (
     fit_parabolic_locus,
     limit_adhesion_ratio,
     min_strain_rate_for_shear_per_s,
+    scaled_min_strain_rate_per_s,
     select_locus_points,
 )
 from jdem.scenarios import parse_config
@@ -79,6 +83,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     threshold.add_argument(
         "--min-shear-strain", type=float, metavar="S", help="keep bins that sheared by >= S over the window: strain rate >= S / t_av"
     )
+    threshold.add_argument(
+        "--scaled-paper-threshold", action="store_true",
+        help="strain rate >= 0.08 1/s x f_o Rs / (0.01 1/s x 85 mm) of the run's cell (the paper's threshold at its wall speed)",
+    )
     scale = parser.add_mutually_exclusive_group()
     scale.add_argument(
         "--pressure-scale", type=float, metavar="P_F", help=f"p_f of Eq. 5 (Pa), fixed; default the paper's {PAPER_PRESSURE_SCALE_PA:g}"
@@ -105,7 +113,18 @@ def _finite(flag: str, value: float, low: float, low_open: bool) -> float:
 
 
 def strain_rate_threshold(args: argparse.Namespace, stored: StoredFields) -> tuple[str, float, float]:
-    """(the option that set γ̇_c, its value, γ̇_c in 1/s) from `--min-strain-rate` or `--min-shear-strain`."""
+    """(the option that set γ̇_c, its value, γ̇_c in 1/s) from `--min-strain-rate`, `--min-shear-strain`
+    or `--scaled-paper-threshold`."""
+    if args.scaled_paper_threshold:
+        config = parse_config(tomllib.loads(stored.setup.config_toml))
+        if config.scenario != "ring_cell":
+            raise ConfigError("--scaled-paper-threshold", config.scenario, "a fields file of a ring-cell run")
+        ring = config.ring
+        if ring.rotation_frequency_per_s <= 0.0:
+            raise ConfigError("--scaled-paper-threshold", ring.rotation_frequency_per_s, "a run whose outer parts turn (f_o > 0)")
+        split_radius = ring.split_radius_m * ring.length_scale
+        rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, split_radius)
+        return "--scaled-paper-threshold", rate, rate
     if args.min_shear_strain is None:
         rate = PAPER_MIN_STRAIN_RATE_PER_S if args.min_strain_rate is None else args.min_strain_rate
         return "--min-strain-rate", rate, _finite("--min-strain-rate", rate, 0.0, low_open=False)
