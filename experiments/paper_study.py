@@ -61,10 +61,10 @@ def jdem(*arguments: str) -> None:
         sys.exit(f"paper_study: `{' '.join(command)}` failed with exit code {completed.returncode}")
 
 
-def simulate(config: Path, ratio: float, run_path: Path, duration_s: float) -> None:
-    """Run, resume or reuse the run of kc/k2 = `ratio`."""
+def simulate(config: Path, assignments: list[str], run_path: Path, duration_s: float) -> None:
+    """Run, resume or reuse the run of `config` with the `--set` `assignments` (KEY=VALUE)."""
     checkpoint = run_path.with_name(run_path.stem + ".checkpoint.h5")
-    setting = ["--set", f"contact.adhesive_over_elastic={ratio:g}"]
+    setting = [word for assignment in assignments for word in ("--set", assignment)]
     if run_path.exists():
         with open_run(run_path) as run:
             finished = float(run.time_s[-1]) >= duration_s * (1.0 - 1e-9) - float(run.attributes["time_step_s"])
@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     for ratio in args.ratios:
         stem = args.out_dir / f"kc_{ratio:g}"
         run_path = stem.with_suffix(".h5")
-        simulate(args.config, ratio, run_path, config.run.duration_s)
+        simulate(args.config, [f"contact.adhesive_over_elastic={ratio:g}"], run_path, config.run.duration_s)
         fields_path = Path(f"{stem}.fields.h5")
         jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
         jdem("locus", str(fields_path), "--scaled-paper-threshold", "--paper-curves",

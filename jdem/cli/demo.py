@@ -114,4 +114,6 @@ def handle(args: argparse.Namespace) -> int:
             return code
     print(f"jdem demo: done; the locus is {out / 'locus.png'}, the Fig. 4 views {out / 'snapshot.png'}, "
           f"the band profile {out / 'profile.png'}")
+    print("  (a tiny cell turning fast for a short time: it demonstrates the pipeline, not the paper's numbers; "
+          "those come from experiments/paper_study.py on the study cell)")
     return 0
