@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             assignments = [f"run.particle_count={count}", "contact.adhesive_over_elastic=0", f"run.duration_s={args.duration:g}"]
             simulate(args.config, assignments, run_path, args.duration)
-        profile_csv = run_path.with_suffix(".profile.csv")
+        profile_csv = args.out_dir / f"band_{run_path.stem}.profile.csv"
         jdem("profile", str(run_path), "--from", f"{args.start_s:g}", "--out", str(profile_csv), "--force")
         height = filling_height_m(run_path, args.start_s)
         band = top_band_centre(profile_csv)

@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     results, loci = [], []
     for ratio in args.ratios:
         stem = args.out_dir / f"kc_{ratio:g}"
-        run_path = stem.with_suffix(".h5")
+        run_path = Path(f"{stem}.h5")  # not with_suffix: "kc_0.2" has a dot
         simulate(args.config, [f"contact.adhesive_over_elastic={ratio:g}"], run_path, config.run.duration_s)
         fields_path = Path(f"{stem}.fields.h5")
         jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
