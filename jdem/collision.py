@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jdem.config import ContactConfig, ParticlesConfig, param
+from jdem.config import ContactConfig, ParticlesConfig, check_sphere_mass, param
 from jdem.contact.geometry import contact_torque, sphere_sphere_kinematics, sphere_wall_kinematics
 from jdem.contact.history import ContactHistory, NormalBranch
 from jdem.contact.law import ContactLaw
@@ -28,6 +28,9 @@ from jdem.errors import ConfigError
 from jdem.integrator import Motion, velocity_verlet_step
 from jdem.pytree import pytree_dataclass, replace
 from jdem.timestep import DEFAULT_STEPS_PER_COLLISION, check_time_step, sphere_mass_kg
+
+
+MAX_COLLISION_STEPS = 1_000_000  # a collision record of this many steps takes about 100 MB
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +71,17 @@ class CollisionConfig:
         """Cross-field checks (`from_mapping` has already checked the nested sections)."""
         if self.contact.model != "luding":
             raise ConfigError("contact.model", self.contact.model, "'luding' for collisions")
+        check_sphere_mass("radius_m", self.radius_m, self.radius_m, self.particles.density_kg_per_m3)
         check_time_step(self.resolved_time_step_s, self.collision_time, "time_step_s")
+        steps = self.duration_collision_times * self.collision_time / self.resolved_time_step_s
+        if steps > MAX_COLLISION_STEPS:  # the record holds every step
+            parameter, value = (
+                ("duration_collision_times", self.duration_collision_times)
+                if self.time_step_s is None
+                else ("time_step_s", self.time_step_s)
+            )
+            allowed = f"at most {MAX_COLLISION_STEPS} steps in all (duration × t_c/dt = {steps:.3g} steps)"
+            raise ConfigError(parameter, value, allowed)
 
     @property
     def num_steps(self) -> int:

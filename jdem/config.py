@@ -43,15 +43,19 @@ def param(
     return dataclasses.field(default=default, metadata=metadata)
 
 
+def _number(value: float) -> str:
+    return str(value) if isinstance(value, int) else f"{value:g}"  # integers in full (e.g. 2147483647)
+
+
 def describe_range(metadata: Mapping[str, Any]) -> str:
     if metadata.get("choices") is not None:
         return "one of " + ", ".join(repr(c) for c in metadata["choices"])
     low, high = metadata.get("low"), metadata.get("high")
     parts = []
     if low is not None:
-        parts.append(f"{'>' if metadata['low_open'] else '>='} {low:g}")
+        parts.append(f"{'>' if metadata['low_open'] else '>='} {_number(low)}")
     if high is not None:
-        parts.append(f"{'<' if metadata['high_open'] else '<='} {high:g}")
+        parts.append(f"{'<' if metadata['high_open'] else '<='} {_number(high)}")
     return " and ".join(parts) if parts else "any value"
 
 
@@ -70,6 +74,25 @@ def _check_range(name: str, value: Any, metadata: Mapping[str, Any]) -> None:
     too_high = high is not None and (value >= high if metadata["high_open"] else value > high)
     if too_low or too_high:
         raise ConfigError(name, value, describe_range(metadata))
+
+
+def finite_sphere_mass_kg(radius_m: float, density_kg_per_m3: float) -> float:
+    """The sphere's mass (kg), or inf where it overflows the float range (0 where it underflows)."""
+    try:
+        return sphere_mass_kg(radius_m, density_kg_per_m3)
+    except OverflowError:
+        return math.inf
+
+
+def check_sphere_mass(parameter: str, value: float, radius_m: float, density_kg_per_m3: float) -> None:
+    """Raise `ConfigError` naming `parameter` (= `value`) unless a sphere of `radius_m` has a positive finite mass."""
+    mass = finite_sphere_mass_kg(radius_m, density_kg_per_m3)
+    if not 0.0 < mass < math.inf:
+        allowed = (
+            f"a size whose spheres have a positive finite mass (a = {radius_m:g} m at "
+            f"{density_kg_per_m3:g} kg/m³ gives {mass:g} kg)"
+        )
+        raise ConfigError(parameter, value, allowed)
 
 
 def _coerce(name: str, value: Any, annotation: Any) -> Any:
@@ -93,7 +116,10 @@ def _coerce(name: str, value: Any, annotation: Any) -> Any:
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(name, value, "a number")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise ConfigError(name, value, "a finite number") from None
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(name, value, "an integer")
@@ -159,15 +185,20 @@ def to_mapping(config: Any) -> dict[str, Any]:
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file, turning syntax errors and missing files into `ConfigError`."""
+    """Read a TOML file, turning syntax errors and missing, unreadable or binary files into `ConfigError`."""
     path = Path(path)
     try:
         with path.open("rb") as stream:
             return tomllib.load(stream)
     except FileNotFoundError:
         raise ConfigError("config", str(path), "an existing TOML file") from None
+    except UnicodeDecodeError as error:  # tomllib decodes the whole file first; a binary file fails here
+        allowed = f"a UTF-8 TOML text file ({error.reason} at byte {error.start})"
+        raise ConfigError("config", str(path), allowed) from None
     except tomllib.TOMLDecodeError as error:
         raise ConfigError("config", str(path), f"valid TOML ({error})") from None
+    except OSError as error:  # a directory, no permission, ...
+        raise ConfigError("config", str(path), f"a readable TOML file ({error.strerror})") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,6 +254,11 @@ class ParticlesConfig:
     mean_radius_m: float = param(1.1e-3, low=0.0, low_open=True, doc="a0")
     min_over_max_radius: float = param(0.5, low=0.0, high=1.0, low_open=True, doc="a_min/a_max; 1 = monodisperse")
     distribution: str = param("uniform", choices=("uniform",), doc="radius distribution")
+
+    def check(self, prefix: str = "particles") -> None:
+        parameter = f"{prefix}.mean_radius_m" if prefix else "mean_radius_m"
+        for radius in self.radius_range_m:  # the collision time needs the masses of the smallest and largest
+            check_sphere_mass(parameter, self.mean_radius_m, radius, self.density_kg_per_m3)
 
     @property
     def radius_range_m(self) -> tuple[float, float]:

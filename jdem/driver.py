@@ -654,7 +654,7 @@ def resume(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log:
     beyond the duration asked.
     """
     if not paths.checkpoint.is_file():
-        message = f"no checkpoint {paths.checkpoint} to resume from"
+        message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the run without --resume)"
         raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
     scenario = build_scenario(config)
     checkpoint = load_checkpoint(paths.checkpoint, _state_template(scenario), scenario.particles)

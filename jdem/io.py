@@ -309,6 +309,9 @@ class RunFile:
         self.closed_cleanly = closed_cleanly
         self._handle = handle
         check_schema(path, handle.attrs, FORMAT, SCHEMA_VERSION)
+        missing = [name for name in ("config_toml", "run_id", "time_step_s") if name not in handle.attrs]
+        if missing:
+            raise CorruptFileError(path, f"lacks the attribute(s) {', '.join(missing)} that every run file records")
         try:
             self.time_s = handle["time"][:]
             self.radius_m = handle["particles/radius"][:]

@@ -32,6 +32,9 @@ def loose_lattice(
     lower, upper = np.asarray(lower_m, float), np.asarray(upper_m, float)
     sites = np.floor((upper - lower) / spacing).astype(int)
     capacity = int(np.prod(sites))
+    if sites[0] * sites[1] == 0:
+        allowed = f">= one lattice spacing 2 a_max (1 + gap) = {spacing:.4g} m along x and y"
+        raise ConfigError("box.size_m", [float(size) for size in upper - lower], allowed)
     if count > capacity:
         needed_height = math.ceil(count / (sites[0] * sites[1])) * spacing
         raise ConfigError(

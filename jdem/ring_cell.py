@@ -28,6 +28,7 @@ import math
 
 import numpy as np
 
+from jdem.errors import ConfigError
 from jdem.space import PeriodicSector
 from jdem.walls import CylinderWall, PlaneWall
 
@@ -143,6 +144,13 @@ def lattice_in_sector(
     inside = (r > geometry.inner_radius_m + margin) & (r < geometry.outer_radius_m - margin)
     inside &= (phi * r > 0.5 * spacing) & ((geometry.sector_angle_rad - phi) * r > 0.5 * spacing)
     layer = np.stack([x[inside], y[inside]], axis=-1)
+    if len(layer) == 0:
+        allowed = (
+            f"a cell with room for one lattice site of spacing {spacing:.4g} m more than {margin:.4g} m from both "
+            f"cylinders and half a spacing from both seams (Ri = {geometry.inner_radius_m:.4g} m, "
+            f"Ro = {geometry.outer_radius_m:.4g} m, sector {math.degrees(geometry.sector_angle_rad):.4g} deg)"
+        )
+        raise ConfigError("ring.outer_radius_m", geometry.outer_radius_m, allowed)
     layers_needed = math.ceil(count / len(layer))
     heights = floor_m + spacing * (np.arange(layers_needed) + 0.5)
     sites = np.concatenate([np.column_stack([rng.permutation(layer), np.full(len(layer), z)]) for z in heights])

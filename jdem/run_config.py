@@ -38,7 +38,7 @@ class RunConfig:
     """[run]: particle count, seed, duration, time step, output intervals, precision."""
 
     duration_s: float = param(dataclasses.MISSING, low=0.0, low_open=True, doc="simulated time (s); required")
-    particle_count: int = param(500, low=1, doc="number of free particles")
+    particle_count: int = param(500, low=1, high=2**31 - 1, doc="number of free particles (ids are int32)")
     seed: int = param(0, low=0, doc="seeds the radii and the initial placement")
     time_step_s: float | None = param(None, low=0.0, low_open=True, doc="dt (s); default t_c/50, at most t_c/10")
     steps_per_chunk: int = param(1000, low=1, doc="steps per compiled chunk (fixed for the whole run)")

@@ -22,7 +22,14 @@ def collision_time_s(stiffness_N_per_m: float, normal_viscosity_kg_per_s: float,
             normal_viscosity_kg_per_s,
             f"< 2 sqrt(k2 m_red) = {2.0 * math.sqrt(stiffness_N_per_m * reduced_mass_kg):.4g} (the contact is over-damped)",
         )
-    return math.pi / math.sqrt(radicand)
+    collision_time = math.pi / math.sqrt(radicand)
+    if not 0.0 < collision_time < math.inf:  # k/m_red overflowed (or underflowed): no usable time step
+        allowed = (
+            f"a stiffness with a positive finite collision time for m_red = {reduced_mass_kg:g} kg "
+            f"(t_c = {collision_time:g} s)"
+        )
+        raise ConfigError("elastic_stiffness_N_per_m", stiffness_N_per_m, allowed)
+    return collision_time
 
 
 def sphere_mass_kg(radius_m: float, density_kg_per_m3: float) -> float:

@@ -2,16 +2,23 @@
 
 The closed forms here are derived from the spec (sections 3–5) in plain
 Python, independently of jdem's own helpers, so that a wrong formula in the
-code makes a test fail. SI units throughout.
+code makes a test fail. SI units throughout. The last section runs `jdem run`
+in subprocesses and watches its checkpoint (the kill-and-resume tests).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
+import time
+from pathlib import Path
 
+import h5py
 import jax
 import numpy as np
+import pytest
 
 from jdem.collision import CollisionConfig, CollisionRecord, CollisionSummary, simulate_collision, summarize
 from jdem.config import ContactConfig
@@ -190,3 +197,57 @@ def stack_laws(laws: list[ContactLaw]) -> ContactLaw:
 def branch_runs(branches: list[str]) -> list[str]:
     """The sequence of branches with consecutive repeats collapsed."""
     return [name for index, name in enumerate(branches) if index == 0 or branches[index - 1] != name]
+
+
+# --- `jdem run` in a subprocess, for the kill-and-resume tests (tests/test_resume.py, tests/test_random_kills.py) ---
+
+RUN_TIMEOUT_S = 180
+
+
+def start_run(
+    config: Path, out: Path, *extra: str, launcher: list[str] | None = None, env: dict[str, str] | None = None
+) -> subprocess.Popen:
+    """`jdem run CONFIG --out OUT --no-progress EXTRA...` in a subprocess (stdout and stderr together).
+
+    `launcher` replaces the default ``python -m jdem``; `env` replaces the environment.
+    """
+    launcher = [sys.executable, "-m", "jdem"] if launcher is None else launcher
+    command = [*launcher, "run", str(config), "--out", str(out), "--no-progress", *extra]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def checkpoint_attributes(path: Path) -> dict | None:
+    """The checkpoint's attributes, or None while there is none (it is replaced atomically, never partial)."""
+    try:
+        with h5py.File(path, "r") as handle:
+            return dict(handle.attrs)
+    except (FileNotFoundError, OSError):
+        return None
+
+
+def wait_for_checkpoint_after(
+    process: subprocess.Popen, path: Path, chunks_done: int, timeout_s: float = RUN_TIMEOUT_S
+) -> int:
+    """Wait until the running `process` has written a checkpoint beyond `chunks_done` chunks; returns its chunks."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        attributes = checkpoint_attributes(path)
+        if attributes is not None and attributes["chunks_done"] > chunks_done:
+            return int(attributes["chunks_done"])
+        if process.poll() is not None:
+            output = process.stdout.read()
+            pytest.fail(f"jdem run ended (code {process.returncode}) before a checkpoint after {chunks_done}:\n{output}")
+        time.sleep(0.01)
+    pytest.fail("no new checkpoint within the timeout")
+
+
+def finish(process: subprocess.Popen, timeout_s: float = RUN_TIMEOUT_S) -> tuple[int, str]:
+    """Wait for `process`; returns (exit code, output)."""
+    output, _ = process.communicate(timeout=timeout_s)
+    return process.returncode, output
+
+
+def attributes_but_run_id(path: Path) -> dict:
+    """The HDF5 file's root attributes without its run id."""
+    with h5py.File(path, "r") as handle:
+        return {key: value for key, value in handle.attrs.items() if key != "run_id"}

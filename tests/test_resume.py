@@ -11,13 +11,11 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-import h5py
-import pytest
 import tomli_w
+from helpers import attributes_but_run_id, checkpoint_attributes, finish, start_run, wait_for_checkpoint_after
 
 from jdem.io import differing_datasets, open_run
 
@@ -39,45 +37,6 @@ CONFIG = {
     "box": {"size_m": [0.012, 0.012, 0.03]},
     "contact_list": {"pairs_per_particle": 4.0, "cell_capacity": 12},
 }
-TIMEOUT_S = 180
-
-
-def start_run(config: Path, out: Path, *extra: str) -> subprocess.Popen:
-    command = [sys.executable, "-m", "jdem", "run", str(config), "--out", str(out), "--no-progress", *extra]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def checkpoint_attributes(path: Path) -> dict | None:
-    """The checkpoint's attributes, or None while there is none (it is replaced atomically, never partial)."""
-    try:
-        with h5py.File(path, "r") as handle:
-            return dict(handle.attrs)
-    except (FileNotFoundError, OSError):
-        return None
-
-
-def wait_for_checkpoint_after(process: subprocess.Popen, path: Path, chunks_done: int) -> int:
-    """Wait until the running `process` has written a checkpoint beyond `chunks_done` chunks; returns its chunks."""
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline:
-        attributes = checkpoint_attributes(path)
-        if attributes is not None and attributes["chunks_done"] > chunks_done:
-            return int(attributes["chunks_done"])
-        if process.poll() is not None:
-            output = process.stdout.read()
-            pytest.fail(f"jdem run ended (code {process.returncode}) before a checkpoint after {chunks_done}:\n{output}")
-        time.sleep(0.01)
-    pytest.fail("no new checkpoint within the timeout")
-
-
-def finish(process: subprocess.Popen) -> tuple[int, str]:
-    output, _ = process.communicate(timeout=TIMEOUT_S)
-    return process.returncode, output
-
-
-def attributes_but_run_id(path: Path) -> dict:
-    with h5py.File(path, "r") as handle:
-        return {key: value for key, value in handle.attrs.items() if key != "run_id"}
 
 
 def kill_after_next_checkpoint(

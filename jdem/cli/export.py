@@ -25,6 +25,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def handle(args: argparse.Namespace) -> int:
     target = xdmf_path(args.run) if args.xdmf is None else args.xdmf
+    if target.suffix.lower() != ".xdmf":
+        raise ConfigError("--xdmf", str(target), "a file name ending in .xdmf")
+    if not target.parent.is_dir():
+        raise ConfigError("--xdmf", str(target), "a file in an existing directory")
+    if target.exists() and args.run.exists() and target.samefile(args.run):
+        raise ConfigError("--xdmf", str(target), "a file other than the run file")
     if target.exists() and not args.force:
         raise ConfigError("--xdmf", str(target), "a new file", f"{target} exists (use --force to overwrite)")
     print(f"wrote {write_xdmf(args.run, target)}")

@@ -33,10 +33,10 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import tomllib
 from pathlib import Path
 
 from jdem.cli.collide import check_output_path
+from jdem.cli.snapshot import recorded_config
 from jdem.coarse_graining import ToroidalFields
 from jdem.errors import ConfigError
 from jdem.fields_io import StoredFields, read_fields
@@ -53,7 +53,6 @@ from jdem.locus import (
     scaled_min_strain_rate_per_s,
     select_locus_points,
 )
-from jdem.scenarios import parse_config
 
 # (CSV column, `LocusPoints` attribute)
 CSV_COLUMNS = (
@@ -116,7 +115,7 @@ def strain_rate_threshold(args: argparse.Namespace, stored: StoredFields) -> tup
     """(the option that set γ̇_c, its value, γ̇_c in 1/s) from `--min-strain-rate`, `--min-shear-strain`
     or `--scaled-paper-threshold`."""
     if args.scaled_paper_threshold:
-        config = parse_config(tomllib.loads(stored.setup.config_toml))
+        config = recorded_config(stored.path, stored.setup.config_toml)
         if config.scenario != "ring_cell":
             raise ConfigError("--scaled-paper-threshold", config.scenario, "a fields file of a ring-cell run")
         ring = config.ring
@@ -140,7 +139,7 @@ def strain_rate_threshold(args: argparse.Namespace, stored: StoredFields) -> tup
 
 def stiffness_ratios(args: argparse.Namespace, stored: StoredFields) -> tuple[float, float]:
     """(k1/k2, kc/k2): the options, or the run's config recorded in the fields file."""
-    contact = parse_config(tomllib.loads(stored.setup.config_toml)).contact
+    contact = recorded_config(stored.path, stored.setup.config_toml).contact
     plastic = contact.plastic_over_elastic if args.k1_over_k2 is None else args.k1_over_k2
     adhesive = contact.adhesive_over_elastic if args.kc_over_k2 is None else args.kc_over_k2
     if not 0.0 < plastic <= 1.0:

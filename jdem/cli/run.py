@@ -51,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("config", type=Path, help="the TOML config (see experiments/)")
-    parser.add_argument("--out", type=Path, help="the run file (HDF5), required unless --estimate; checkpoint and XDMF go beside it")
+    parser.add_argument("--out", type=Path, help="the run file (HDF5, ending in .h5), required unless --estimate; checkpoint and XDMF go beside it")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue from the last checkpoint (same config required)")
     mode.add_argument("--force", action="store_true", help="overwrite an existing run")
@@ -117,6 +117,8 @@ def handle(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise ConfigError("--out", None, "a run file (.h5) to write (required unless --estimate)")
+    if args.out.suffix.lower() != ".h5":  # its checkpoint and XDMF sidecar are named by replacing the suffix
+        raise ConfigError("--out", str(args.out), "a file name ending in .h5")
     paths = driver.OutputPaths(args.out)
     show_progress = not args.no_progress
     try:

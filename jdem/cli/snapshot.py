@@ -33,9 +33,9 @@ import numpy as np
 
 from jdem.cli.collide import check_output_path
 from jdem.errors import ConfigError
-from jdem.io import RunFile, Snapshot, open_run
+from jdem.io import CorruptFileError, RunFile, Snapshot, open_run
 from jdem.ring_cell import RingGeometry
-from jdem.scenarios import parse_config
+from jdem.scenarios import RunnableConfig, parse_config
 from jdem.scenarios.ring_cell import RingRunConfig, geometry_of
 
 DEFAULT_AVERAGE_OVER_S = 1.0
@@ -56,9 +56,20 @@ class RingRun:
         return self.geometry.rotation_rad_per_s
 
 
+def recorded_config(path: Path, config_toml: str) -> RunnableConfig:
+    """The config that a run or fields file at `path` records; raises `CorruptFileError` (a `ConfigError`) if it is
+    not valid TOML or not a config this jdem reads."""
+    try:
+        return parse_config(tomllib.loads(config_toml))
+    except tomllib.TOMLDecodeError as error:
+        raise CorruptFileError(path, f"its recorded config (config_toml) is not valid TOML ({error})") from None
+    except ConfigError as error:
+        raise CorruptFileError(path, f"its recorded config is not one this jdem reads ({error})") from None
+
+
 def ring_run(run: RunFile) -> RingRun:
-    """The ring cell of `run`; raises `ConfigError` for another scenario."""
-    config = parse_config(tomllib.loads(run.config_toml))
+    """The ring cell of `run`; raises `ConfigError` for another scenario or an unreadable recorded config."""
+    config = recorded_config(run.path, run.config_toml)
     if config.scenario != "ring_cell":
         message = f"{run.path} is a {config.scenario!r} run, not a ring-cell run"
         raise ConfigError("run", str(run.path), "a ring-cell run", message)
@@ -115,7 +126,7 @@ def tangential_rate(run: RunFile, cell: RingRun, index: int, later: Snapshot, av
     half_sector_turn_s = 0.5 * sector / rotation if rotation > 0.0 else math.inf
     default = min(DEFAULT_AVERAGE_OVER_S, 2.0 * DEFAULT_TURN_OVER_SECTOR * half_sector_turn_s)
     window = default if average_over_s is None else average_over_s
-    if window < 0.0:
+    if not window >= 0.0:  # also NaN
         raise ConfigError("--average-over", window, ">= 0 s")
     earlier_time = later.time_s - window
     available = window > 0.0 and earlier_time >= run.time_s[0] - TIME_TOLERANCE_S

@@ -78,7 +78,7 @@ def parse_config(table: Mapping[str, Any]) -> RunnableConfig:
     """Validate a config table against the schema of its `scenario` (default "box"); raises `ConfigError`."""
     registry = _registry()
     name = table.get("scenario", "box")
-    if name not in registry:
+    if not isinstance(name, str) or name not in registry:
         raise ConfigError("scenario", name, "one of " + ", ".join(repr(n) for n in registry))
     return from_mapping(registry[name].config_class, table)
 

@@ -45,6 +45,7 @@ from jdem.particles import Particles, make_particles, sample_radii_m
 from jdem.ring_cell import RingGeometry, lattice_in_sector, surface_height_m, wall_particles
 from jdem.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
 from jdem.scenarios import Scenario
+from jdem.space import PeriodicSector
 
 PAPER_INNER_RADIUS_M = 14.67e-3
 PAPER_SPLIT_RADIUS_M = 85e-3
@@ -138,9 +139,12 @@ class Cell:
 
 
 def make_cell(config: RingRunConfig) -> Cell:
+    """The cell's particles on their initial lattice; raises `ConfigError` for a sector too narrow for the cell grid."""
     material = config.particles
     wall_height = config.ring.wall_height_m or 1.5 * expected_filling_height_m(config) + 4.0 * material.mean_radius_m
     geometry = geometry_of(config.ring, wall_height)
+    cutoff = config.contact_list.spec(1, config.run.skin(material), material).cutoff_m
+    _checked_space(config, geometry, material.radius_range_m[1], wall_height, cutoff)  # before placing particles
     radius_seed, placement_seed = (int(s.generate_state(1)[0]) for s in np.random.SeedSequence(config.run.seed).spawn(2))
     free_radius = sample_radii_m(config.run.particle_count, material.mean_radius_m, material.min_over_max_radius, radius_seed)
     wall_position, wall_rotation = wall_particles(geometry, material.mean_radius_m, config.ring.wall_spacing_over_diameter)
@@ -155,18 +159,26 @@ def make_cell(config: RingRunConfig) -> Cell:
     )
 
 
+def _checked_space(
+    config: RingRunConfig, geometry: RingGeometry, max_radius_m: float, top_m: float, cutoff_m: float
+) -> PeriodicSector:
+    """The cell's space, its cell grid checked for `cutoff_m`; raises `ConfigError` naming ring.sector_angle_deg."""
+    space = geometry.space(max_radius_m, top_m)
+    try:
+        space.cell_grid(cutoff_m)
+    except ConfigError as error:
+        raise ConfigError(
+            "ring.sector_angle_deg", config.ring.sector_angle_deg, f"a sector whose inner arc is {error.allowed}"
+        ) from None
+    return space
+
+
 def _system(config: RingRunConfig, cell: Cell, rotating: bool, top_m: float) -> System:
     material = config.particles
     geometry = dataclasses.replace(cell.geometry, rotation_rad_per_s=cell.geometry.rotation_rad_per_s if rotating else 0.0)
     time_step, _ = resolve_time_step(config.contact, material, config.run.time_step_s)
     spec = config.contact_list.spec(len(cell.radius_m), config.run.skin(material), material)
-    space = geometry.space(float(np.max(cell.radius_m)), top_m)
-    try:
-        space.cell_grid(spec.cutoff_m)
-    except ConfigError as error:
-        raise ConfigError(
-            "ring.sector_angle_deg", config.ring.sector_angle_deg, f"a sector whose inner arc is {error.allowed}"
-        ) from None
+    space = _checked_space(config, geometry, float(np.max(cell.radius_m)), top_m, spec.cutoff_m)
     return System(
         space=space,
         walls=geometry.walls(),
