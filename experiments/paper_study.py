@@ -39,10 +39,10 @@ from jdem.fields_io import read_fields
 from jdem.io import open_run
 from jdem.locus import (
     PAPER_PRESSURE_SCALE_PA,
+    fit_at_fixed_friction,
     fit_cohesive_locus,
     fit_parabolic_locus,
     limit_adhesion_ratio,
-    parabolic_locus_Pa,
     scaled_min_strain_rate_per_s,
     select_locus_points,
 )
@@ -50,6 +50,8 @@ from jdem.plots.locus import PAPER_COHESION_PA, PAPER_FRICTION
 from jdem.scenarios import parse_config
 
 REPOSITORY = Path(__file__).resolve().parent.parent
+PAPER_COHESION_SCALE_PA = 150.0  # c_f above p_f (Sect. 3.3)
+PAPER_COHESION_AT_ZERO_ADHESION_PA = 12.0  # Fig. 5a: tau_max + 12 N/m^2
 
 
 def jdem(*arguments: str) -> None:
@@ -128,7 +130,6 @@ def analyse(ratio: float, fields_path: Path, high_pressure_min_Pa: float) -> tup
                          "c2_Pa": parabolic.cohesion_Pa, "c2_error_Pa": parabolic.cohesion_error_Pa,
                          "rms_residual_Pa": parabolic.rms_residual_Pa, "points": parabolic.point_count}
     except ValueError as error:
-        parabolic = None
         result["eq5"] = {"error": str(error)}
     chi = limit_adhesion_ratio(contact.plastic_over_elastic, contact.adhesive_over_elastic)
     try:
@@ -138,50 +139,78 @@ def analyse(ratio: float, fields_path: Path, high_pressure_min_Pa: float) -> tup
                                    "rms_residual_Pa": cohesive.rms_residual_Pa, "points": cohesive.point_count}
     except ValueError as error:
         result["high_pressure"] = {"error": str(error)}
-    return result, (points, parabolic)
+    try:
+        fixed = fit_at_fixed_friction(points.pressure_Pa, points.shear_stress_Pa, PAPER_FRICTION, chi, PAPER_PRESSURE_SCALE_PA)
+        result["at_paper_friction"] = {"c2_Pa": fixed.cohesion_Pa, "c2_error_Pa": fixed.cohesion_error_Pa,
+                                       "chi_f_c_f_Pa": fixed.high_cohesion_Pa, "chi_f_c_f_error_Pa": fixed.high_cohesion_error_Pa,
+                                       "c_f_Pa": fixed.cohesion_scale_Pa, "low_points": fixed.low_count,
+                                       "high_points": fixed.high_count, "low_rms_Pa": fixed.low_rms_residual_Pa,
+                                       "high_rms_Pa": fixed.high_rms_residual_Pa}
+    except ValueError as error:
+        fixed = None
+        result["at_paper_friction"] = {"error": str(error)}
+    result["paper_chi_f_c_f_Pa"] = paper_high_cohesion_Pa(ratio, chi)
+    return result, (points, fixed)
 
 
-def draw(loci: list[tuple[float, object]], path: Path) -> None:
-    """Every locus (points and Eq. 5 fit) beside the paper's fitted curves."""
+def paper_high_cohesion_Pa(ratio: float, chi: float) -> float:
+    """The paper's c above p_f: χ_f c_f with c_f ≈ 150 N/m² (1/10 ≤ kc/k2 ≤ 2/5), and 12 N/m² at kc = 0 (Fig. 5a)."""
+    return PAPER_COHESION_AT_ZERO_ADHESION_PA if ratio == 0.0 else chi * PAPER_COHESION_SCALE_PA
+
+
+def two_regimes_Pa(pressure: np.ndarray, c2_Pa: float, high_Pa: float) -> np.ndarray:
+    """μ* p + c2 (p/p_f)² below p_f, μ* p + c above (the paper's Sect. 3.3 at its μ* and p_f)."""
+    below = pressure < PAPER_PRESSURE_SCALE_PA
+    return PAPER_FRICTION * pressure + np.where(below, c2_Pa * (pressure / PAPER_PRESSURE_SCALE_PA) ** 2, high_Pa)
+
+
+def draw(loci: list[tuple[float, dict, object]], path: Path) -> None:
+    """Every locus with its two-regime fit at the paper's μ* (solid) beside the paper's (dotted)."""
     figure = Figure(figsize=(7.5, 5.5), layout="constrained")
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
     colours = ("tab:blue", "tab:orange", "tab:red", "tab:green", "tab:purple", "tab:brown")
-    highest = max((float(points.pressure_Pa.max()) for _, (points, _) in loci if points.count), default=400.0)
-    pressure = np.linspace(0.0, max(highest, 400.0), 200)
-    for colour, (ratio, (points, parabolic)) in zip(colours, loci):
-        axes.scatter(points.pressure_Pa, points.shear_stress_Pa, s=8, color=colour, alpha=0.5, edgecolors="none")
-        if parabolic is not None:
-            axes.plot(pressure, np.asarray(parabolic.predict_Pa(pressure)), "-", color=colour,
-                      label=rf"jdem $k_c/k_2$ = {ratio:g}: $\mu^*$ = {parabolic.friction:.3f}, $c_2$ = {parabolic.cohesion_Pa:.3g} N/m²")
+    highest = max((float(points.pressure_Pa.max()) for _, _, (points, _) in loci if points.count), default=400.0)
+    pressure = np.linspace(0.0, max(highest, 400.0), 400)
+    for colour, (ratio, result, (points, fixed)) in zip(colours, loci):
+        axes.scatter(points.pressure_Pa, points.shear_stress_Pa, s=8, color=colour, alpha=0.45, edgecolors="none")
+        if fixed is not None:
+            axes.plot(pressure, two_regimes_Pa(pressure, fixed.cohesion_Pa, fixed.high_cohesion_Pa), "-", color=colour,
+                      label=rf"jdem $k_c/k_2$ = {ratio:g}: $c_2$ = {fixed.cohesion_Pa:.3g}, $\chi_f c_f$ = {fixed.high_cohesion_Pa:.3g} N/m²")
         if ratio in PAPER_COHESION_PA:
-            paper = np.asarray(parabolic_locus_Pa(pressure, PAPER_FRICTION, PAPER_COHESION_PA[ratio], PAPER_PRESSURE_SCALE_PA))
-            axes.plot(pressure, paper, ":", color=colour, label=rf"paper $k_c/k_2$ = {ratio:g}: $c_2$ = {PAPER_COHESION_PA[ratio]:g} N/m²")
+            paper = two_regimes_Pa(pressure, PAPER_COHESION_PA[ratio], result["paper_chi_f_c_f_Pa"])
+            axes.plot(pressure, paper, ":", color=colour,
+                      label=rf"paper $k_c/k_2$ = {ratio:g}: $c_2$ = {PAPER_COHESION_PA[ratio]:g}, $\chi_f c_f$ = {result['paper_chi_f_c_f_Pa']:.3g} N/m²")
+    axes.axvline(PAPER_PRESSURE_SCALE_PA, color="0.6", linewidth=0.6, linestyle="--")
     axes.set_xlabel(r"pressure $p$ (N/m²)")
     axes.set_ylabel(r"shear stress $|\tau|$ (N/m²)")
     axes.set_xlim(0.0, None)
     axes.set_ylim(0.0, None)
     axes.grid(True, linewidth=0.3)
     axes.legend(fontsize="x-small", loc="upper left")
-    axes.set_title(r"termination locus, Eq. 5 with $p_f$ = 200 N/m² (solid: jdem, dotted: paper)", fontsize="small")
+    axes.set_title(r"termination locus at $\mu^*$ = 0.15: Eq. 5 below $p_f$ = 200 N/m², $\mu^* p + \chi_f c_f$ above", fontsize="small")
     figure.savefig(path, dpi=150)
 
 
 def markdown(results: list[dict]) -> str:
+    nan = math.nan
     lines = [
-        "| kc/k2 | bins | p range (Pa) | μ* (Eq. 5) | c2 (Pa) | paper c2 | rms (Pa) | χ_f c_f (Pa), p ≥ P | ν band | ν static | R_c top (mm) | torque imbalance |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| kc/k2 | bins | p range (Pa) | μ* (Eq. 5, all p) | c2 (Eq. 5, all p) | c2 at μ* = 0.15, p < 200 | paper c2 | "
+        "χ_f c_f at μ* = 0.15, p ≥ 200 | paper χ_f c_f | free fit p ≥ 200: μ*, χ_f c_f | ν band | ν static | R_c top (mm) | torque imbalance |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for result in results:
-        eq5, high, band = result["eq5"], result["high_pressure"], result["band"]
-        p_range = result["pressure_range_Pa"] or [math.nan, math.nan]
+        eq5, high, band, fixed = result["eq5"], result["high_pressure"], result["band"], result["at_paper_friction"]
+        p_range = result["pressure_range_Pa"] or [nan, nan]
         lines.append(
             f"| {result['kc_over_k2']:g} | {result['locus_bins']} | {p_range[0]:.0f}–{p_range[1]:.0f} | "
-            f"{eq5.get('mu_star', math.nan):.3f} ± {eq5.get('mu_star_error', math.nan):.3f} | "
-            f"{eq5.get('c2_Pa', math.nan):.1f} ± {eq5.get('c2_error_Pa', math.nan):.1f} | {result['paper_c2_Pa']:g} | "
-            f"{eq5.get('rms_residual_Pa', math.nan):.2f} | {high.get('chi_f_c_f_Pa', math.nan):.1f} ± "
-            f"{high.get('chi_f_c_f_error_Pa', math.nan):.1f} | {result['band_volume_fraction']:.3f} | "
-            f"{result['static_volume_fraction']:.3f} | {band['centre_m'] * 1e3:.1f} | {result['torque']['imbalance']:+.3f} |"
+            f"{eq5.get('mu_star', nan):.3f} ± {eq5.get('mu_star_error', nan):.3f} | "
+            f"{eq5.get('c2_Pa', nan):.1f} ± {eq5.get('c2_error_Pa', nan):.1f} | "
+            f"{fixed.get('c2_Pa', nan):.1f} ± {fixed.get('c2_error_Pa', nan):.1f} | {result['paper_c2_Pa']:g} | "
+            f"{fixed.get('chi_f_c_f_Pa', nan):.1f} ± {fixed.get('chi_f_c_f_error_Pa', nan):.1f} | {result['paper_chi_f_c_f_Pa']:.3g} | "
+            f"{high.get('mu_star', nan):.3f}, {high.get('chi_f_c_f_Pa', nan):.1f} ± {high.get('chi_f_c_f_error_Pa', nan):.1f} | "
+            f"{result['band_volume_fraction']:.3f} | {result['static_volume_fraction']:.3f} | {band['centre_m'] * 1e3:.1f} | "
+            f"{result['torque']['imbalance']:+.3f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -208,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         simulate(args.config, [f"contact.adhesive_over_elastic={ratio:g}"], run_path, config.run.duration_s)
         fields_path = Path(f"{stem}.fields.h5")
         jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
-        jdem("locus", str(fields_path), "--scaled-paper-threshold", "--paper-curves",
+        jdem("locus", str(fields_path), "--scaled-paper-threshold", "--fixed-friction", f"{PAPER_FRICTION:g}", "--paper-curves",
              "--out", f"{stem}.locus.csv", "--plot", f"{stem}.locus.png", "--force")
         jdem("profile", str(run_path), "--from", f"{args.start_s:g}", "--out", f"{stem}.profile.csv",
              "--plot", f"{stem}.profile.png", "--force")
@@ -216,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         result["band"] = top_band_centre(Path(f"{stem}.profile.csv"))
         result["torque"] = torque_balance(run_path, args.start_s)
         results.append(result)
-        loci.append((ratio, locus))
+        loci.append((ratio, result, locus))
     draw(loci, args.out_dir / "loci.png")
     table = markdown(results)
     (args.out_dir / "summary.md").write_text(table)

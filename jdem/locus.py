@@ -200,6 +200,70 @@ class CohesiveLocusFit:
         return cohesive_locus_Pa(pressure_Pa, self.friction, self.cohesion_Pa)
 
 
+@pytree_dataclass
+class FixedFrictionFit:
+    """The paper's two regimes at a given μ*: Eq. 5 below p_f and μ* p + χ_f c_f above it (Sect. 3.3).
+
+    Attributes:
+        friction: μ* (given, not fitted).
+        pressure_scale_Pa: p_f (given), the border of the regimes.
+        cohesion_Pa, cohesion_error_Pa: c2 of |τ| − μ* p = c2 (p/p_f)² on p < p_f, and its standard error (Pa).
+        high_cohesion_Pa, high_cohesion_error_Pa: c = χ_f c_f, the mean of |τ| − μ* p on p ≥ p_f, and its
+            standard error (Pa).
+        cohesion_scale_Pa: c_f = c/χ_f (Pa); NaN for χ_f = 0.
+        low_rms_residual_Pa, high_rms_residual_Pa: rms residual of each regime (Pa).
+        low_count, high_count: points in each regime.
+    """
+
+    friction: float
+    pressure_scale_Pa: float
+    cohesion_Pa: float
+    cohesion_error_Pa: float
+    high_cohesion_Pa: float
+    high_cohesion_error_Pa: float
+    cohesion_scale_Pa: float
+    low_rms_residual_Pa: float
+    high_rms_residual_Pa: float
+    low_count: int
+    high_count: int
+
+
+def fit_at_fixed_friction(
+    pressure_Pa: np.ndarray,
+    shear_stress_Pa: np.ndarray,
+    friction: float,
+    limit_adhesion: float,
+    pressure_scale_Pa: float = PAPER_PRESSURE_SCALE_PA,
+) -> FixedFrictionFit:
+    """Fit the paper's two regimes with μ* fixed (e.g. at its 0.15): c2 below p_f, c = χ_f c_f above.
+
+    Each regime needs at least two points (for an uncertainty); raises ValueError otherwise.
+    """
+    pressure, shear = _checked(pressure_Pa, shear_stress_Pa, 1)
+    excess = shear - friction * pressure
+    low, high = pressure < pressure_scale_Pa, pressure >= pressure_scale_Pa
+    if low.sum() < 2 or high.sum() < 2:
+        raise ValueError(f"{int(low.sum())} points below and {int(high.sum())} above p_f = {pressure_scale_Pa:g} Pa: "
+                         "need two in each")
+    design = ((pressure[low] / pressure_scale_Pa) ** 2)[:, None]
+    (cohesion,), residual, rss = _linear_least_squares(design, excess[low])
+    high_cohesion = float(np.mean(excess[high]))
+    high_residual = excess[high] - high_cohesion
+    return FixedFrictionFit(
+        friction=float(friction),
+        pressure_scale_Pa=float(pressure_scale_Pa),
+        cohesion_Pa=float(cohesion),
+        cohesion_error_Pa=float(np.sqrt(_covariance(design, residual)[0, 0])),
+        high_cohesion_Pa=high_cohesion,
+        high_cohesion_error_Pa=float(np.std(excess[high], ddof=1) / math.sqrt(high.sum())),
+        cohesion_scale_Pa=high_cohesion / limit_adhesion if limit_adhesion > 0.0 else math.nan,
+        low_rms_residual_Pa=math.sqrt(rss / low.sum()),
+        high_rms_residual_Pa=float(np.sqrt(np.mean(high_residual**2))),
+        low_count=int(low.sum()),
+        high_count=int(high.sum()),
+    )
+
+
 def _covariance(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
     """s² (JᵀJ)⁻¹ with s² = RSS/(n − k)."""
     count, parameters = jacobian.shape

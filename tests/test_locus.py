@@ -17,6 +17,7 @@ from jdem.locus import (
     limit_adhesion_ratio,
     min_strain_rate_for_shear_per_s,
     scaled_min_strain_rate_per_s,
+    fit_at_fixed_friction,
     parabolic_locus_Pa,
     select_locus_points,
 )
@@ -53,6 +54,28 @@ def test_scaled_threshold_is_the_papers_at_the_papers_wall_speed_and_scales_with
     assert scaled_min_strain_rate_per_s(0.2, 0.02) == pytest.approx(0.08 * 0.2 * 0.02 / (0.01 * 0.085), rel=1e-12)
     with pytest.raises(ValueError):
         scaled_min_strain_rate_per_s(0.0, 0.085)
+
+
+def test_fixed_friction_fit_recovers_both_regimes_and_its_errors_cover_the_truth():
+    """|τ| = 0.15 p + c2 (p/p_f)² below p_f, 0.15 p + c above: exact data give c2 and c; noisy data scatter
+    about them by their standard errors (coverage of the 1σ intervals near 68 %)."""
+    pressure = np.linspace(5.0, 500.0, 80)
+    exact = np.where(pressure < 200.0, 0.15 * pressure + 70.0 * (pressure / 200.0) ** 2, 0.15 * pressure + 85.0)
+    fit = fit_at_fixed_friction(pressure, exact, 0.15, 2.0 / 3.0)
+    assert fit.cohesion_Pa == pytest.approx(70.0, rel=1e-12) and fit.high_cohesion_Pa == pytest.approx(85.0, rel=1e-12)
+    assert fit.cohesion_scale_Pa == pytest.approx(85.0 * 1.5, rel=1e-12)
+    assert fit.low_count + fit.high_count == 80 and fit.low_count == int(np.sum(pressure < 200.0))
+    assert fit.low_rms_residual_Pa < 1e-9 and fit.high_rms_residual_Pa < 1e-9
+    rng = np.random.default_rng(5)
+    covered = [0, 0]
+    for _ in range(400):
+        noisy = fit_at_fixed_friction(pressure, exact + rng.normal(0.0, 5.0, pressure.size), 0.15, 2.0 / 3.0)
+        covered[0] += abs(noisy.cohesion_Pa - 70.0) <= noisy.cohesion_error_Pa
+        covered[1] += abs(noisy.high_cohesion_Pa - 85.0) <= noisy.high_cohesion_error_Pa
+    assert all(0.6 < count / 400 < 0.76 for count in covered), covered
+    assert math.isnan(fit_at_fixed_friction(pressure, exact, 0.15, 0.0).cohesion_scale_Pa)
+    with pytest.raises(ValueError, match="need two in each"):
+        fit_at_fixed_friction(pressure[pressure < 200.0], exact[pressure < 200.0], 0.15, 0.5)
 
 
 def test_parabolic_fit_of_exact_data_recovers_the_parameters():

@@ -136,6 +136,20 @@ def test_the_scaled_paper_threshold_follows_the_runs_wall_speed(fields_file: Pat
     assert f"at strain rate >= {rate:.4g} 1/s" in printed
 
 
+def test_the_papers_regimes_at_a_fixed_friction(fields_file: Path, capsys) -> None:
+    assert main(["locus", str(fields_file), "--fixed-friction", "0.15"]) == 0
+    printed = capsys.readouterr().out
+    rows = expected_rows(0.08)
+    low = rows[:, 0] < 200.0
+    excess = rows[:, 1] - 0.15 * rows[:, 0]
+    high = float(np.mean(excess[~low]))
+    assert "the paper's regimes at mu* = 0.15, border p_f = 200 Pa:" in printed
+    assert f"c2 = {15:.4g} ± " in printed and f"({int(low.sum())} points, rms" in printed  # the synthetic locus is Eq. 5
+    assert f"chi_f c_f = {high:.4g} ± " in printed and f"c_f = {high / (4 / 11):.4g} Pa" in printed
+    assert main(["locus", str(fields_file), "--fixed-friction", "0.15", "--free-pressure-scale"]) == 2
+    assert "--fixed-friction" in capsys.readouterr().err
+
+
 def test_the_stiffness_ratios_can_be_overridden(fields_file: Path, capsys) -> None:
     assert main(["locus", str(fields_file), "--k1-over-k2", "0.5", "--kc-over-k2", "0.2"]) == 0
     assert f"chi_f = {1 / 6:.4g} for k1/k2 = 0.5, kc/k2 = 0.2" in capsys.readouterr().out

@@ -17,7 +17,10 @@ residual):
   docs/averaging.md);
 - the high-pressure form |τ| = μ* p + χ_f c_f on the points with
   p ≥ `--high-pressure-min` (default 200 N/m²), χ_f = (k2/k1 − 1)/(k2/kc + 1)
-  from k1/k2 and kc/k2 (default: the run's config, recorded in the fields file).
+  from k1/k2 and kc/k2 (default: the run's config, recorded in the fields file);
+- with `--fixed-friction MU`, the paper's two regimes at μ* = MU (the paper's 0.15):
+  c2 of |τ| − μ* p = c2 (p/p_f)² on p < p_f and c = χ_f c_f, the mean of |τ| − μ* p,
+  on p ≥ p_f (`jdem.locus.fit_at_fixed_friction`).
 A fit with too few points is reported as such and left out.
 
 Output: the counts and fits on stdout; `--out` CSV, one row per bin on the
@@ -46,6 +49,7 @@ from jdem.locus import (
     CohesiveLocusFit,
     LocusPoints,
     ParabolicLocusFit,
+    fit_at_fixed_friction,
     fit_cohesive_locus,
     fit_parabolic_locus,
     limit_adhesion_ratio,
@@ -94,6 +98,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--high-pressure-min", type=float, default=PAPER_PRESSURE_SCALE_PA, metavar="P",
         help=f"fit mu* p + chi_f c_f to the points with p >= P (Pa); default {PAPER_PRESSURE_SCALE_PA:g}",
+    )
+    parser.add_argument(
+        "--fixed-friction", type=float, metavar="MU",
+        help="also fit c2 (p < p_f) and chi_f c_f (p >= p_f) at mu* = MU (the paper's two regimes; paper: 0.15)",
     )
     parser.add_argument("--kc-over-k2", type=float, metavar="X", help="kc/k2 for chi_f; default the run's config")
     parser.add_argument("--k1-over-k2", type=float, metavar="Y", help="k1/k2 for chi_f; default the run's config")
@@ -188,6 +196,10 @@ def handle(args: argparse.Namespace) -> int:
     if pressure_scale is not None:
         _finite("--pressure-scale", pressure_scale, 0.0, low_open=True)
     high_pressure_min = _finite("--high-pressure-min", args.high_pressure_min, 0.0, low_open=False)
+    if args.fixed_friction is not None:
+        _finite("--fixed-friction", args.fixed_friction, 0.0, low_open=False)
+        if pressure_scale is None:
+            raise ConfigError("--fixed-friction", args.fixed_friction, "a fixed p_f (not with --free-pressure-scale)")
     stored = read_fields(args.fields)
     flag, value, min_rate = strain_rate_threshold(args, stored)
     plastic, adhesive = stiffness_ratios(args, stored)
@@ -234,6 +246,18 @@ def handle(args: argparse.Namespace) -> int:
     except ValueError as error:
         cohesive = None
         print(f"  no fit: {error} (points with p >= {high_pressure_min:g} Pa; lower --high-pressure-min)")
+    if args.fixed_friction is not None:
+        print(f"the paper's regimes at mu* = {args.fixed_friction:g}, border p_f = {pressure_scale:g} Pa:")
+        try:
+            fixed = fit_at_fixed_friction(points.pressure_Pa, points.shear_stress_Pa, args.fixed_friction, chi, pressure_scale)
+            scale = "c_f undefined (chi_f = 0)" if math.isnan(fixed.cohesion_scale_Pa) else f"c_f = {fixed.cohesion_scale_Pa:.4g} Pa"
+            print(
+                f"  c2 = {fixed.cohesion_Pa:.4g} ± {fixed.cohesion_error_Pa:.2g} Pa on p < p_f ({fixed.low_count} points, rms "
+                f"{fixed.low_rms_residual_Pa:.3g} Pa); chi_f c_f = {fixed.high_cohesion_Pa:.4g} ± {fixed.high_cohesion_error_Pa:.2g} Pa "
+                f"on p >= p_f ({fixed.high_count} points, rms {fixed.high_rms_residual_Pa:.3g} Pa), {scale}"
+            )
+        except ValueError as error:
+            print(f"  no fit: {error}")
     if args.out is not None:
         write_csv(args.out, points)
         print(f"wrote {args.out} ({points.count} rows)")
