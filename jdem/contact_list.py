@@ -186,11 +186,25 @@ def needs_rebuild(contacts: ContactList, position_m: Array, skin_m: float) -> Ar
 
 
 def maybe_rebuild(
-    space: Space, spec: ContactListSpec, contacts: ContactList, position_m: Array, radius_m: Array, fixed: Array
+    space: Space,
+    spec: ContactListSpec,
+    contacts: ContactList,
+    position_m: Array,
+    radius_m: Array,
+    fixed: Array,
+    batch_axis_name: str | None = None,
 ) -> ContactList:
-    """Rebuild (under `lax.cond`) if the skin is used up, else return `contacts` unchanged."""
+    """Rebuild (under `lax.cond`) if the skin is used up, else return `contacts` unchanged.
+
+    Under `jax.vmap(..., axis_name=batch_axis_name)` the decision is taken for the whole batch
+    (every member rebuilds when any needs to): a per-member predicate would turn the `cond` into a
+    `select` that builds the list at every step.
+    """
+    needed = needs_rebuild(contacts, position_m, spec.skin_m)
+    if batch_axis_name is not None:
+        needed = jax.lax.psum(needed.astype(jnp.int32), batch_axis_name) > 0
     return jax.lax.cond(
-        needs_rebuild(contacts, position_m, spec.skin_m),
+        needed,
         lambda: build(space, spec, position_m, radius_m, fixed, contacts),
         lambda: contacts,
     )

@@ -411,8 +411,15 @@ def _empty_contacts(system: System, count: int, dtype: jnp.dtype) -> ContactList
     )
 
 
-def make_step(system: System) -> Callable[[SimulationState, ContactLaw, Particles], tuple[SimulationState, tuple]]:
-    """A pure function advancing the state by one step of `system.time_step_s`."""
+def make_step(
+    system: System, batch_axis_name: str | None = None
+) -> Callable[[SimulationState, ContactLaw, Particles], tuple[SimulationState, tuple]]:
+    """A pure function advancing the state by one step of `system.time_step_s`.
+
+    `batch_axis_name`: for a step traced under `jax.vmap(..., axis_name=batch_axis_name)` (a batch of
+    parameter sets or states): the contact-list rebuild is then decided for the whole batch
+    (`jdem.contact_list.maybe_rebuild`). A plain vmap without it works but rebuilds at every step.
+    """
     dt = system.time_step_s
     space, spec = system.space, system.contact_list
 
@@ -429,7 +436,9 @@ def make_step(system: System) -> Callable[[SimulationState, ContactLaw, Particle
                 angular_velocity_rad_per_s=jnp.where(fixed, angular_velocity, motion.angular_velocity_rad_per_s),
             )
             motion, contacts, wall_history = _wrap(space, motion, state.contacts, state.wall_history)
-            contacts = maybe_rebuild(space, spec, contacts, motion.position_m, particles.radius_m, particles.fixed)
+            contacts = maybe_rebuild(
+                space, spec, contacts, motion.position_m, particles.radius_m, particles.fixed, batch_axis_name
+            )
             motion, contacts, wall_history, network, statistics = _evaluate(
                 system, law, particles, motion, contacts, wall_history, dt
             )
@@ -443,12 +452,13 @@ def make_step(system: System) -> Callable[[SimulationState, ContactLaw, Particle
 
 
 @functools.lru_cache(maxsize=32)
-def compiled_chunk(system: System, num_steps: int) -> Callable:
+def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | None = None) -> Callable:
     """A jitted function running `num_steps` steps: (state, law, particles) -> (state, network, diagnostics).
 
-    The network is that of the last step. Cached per (system, num_steps).
+    The network is that of the last step. Cached per (system, num_steps, batch_axis_name). For a batch,
+    `jax.vmap(compiled_chunk(system, n, "batch"), in_axes=(0, 0, None), axis_name="batch")` (see `make_step`).
     """
-    step = make_step(system)
+    step = make_step(system, batch_axis_name)
 
     def chunk(state: SimulationState, law: ContactLaw, particles: Particles):
         def body(carry, _):
