@@ -15,8 +15,10 @@ their standard errors and residuals against the paper's values, the volume fract
 the band and outside it, the band centre at the top slice, and the boundary torque
 balance over the window. Stop it at any time: a rerun continues where it stopped.
 
-Wall time here (2-core machine, float64, ring_study.toml, 1.0 s of shear): about 30 min per
-adhesion strength (filling about 8 min of it, cached for reruns), see docs/ring_cell.md.
+The runs go `--processes` at a time (default 2: one jdem process keeps about one core busy), each
+logging to kc_<X>.log; the analysis follows. Wall time here (2-core machine, float64,
+ring_study.toml, 1.0 s of shear): 30–36 min per adhesion strength one after the other (filling
+6–8 min of it, cached for reruns); results and numbers in docs/paper_study.md.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import math
 import subprocess
 import sys
 import tomllib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -54,19 +57,28 @@ PAPER_COHESION_SCALE_PA = 150.0  # c_f above p_f (Sect. 3.3)
 PAPER_COHESION_AT_ZERO_ADHESION_PA = 12.0  # Fig. 5a: tau_max + 12 N/m^2
 
 
-def jdem(*arguments: str) -> None:
-    """Run one `jdem` command (its output passes through); stop the study if it fails."""
+def jdem(*arguments: str, log: Path | None = None) -> None:
+    """Run one `jdem` command (its output passes through, or goes to `log`); stop the study if it fails."""
     command = [str(Path(sys.executable).with_name("jdem")), *arguments]
-    print("$", " ".join(command), flush=True)
-    completed = subprocess.run(command, check=False)
+    print("$", " ".join(command), *(() if log is None else ("  >", str(log))), flush=True)
+    if log is None:
+        completed = subprocess.run(command, check=False)
+    else:
+        with log.open("a") as stream:
+            completed = subprocess.run(command, check=False, stdout=stream, stderr=subprocess.STDOUT)
     if completed.returncode != 0:
         sys.exit(f"paper_study: `{' '.join(command)}` failed with exit code {completed.returncode}")
 
 
-def simulate(config: Path, assignments: list[str], run_path: Path, duration_s: float) -> None:
-    """Run, resume or reuse the run of `config` with the `--set` `assignments` (KEY=VALUE)."""
+def simulate(config: Path, assignments: list[str], run_path: Path, duration_s: float, quiet: bool = False) -> None:
+    """Run, resume or reuse the run of `config` with the `--set` `assignments` (KEY=VALUE).
+
+    `quiet`: no progress bar, the run's output in `<run>.log` (for runs side by side).
+    """
     checkpoint = run_path.with_name(run_path.stem + ".checkpoint.h5")
     setting = [word for assignment in assignments for word in ("--set", assignment)]
+    options = {"log": run_path.with_name(run_path.stem + ".log")} if quiet else {}
+    setting += ["--no-progress"] if quiet else []
     if run_path.exists():
         with open_run(run_path) as run:
             finished = float(run.time_s[-1]) >= duration_s * (1.0 - 1e-9) - float(run.attributes["time_step_s"])
@@ -74,9 +86,9 @@ def simulate(config: Path, assignments: list[str], run_path: Path, duration_s: f
             print(f"{run_path}: finished, reused", flush=True)
             return
         if checkpoint.exists():
-            jdem("run", str(config), *setting, "--out", str(run_path), "--resume")
+            jdem("run", str(config), *setting, "--out", str(run_path), "--resume", **options)
             return
-    jdem("run", str(config), *setting, "--out", str(run_path), "--force")
+    jdem("run", str(config), *setting, "--out", str(run_path), "--force", **options)
 
 
 def torque_balance(run_path: Path, start_s: float) -> dict[str, float]:
@@ -221,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="kc/k2 values")
     parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "study")
     parser.add_argument("--from", dest="start_s", type=float, default=0.4, help="start of the averaging window (s)")
+    parser.add_argument("--processes", type=int, default=2,
+                        help="runs side by side (one jdem process keeps about one core busy); 1: one after the other with progress bars")
     parser.add_argument("--high-pressure-min", type=float, default=200.0, help="p (Pa) above which μ* p + χ_f c_f is fitted")
     args = parser.parse_args(argv)
     for ratio in args.ratios:
@@ -229,12 +243,18 @@ def main(argv: list[str] | None = None) -> int:
     config = parse_config(tomllib.loads(args.config.read_text()))
     if not 0.0 <= args.start_s < config.run.duration_s:
         parser.error(f"--from: {args.start_s:g} s is outside 0 <= t < duration_s = {config.run.duration_s:g} s of {args.config}")
+    if args.processes < 1:
+        parser.error(f"--processes: {args.processes} is not >= 1")
     args.out_dir.mkdir(parents=True, exist_ok=True)
+    run_paths = {ratio: Path(f"{args.out_dir / f'kc_{ratio:g}'}.h5") for ratio in args.ratios}  # not with_suffix: "kc_0.2"
+    with ThreadPoolExecutor(max_workers=args.processes) as pool:  # each thread waits on one `jdem run`
+        runs = [pool.submit(simulate, args.config, [f"contact.adhesive_over_elastic={ratio:g}"], run_paths[ratio],
+                            config.run.duration_s, args.processes > 1) for ratio in args.ratios]
+        for run in runs:
+            run.result()
     results, loci = [], []
     for ratio in args.ratios:
-        stem = args.out_dir / f"kc_{ratio:g}"
-        run_path = Path(f"{stem}.h5")  # not with_suffix: "kc_0.2" has a dot
-        simulate(args.config, [f"contact.adhesive_over_elastic={ratio:g}"], run_path, config.run.duration_s)
+        stem, run_path = args.out_dir / f"kc_{ratio:g}", run_paths[ratio]
         fields_path = Path(f"{stem}.fields.h5")
         jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
         jdem("locus", str(fields_path), "--scaled-paper-threshold", "--fixed-friction", f"{PAPER_FRICTION:g}", "--paper-curves",
