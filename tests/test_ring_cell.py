@@ -87,16 +87,21 @@ def test_split_radius_outside_the_cell_is_a_config_error():
         tiny_config(split_radius_m=0.03)
 
 
-@pytest.fixture(scope="module")
-def sheared_tiny_cell():
-    """150 particles falling from the lattice while the outer parts turn fast (Ω = 4π rad/s), 3000 steps."""
-    config = tiny_config()
+def sheared_lattice(config: RingRunConfig):
+    """(cell, system, particles, law, state): the cell's lattice at t = 0 with the outer parts turning."""
     cell = make_cell(config)
     top = float(cell.lattice_position_m[:, 2].max()) + 0.005
     system = _system(config, cell, rotating=True, top_m=top)
     particles = _particles(config, cell, rotating=True)
     law = config.contact.law()
-    state = initialize(system, law, particles, cell.lattice_position_m)
+    return cell, system, particles, law, initialize(system, law, particles, cell.lattice_position_m)
+
+
+@pytest.fixture(scope="module")
+def sheared_tiny_cell():
+    """150 particles falling from the lattice while the outer parts turn fast (Ω = 4π rad/s), 3000 steps."""
+    config = tiny_config()
+    cell, system, particles, law, state = sheared_lattice(config)
     positions = [np.asarray(state.motion.position_m)]
     for _ in range(3):
         system, state, _, _ = run_chunk(system, state, law, particles, 1000)
@@ -122,13 +127,7 @@ def test_boundary_torques_account_for_the_change_of_angular_momentum():
     bookkeeping error (measured: ≤ 1.5 %). Neither group alone does: a torque with the wrong sign, a missing group
     (layers or analytic walls) or a moment about the wrong point fails.
     """
-    config = tiny_config(rotation_frequency_per_s=1.0, gravity_scale=10.0)
-    cell = make_cell(config)
-    top = float(cell.lattice_position_m[:, 2].max()) + 0.005
-    system = _system(config, cell, rotating=True, top_m=top)
-    particles = _particles(config, cell, rotating=True)
-    law = config.contact.law()
-    state = initialize(system, law, particles, cell.lattice_position_m)
+    _, system, particles, law, state = sheared_lattice(tiny_config(rotation_frequency_per_s=1.0, gravity_scale=10.0))
     system, state, _, _ = run_chunk(system, state, law, particles, 1500)  # the fall, until the first contacts
     steps, alone_misses = 500, [0, 0]
     duration = steps * system.time_step_s
