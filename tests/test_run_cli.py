@@ -18,6 +18,7 @@ from jdem.checkpoint import read_checkpoint_file
 from jdem.cli import main
 from jdem.driver import _state_template
 from jdem.io import differing_datasets, open_run
+from jdem.pytree import replace
 from jdem.scenarios import build_scenario, parse_config
 
 # 64 particles falling onto the bottom wall: 8 chunks of 1000 steps, a snapshot after every chunk, a checkpoint
@@ -275,3 +276,29 @@ def test_sigint_checkpoints_and_resume_continue_bitwise_after_a_contact_list_gro
     assert "resuming from step 7000 " in capsys.readouterr().out
     assert differing_datasets(out, reference) == []
     assert differing_datasets(out.with_suffix(".checkpoint.h5"), reference.with_suffix(".checkpoint.h5")) == []
+
+
+def test_a_nan_in_the_state_stops_the_run_keeping_the_last_checkpoint(tmp_path, capsys, monkeypatch):
+    """A velocity that becomes NaN during the third chunk: exit 3, a message with the time window and the
+    likely cause, the fault file, and the run file and checkpoint of the chunks before (none lost)."""
+    calls = {"count": 0}
+    real_run_chunk = driver.run_chunk
+
+    def poisoned_run_chunk(system, state, law, particles, num_steps):
+        calls["count"] += 1
+        if calls["count"] == 3:
+            velocity = state.motion.velocity_m_per_s.at[5, 0].set(np.nan)
+            state = replace(state, motion=replace(state.motion, velocity_m_per_s=velocity))
+        return real_run_chunk(system, state, law, particles, num_steps)
+
+    monkeypatch.setattr(driver, "run_chunk", poisoned_run_chunk)
+    out = tmp_path / "run.h5"
+    assert run_cli("run", write_config(tmp_path, BASE), "--out", out) == 3
+    error = capsys.readouterr().err
+    assert "simulation stopped: a position or force became NaN/Inf between t = " in error and "time step too large" in error
+    fault = json.loads(out.with_suffix(".fault.json").read_text())
+    assert "NaN/Inf" in fault["error"] and fault["chunk_start_step"] > 0
+    with open_run(out) as run:
+        assert run.snapshot_count >= 1 and np.all(np.isfinite(run.dataset("particles/velocity")[: run.snapshot_count]))
+    _, metadata = read_checkpoint_file(out.with_suffix(".checkpoint.h5"))
+    assert metadata["chunks_done"] == 2  # the two good chunks are kept; the poisoned one is not committed
