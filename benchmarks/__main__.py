@@ -1,69 +1,201 @@
-"""Run the benchmarks, each case in its own process, and print one table (also written as JSON).
+"""Run the benchmarks, each case in its own process, with the peers on the same work; print one table.
 
-    python -m benchmarks                       # settled bed, N = 2,000 / 8,000 / 32,000, float64 and float32
-    python -m benchmarks --counts 2000 --steps 2000 --repetitions 3 --json out.json
+    python -m benchmarks                       # settled bed, N = 2,000 / 8,000 / 32,000, float64 and float32, peers
+    python -m benchmarks --counts 2000 --steps 10000 --repetitions 3 --json out.json
+    python -m benchmarks --no-peers            # jdem alone
+    python -m benchmarks --install-peers       # apt-get install the missing peers first
 
 Particle-steps per second are the median of the timed repetitions after a
-compiling run; compile time is reported separately; peak memory is the peak
-resident set size of the case's process.
+compiling (warm-up) run; peak memory is the peak resident set size of the
+case's process (for a peer, of its largest process). Peers: LIGGGHTS
+(`benchmarks.liggghts`) for the ``linear`` bed with 1 and 2 MPI processes, Yade
+(`benchmarks.yade`) for the ``luding`` bed with 1 and 2 OpenMP threads. Each
+runs from the bed jdem's case exported (same radii and start positions) for
+the same steps; the ratio is jdem / peer. Same-work check
+(`benchmarks.same_work`): coordination and bottom-wall pressure after the run,
+jdem / peer, flagged (!) where they differ by more than 5 %. The 1-minute load
+average at the end of each case is printed with it: these are wall-clock
+timings on a shared machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+import os
 import platform
 import subprocess
 import sys
 from pathlib import Path
 
+from benchmarks.peers import WORK
+from benchmarks.same_work import TOLERANCE, flagged
 
-def run_case(model: str, count: int, precision: str, steps: int, repetitions: int) -> dict:
+# model -> (peer module, its parallelism option)
+PEERS = {"linear": ("liggghts", "--processes"), "luding": ("yade", "--threads")}
+
+
+def load_average() -> float:
+    return os.getloadavg()[0]
+
+
+def run_json(command: list[str], label: dict) -> dict:
+    completed = subprocess.run(command, capture_output=True, text=True, check=False)
+    if completed.returncode != 0:
+        lines = [line for line in completed.stderr.strip().splitlines() if line.strip()]
+        return {**label, "error": " | ".join(lines[-3:]), "load_average_1min": load_average()}
+    return {**json.loads(completed.stdout.strip().splitlines()[-1]), "load_average_1min": load_average()}
+
+
+def run_case(model: str, count: int, precision: str, steps: int, repetitions: int, export: Path | None) -> dict:
     command = [
         sys.executable, "-m", "benchmarks.settled_bed",
         "--model", model, "--count", str(count), "--precision", precision,
         "--steps", str(steps), "--repetitions", str(repetitions),
     ]
-    completed = subprocess.run(command, capture_output=True, text=True, check=False)
-    if completed.returncode != 0:
-        return {"model": model, "count": count, "precision": precision, "error": completed.stderr.strip().splitlines()[-1:]}
-    return json.loads(completed.stdout.strip().splitlines()[-1])
+    if export is not None:
+        command += ["--export", str(export)]
+    return run_json(command, {"model": model, "count": count, "precision": precision})
 
 
-def format_table(results: list[dict]) -> str:
-    header = f"{'case':<14}{'N':>8}{'precision':>10}{'p-steps/s':>12}{'compile s':>11}{'peak MiB':>10}{'contacts':>10}"
+def run_peer(peer: str, option: str, parallel: int, bed: Path, steps: int, repetitions: int, count: int) -> dict:
+    command = [
+        sys.executable, "-m", f"benchmarks.{peer}", "--bed", str(bed),
+        "--steps", str(steps), "--repetitions", str(repetitions), option, str(parallel),
+    ]
+    name = f"{peer} {'-np' if peer == 'liggghts' else '-j'} {parallel}"
+    return run_json(command, {"peer": name, "count": count})
+
+
+def available_peers(models: list[str], install: bool) -> dict[str, str]:
+    """model -> peer module name, for the peers that are installed (after installing them if asked)."""
+    found = {}
+    for model in models:
+        peer, _ = PEERS[model]
+        module = importlib.import_module(f"benchmarks.{peer}")
+        if module.find() is None and install:
+            print(f"installing {module.PACKAGE} (apt-get) ...", flush=True)
+            module.install()
+        if module.find() is None:
+            print(
+                f"skipping the peer {peer} of the {model} bed: not installed "
+                f"(apt-get install -y {module.PACKAGE}, or run with --install-peers)",
+                flush=True,
+            )
+            continue
+        found[model] = peer
+    return found
+
+
+def _pair(ours, theirs, digits: str) -> str:
+    if ours is None or theirs is None:
+        return "—"
+    mark = "!" if flagged(ours, theirs) else ""
+    return f"{ours:{digits}}/{theirs:{digits}}{mark}"
+
+
+def table_rows(result: dict, peers: list[dict]) -> list[str]:
+    case = f"bed/{result['model']}"
+    head = f"{case:<12}{result['count']:>7}{result['precision']:>10}"
+    if "error" in result:
+        return [f"{head}  failed: {result['error']}"]
+    jdem_rate = result["particle_steps_per_s"]
+    rows = []
+    for peer in peers or [None]:
+        if peer is None:
+            peer_cells = f"{'—':>16}{'—':>11}{'—':>7}{'—':>15}{'—':>14}"
+            memory, load = f"{result['peak_memory_MiB']:.0f}/—", f"{result['load_average_1min']:.1f}/—"
+        elif "error" in peer:
+            rows.append(f"{head}{jdem_rate:>11.3g}  {peer['peer']}: failed: {peer['error']}")
+            continue
+        else:
+            peer_cells = (
+                f"{peer['peer']:>16}{peer['particle_steps_per_s']:>11.3g}"
+                f"{jdem_rate / peer['particle_steps_per_s']:>7.2f}"
+                f"{_pair(result['coordination'], peer['coordination'], '.3f'):>15}"
+                f"{_pair(result['wall_pressure_Pa'], peer['wall_pressure_Pa'], '.0f'):>14}"
+            )
+            memory = f"{result['peak_memory_MiB']:.0f}/{peer['peak_memory_MiB']:.0f}"
+            load = f"{result['load_average_1min']:.1f}/{peer['load_average_1min']:.1f}"
+        rows.append(f"{head}{jdem_rate:>11.3g}{peer_cells}{memory:>10}{load:>10}")
+    return rows
+
+
+def format_table(results: list[dict], peers: dict[tuple[str, int], list[dict]]) -> str:
+    header = (
+        f"{'case':<12}{'N':>7}{'precision':>10}{'jdem p-s/s':>11}{'peer':>16}{'peer p-s/s':>11}{'ratio':>7}"
+        f"{'coord. j/p':>15}{'p_wall Pa j/p':>14}{'peak MiB':>10}{'load j/p':>10}"
+    )
     lines = [header, "-" * len(header)]
     for result in results:
-        case = f"bed/{result['model']}"
-        if "error" in result:
-            lines.append(f"{case:<14}{result['count']:>8}{result['precision']:>10}  failed: {result['error']}")
-            continue
-        lines.append(
-            f"{case:<14}{result['count']:>8}{result['precision']:>10}{result['particle_steps_per_s']:>12.3g}"
-            f"{result['compile_s']:>11.1f}{result['peak_memory_MiB']:>10.0f}{result['contacts']:>10}"
-        )
+        lines += table_rows(result, peers.get((result["model"], result["count"]), []))
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description="jdem benchmarks")
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description="jdem benchmarks, with peers")
     parser.add_argument("--models", nargs="+", default=["linear", "luding"], choices=("linear", "luding"))
     parser.add_argument("--counts", nargs="+", type=int, default=[2000, 8000, 32000])
     parser.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=("float64", "float32"))
     parser.add_argument("--steps", type=int, default=10_000, help="timed steps per repetition (>= 10^4 for the table)")
     parser.add_argument("--repetitions", type=int, default=3)
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results.json"))
+    parser.add_argument(
+        "--peers", action=argparse.BooleanOptionalAction, default=True,
+        help="run LIGGGHTS (linear) and Yade (luding) on the same beds (default: on)",
+    )
+    parser.add_argument("--install-peers", action="store_true", help="apt-get install the peers that are missing")
+    parser.add_argument(
+        "--peer-parallel", nargs="+", type=int, default=[1, 2],
+        help="MPI processes (LIGGGHTS) / OpenMP threads (Yade) per peer run (default: 1 2)",
+    )
     args = parser.parse_args(argv)
-    results = []
+    peer_of = available_peers(args.models, args.install_peers) if args.peers else {}
+    results: list[dict] = []
+    peers: dict[tuple[str, int], list[dict]] = {}
+    start_load = os.getloadavg()
     for model in args.models:
         for count in args.counts:
             for precision in args.precisions:
-                results.append(run_case(model, count, precision, args.steps, args.repetitions))
-                print(format_table(results[-1:]).splitlines()[-1], flush=True)
+                key = (model, count)
+                # the peers run once per bed, from the first precision's export (float64 by default)
+                bed = WORK / f"bed_{model}_{count}.npz" if model in peer_of and key not in peers else None
+                result = run_case(model, count, precision, args.steps, args.repetitions, bed)
+                results.append(result)
+                if bed is not None and "error" not in result:
+                    peer, option = PEERS[model]
+                    peers[key] = [
+                        run_peer(peer, option, parallel, bed, args.steps, args.repetitions, count)
+                        for parallel in args.peer_parallel
+                    ]
+                for row in table_rows(result, peers.get(key, [])):
+                    print(row, flush=True)
     print()
-    print(f"machine: {platform.processor() or platform.machine()}, {platform.system()}, python {platform.python_version()}")
-    print(format_table(results))
-    args.json.write_text(json.dumps({"machine": platform.platform(), "results": results}, indent=2))
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}, "
+        f"python {platform.python_version()}; load average (1, 5, 15 min) at the start "
+        f"{', '.join(f'{v:.1f}' for v in start_load)}, at the end {', '.join(f'{v:.1f}' for v in os.getloadavg())}"
+    )
+    print(f"same work: '!' marks a jdem/peer difference above {TOLERANCE:.0%}; ratio = jdem / peer particle-steps/s")
+    print(format_table(results, peers))
+    weights = {(r["model"], r["count"]): r["weight_pressure_Pa"] for r in results if "weight_pressure_Pa" in r}
+    if weights:
+        print("weight / area (the wall pressure of a bed at rest): " + ", ".join(
+            f"bed/{model} N={count}: {value:.0f} Pa" for (model, count), value in weights.items()
+        ))
+    args.json.write_text(
+        json.dumps(
+            {
+                "machine": platform.platform(),
+                "load_average_start": start_load,
+                "load_average_end": os.getloadavg(),
+                "results": results,
+                "peers": [peer for runs in peers.values() for peer in runs],
+            },
+            indent=2,
+        )
+    )
     return 0
 
 

@@ -13,7 +13,12 @@ every case re-settles it briefly with its own law. Larger beds tile it
 seamlessly) and settle briefly again. The timed run starts from that state.
 
 One case runs in its own process (`python -m benchmarks.settled_bed ...`), so
-that its peak resident memory is its own.
+that its peak resident memory is its own. With ``--export BED.npz`` the case
+writes the bed its timed run starts from (radii, positions; velocities are
+zero and contact histories empty there), for the peers (`benchmarks.liggghts`,
+`benchmarks.yade`) to run the same work; the same-work numbers (coordination
+and bottom-wall pressure after the timed run, `benchmarks.same_work`) are in
+every result.
 """
 
 from __future__ import annotations
@@ -36,11 +41,13 @@ import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw, linear_law, luding_law
 from jdem.contact_list import ContactListSpec
-from jdem.engine import System, compiled_chunk, initialize, run_chunk
+from jdem.engine import System, compiled_chunk, initialize, run_chunk, wall_forces
 from jdem.packing import loose_lattice
 from jdem.particles import make_particles, sample_radii_m
 from jdem.space import PeriodicBox
 from jdem.walls import PlaneWall
+
+from benchmarks.same_work import coordination_number, weight_pressure_Pa
 
 BASE_COUNT = 2000
 DEPTH_DIAMETERS = 20.0
@@ -131,9 +138,34 @@ class BedResult:
     peak_memory_MiB: float
     contacts: int
     backend: str
+    coordination: float
+    wall_pressure_Pa: float
+    weight_pressure_Pa: float
+    bed: str | None
 
 
-def run_case(model: str, count: int, precision: str, steps: int, repetitions: int) -> BedResult:
+def bottom_wall_pressure_Pa(system: System, state, law: ContactLaw, particles, side_m: float) -> float:
+    """Normal force of the bottom wall on the bed over the box area (Pa).
+
+    The wall contact is evaluated with `jdem.engine.wall_forces` at the stored
+    positions, velocities and wall-contact histories of `state` (what the next
+    step would apply), not inferred from the weight.
+    """
+    force = wall_forces(system.walls, law, particles, state.motion, state.wall_history, system.time_step_s)[0]
+    return float(jnp.sum(force[:, 2])) / side_m**2
+
+
+def export_bed(path: Path, radius: np.ndarray, position: np.ndarray, side: float, height: float, model: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        path, radius_m=np.asarray(radius, np.float64), position_m=np.asarray(position, np.float64),
+        side_m=side, height_m=height, model=model, density_kg_per_m3=DENSITY_KG_PER_M3, time_step_s=TIME_STEP_S,
+    )
+
+
+def run_case(
+    model: str, count: int, precision: str, steps: int, repetitions: int, export: Path | None = None
+) -> BedResult:
     dtype = jnp.float32 if precision == "float32" else jnp.float64
     radius, position, side = tiled_bed(count)
     height = float(position[:, 2].max()) + 0.01
@@ -142,6 +174,8 @@ def run_case(model: str, count: int, precision: str, steps: int, repetitions: in
     system = bed_system(side, height, float(radius.max()), count)
     system, state, _ = settle(system, law, particles, position, max_steps=4_000)  # re-settle the tiles briefly
     state = initialize(system, law, particles, state.motion.position_m, dtype=dtype)
+    if export is not None:
+        export_bed(export, radius, np.asarray(state.motion.position_m), side, height, model)
     start = time.perf_counter()
     compiled_chunk(system, steps).lower(state, law, particles).compile()  # ahead of time, to time the compilation
     compile_s = time.perf_counter() - start
@@ -165,6 +199,10 @@ def run_case(model: str, count: int, precision: str, steps: int, repetitions: in
         peak_memory_MiB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         contacts=int(diagnostics.contact_count),
         backend=jax.default_backend(),
+        coordination=coordination_number(np.asarray(state.motion.position_m), radius, side),
+        wall_pressure_Pa=bottom_wall_pressure_Pa(system, state, law, particles, side),
+        weight_pressure_Pa=weight_pressure_Pa(radius, side, DENSITY_KG_PER_M3),
+        bed=None if export is None else str(export),
     )
 
 
@@ -175,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--precision", choices=("float64", "float32"), default="float64")
     parser.add_argument("--steps", type=int, default=10_000)
     parser.add_argument("--repetitions", type=int, default=3)
+    parser.add_argument("--export", type=Path, default=None, help="write the start bed here (.npz) for the peers")
     args = parser.parse_args(argv)
-    result = run_case(args.model, args.count, args.precision, args.steps, args.repetitions)
+    result = run_case(args.model, args.count, args.precision, args.steps, args.repetitions, args.export)
     print(json.dumps(dataclasses.asdict(result)))
     return 0
 
