@@ -18,9 +18,6 @@ with ``--processes 2`` under ``mpirun -np 2`` (domain split in x, ``processors *
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
 import os
 import re
 import shutil
@@ -31,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.peers import WORK, PeerResult, install_with_apt, peak_children_MiB, run_logged
+from benchmarks.peers import WORK, PeerResult, install_with_apt, peak_children_MiB, peer_case_main, run_logged
 from benchmarks.same_work import coordination_number, load_bed
 
 PACKAGE = "liggghts"
@@ -171,15 +168,7 @@ def _last_thermo_value(output: str, column: int) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bed", type=Path, required=True, help="bed .npz exported by benchmarks.settled_bed --export")
-    parser.add_argument("--steps", type=int, default=10_000)
-    parser.add_argument("--repetitions", type=int, default=3)
-    parser.add_argument("--processes", type=int, default=1, help="MPI processes (mpirun -np)")
-    args = parser.parse_args(argv)
-    result = run_case(args.bed, args.steps, args.repetitions, args.processes)
-    print(json.dumps(dataclasses.asdict(result)))
-    return 0
+    return peer_case_main(__doc__.splitlines()[0], run_case, "--processes", "MPI processes (mpirun -np)", argv)
 
 
 if __name__ == "__main__":

@@ -8,13 +8,16 @@ case's own. The case prints one JSON line (a `PeerResult`).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import os
 import resource
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable
 
 WORK = Path(__file__).parent / ".cache" / "peers"
 
@@ -71,3 +74,19 @@ def run_logged(command: list[str], workdir: Path, log_name: str, environment: di
         tail = "\n".join(line for line in output.splitlines() if line.strip())[-1500:]
         raise RuntimeError(f"{' '.join(command)} exited with {completed.returncode} (log: {workdir / log_name}):\n{tail}")
     return output
+
+
+def peer_case_main(
+    description: str, run_case: Callable[[Path, int, int, int], PeerResult], parallel_flag: str, parallel_help: str,
+    argv: list[str] | None = None,
+) -> int:
+    """The command line of a peer case: run `run_case(bed, steps, repetitions, parallel)`, print its JSON line."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--bed", type=Path, required=True, help="bed .npz exported by benchmarks.settled_bed --export")
+    parser.add_argument("--steps", type=int, default=10_000)
+    parser.add_argument("--repetitions", type=int, default=3)
+    parser.add_argument(parallel_flag, dest="parallel", type=int, default=1, metavar="N", help=parallel_help)
+    args = parser.parse_args(argv)
+    result = run_case(args.bed, args.steps, args.repetitions, args.parallel)
+    print(json.dumps(dataclasses.asdict(result)))
+    return 0

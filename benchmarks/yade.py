@@ -50,8 +50,6 @@ time around each), with ``yade -j THREADS`` OpenMP threads.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import shutil
 import statistics
@@ -60,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.peers import WORK, PeerResult, install_with_apt, peak_children_MiB, run_logged
+from benchmarks.peers import WORK, PeerResult, install_with_apt, peak_children_MiB, peer_case_main, run_logged
 from benchmarks.same_work import coordination_number, load_bed
 
 PACKAGE = "yade"
@@ -207,15 +205,7 @@ def run_case(bed_path: Path, steps: int, repetitions: int, threads: int) -> Peer
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bed", type=Path, required=True, help="bed .npz exported by benchmarks.settled_bed --export")
-    parser.add_argument("--steps", type=int, default=10_000)
-    parser.add_argument("--repetitions", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="OpenMP threads (yade -j)")
-    args = parser.parse_args(argv)
-    result = run_case(args.bed, args.steps, args.repetitions, args.threads)
-    print(json.dumps(dataclasses.asdict(result)))
-    return 0
+    return peer_case_main(__doc__.splitlines()[0], run_case, "--threads", "OpenMP threads (yade -j)", argv)
 
 
 if __name__ == "__main__":
