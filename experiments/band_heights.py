@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "study")
     args = parser.parse_args(argv)
     config = parse_config(tomllib.loads(args.config.read_text()))
-    split = config.ring.split_radius_m * config.ring.length_scale
+    split = geometry_of(config.ring, wall_height_m=0.0).split_radius_m
     args.out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for count in args.counts:

@@ -51,6 +51,7 @@ from jdem.locus import (
 )
 from jdem.plots.locus import PAPER_COHESION_PA, PAPER_FRICTION
 from jdem.scenarios import parse_config
+from jdem.scenarios.ring_cell import geometry_of
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 PAPER_COHESION_SCALE_PA = 150.0  # c_f above p_f (Sect. 3.3)
@@ -121,7 +122,7 @@ def analyse(ratio: float, fields_path: Path, high_pressure_min_Pa: float) -> tup
     config = parse_config(tomllib.loads(stored.setup.config_toml))
     contact, ring = config.contact, config.ring
     fields = ToroidalFields(**stored.arrays)
-    min_rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, ring.split_radius_m * ring.length_scale)
+    min_rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, geometry_of(ring, wall_height_m=0.0).split_radius_m)
     points = select_locus_points(fields, min_rate)
     result: dict[str, object] = {
         "kc_over_k2": ratio,

@@ -57,6 +57,7 @@ from jdem.locus import (
     scaled_min_strain_rate_per_s,
     select_locus_points,
 )
+from jdem.scenarios.ring_cell import geometry_of
 
 # (CSV column, `LocusPoints` attribute)
 CSV_COLUMNS = (
@@ -129,7 +130,7 @@ def strain_rate_threshold(args: argparse.Namespace, stored: StoredFields) -> tup
         ring = config.ring
         if ring.rotation_frequency_per_s <= 0.0:
             raise ConfigError("--scaled-paper-threshold", ring.rotation_frequency_per_s, "a run whose outer parts turn (f_o > 0)")
-        split_radius = ring.split_radius_m * ring.length_scale
+        split_radius = geometry_of(ring, wall_height_m=0.0).split_radius_m
         rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, split_radius)
         return "--scaled-paper-threshold", rate, rate
     if args.min_shear_strain is None:
