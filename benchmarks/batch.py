@@ -24,7 +24,7 @@ Contact-list overflow (`run_batch_chunk`): after every batched chunk the
 overflow flag of every member is checked; if any overflowed, the capacities
 are grown for all (the spec grown to the largest need of any member), every
 member's list is rebuilt from the chunk's start state (history re-keyed, as
-`jdem.engine.with_capacity` does) and the chunk is redone, until no member
+`jdem.simulate.engine.with_capacity` does) and the chunk is redone, until no member
 overflows. `initialize_batch` does the same for the initial states. The
 check ``--overflow-check`` exercises both: a stirred bed (random velocities)
 with capacities cut to what the first build needed, batched and single, and
@@ -62,9 +62,9 @@ import jdem  # noqa: F401  (enables float64)
 import jax
 import jax.numpy as jnp
 
-import jdem.engine as engine
+import jdem.simulate.engine as engine
 from jdem.contact.law import luding_law
-from jdem.engine import compiled_chunk, run_chunk, with_capacity
+from jdem.simulate.engine import compiled_chunk, run_chunk, with_capacity
 from jdem.errors import SimulationError
 
 from benchmarks.prepared import PAPER_RATIOS, load_average, settled, stack, unstack
@@ -129,7 +129,7 @@ class BatchRun:
 
 
 def run_batch_chunk(system, state, laws, particles, num_steps: int, variant: str = "shared", record: BatchRun | None = None):
-    """`jdem.engine.run_chunk` for a batch: (system, state, network, diagnostics), all but system batched.
+    """`jdem.simulate.engine.run_chunk` for a batch: (system, state, network, diagnostics), all but system batched.
 
     On overflow of any member the capacities of all grow to the largest need, every member's list is rebuilt
     from the chunk's start state and the chunk is redone (recompiled for the new capacities).

@@ -4,13 +4,13 @@ Part 1, components (in this process, for each N): each part jitted on its own
 and timed (block_until_ready, median of `--calls` calls after a compiling
 call) at the state after one chunk of `--chunk` steps:
 
-- ``list build (fresh)``: `jdem.contact_list.build` without a previous list;
+- ``list build (fresh)``: `jdem.simulate.contact_list.build` without a previous list;
 - ``list build (re-key)``: the same with the previous list (its history
   re-keyed), what a rebuild inside a step does; and its two halves,
   ``find_candidates`` and ``rekey``;
-- ``pair forces``: `jdem.engine.pair_forces`;
-- ``wall forces``: `jdem.engine.wall_forces` (the bed's one bottom wall);
-- ``step``: `jdem.engine.make_step(system)` (the list's `cond` not taken);
+- ``pair forces``: `jdem.simulate.engine.pair_forces`;
+- ``wall forces``: `jdem.simulate.engine.wall_forces` (the bed's one bottom wall);
+- ``step``: `jdem.simulate.engine.make_step(system)` (the list's `cond` not taken);
 - ``step + rebuild``: the same step from a state whose list is due for a rebuild;
 - ``pair forces`` and ``step`` ``(vmap x6, per member)``: the same for a
   vmapped batch of the six paper laws at the same state (`benchmarks.batch`,
@@ -52,8 +52,8 @@ import jdem  # noqa: F401  (enables float64)
 import jax
 
 from jdem.contact.law import luding_law
-from jdem.contact_list import build, find_candidates, rekey
-from jdem.engine import make_step, pair_forces, run_chunk, wall_forces
+from jdem.simulate.contact_list import build, find_candidates, rekey
+from jdem.simulate.engine import make_step, pair_forces, run_chunk, wall_forces
 from jdem.pytree import replace
 
 from benchmarks.prepared import PAPER_RATIOS, load_average, settled, stack

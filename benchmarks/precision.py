@@ -13,7 +13,7 @@ three times with `initialize` (velocities zero, histories empty):
   the bed's sensitivity to a tiny perturbation, not an accumulating error of
   float32 arithmetic.
 
-They run `--steps` steps in chunks of `--chunk` steps (`jdem.engine.run_chunk`,
+They run `--steps` steps in chunks of `--chunk` steps (`jdem.simulate.engine.run_chunk`,
 compiled ahead of time), the chunks of the three alternating, and after every
 chunk the runs are compared with f64:
 
@@ -47,7 +47,7 @@ import jdem  # noqa: F401  (enables float64)
 import jax
 import jax.numpy as jnp
 
-from jdem.engine import compiled_chunk, run_chunk
+from jdem.simulate.engine import compiled_chunk, run_chunk
 
 from benchmarks.prepared import load_average, settled
 from benchmarks.settled_bed import DENSITY_KG_PER_M3, contact_law

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw
-from jdem.engine import System, initialize
-from jdem.particles import Particles, make_particles
+from jdem.simulate.engine import System, initialize
+from jdem.simulate.particles import Particles, make_particles
 
 from benchmarks.settled_bed import CACHE, DENSITY_KG_PER_M3, bed_system, contact_law, settle, tiled_bed
 

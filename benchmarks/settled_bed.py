@@ -40,12 +40,12 @@ import jax
 import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw, linear_law, luding_law
-from jdem.contact_list import ContactListSpec
-from jdem.engine import System, compiled_chunk, initialize, run_chunk, wall_forces
-from jdem.packing import loose_lattice
-from jdem.particles import make_particles, sample_radii_m
-from jdem.space import PeriodicBox
-from jdem.walls import PlaneWall
+from jdem.simulate.contact_list import ContactListSpec
+from jdem.simulate.engine import System, compiled_chunk, initialize, run_chunk, wall_forces
+from jdem.scenarios.packing import loose_lattice
+from jdem.simulate.particles import make_particles, sample_radii_m
+from jdem.simulate.space import PeriodicBox
+from jdem.simulate.walls import PlaneWall
 
 from benchmarks.same_work import coordination_number, weight_pressure_Pa
 
@@ -147,7 +147,7 @@ class BedResult:
 def bottom_wall_pressure_Pa(system: System, state, law: ContactLaw, particles, side_m: float) -> float:
     """Normal force of the bottom wall on the bed over the box area (Pa).
 
-    The wall contact is evaluated with `jdem.engine.wall_forces` at the stored
+    The wall contact is evaluated with `jdem.simulate.engine.wall_forces` at the stored
     positions, velocities and wall-contact histories of `state` (what the next
     step would apply), not inferred from the weight.
     """

@@ -23,9 +23,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper_study import REPOSITORY, jdem, simulate, top_band_centre  # noqa: E402
 
-from jdem.band_profile import fenistein_van_hecke_surface_centre  # noqa: E402
-from jdem.io import open_run  # noqa: E402
-from jdem.ring_cell import surface_height_m  # noqa: E402
+from jdem.analysis.band_profile import fenistein_van_hecke_surface_centre  # noqa: E402
+from jdem.runs.run_file import open_run  # noqa: E402
+from jdem.scenarios.ring_geometry import surface_height_m  # noqa: E402
 from jdem.scenarios import parse_config  # noqa: E402
 from jdem.scenarios.ring_cell import geometry_of  # noqa: E402
 

@@ -37,10 +37,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from jdem.coarse_graining import ToroidalFields
-from jdem.fields_io import read_fields
-from jdem.io import open_run
-from jdem.locus import (
+from jdem.analysis.coarse_graining import ToroidalFields
+from jdem.runs.fields_file import read_fields
+from jdem.runs.run_file import open_run
+from jdem.analysis.locus import (
     PAPER_PRESSURE_SCALE_PA,
     fit_at_fixed_friction,
     fit_cohesive_locus,

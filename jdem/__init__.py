@@ -3,7 +3,7 @@
 Importing jdem enables 64-bit floats in JAX: positions and contact histories
 need float64 (spec section 6); float32 is chosen explicitly where it is shown
 to hold. It does so without importing JAX, so that h5py-only readers of jdem's
-files (`jdem.io`, `jdem.fields_io`) start fast and need no JAX: if JAX is
+files (`jdem.runs.run_file`, `jdem.runs.fields_file`) start fast and need no JAX: if JAX is
 already imported the flag is set now, otherwise through `JAX_ENABLE_X64`,
 which JAX reads when it is first imported.
 """

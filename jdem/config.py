@@ -21,7 +21,7 @@ from typing import Any, Mapping, TypeVar
 
 from jdem.contact.law import COULOMB_REFERENCES, ContactLaw, linear_law, luding_law
 from jdem.errors import ConfigError
-from jdem.timestep import collision_time_s, sphere_mass_kg
+from jdem.contact.timestep import collision_time_s, sphere_mass_kg
 
 T = TypeVar("T")
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from ring_helpers import RING_TABLE, SECTOR_ANGLE_RAD, write_run  # noqa: F401  (re-exported for the CLI tests)
 
-from jdem.io import Contacts
+from jdem.runs.run_file import Contacts
 
 ADHESIVE_TABLE = {**RING_TABLE, "contact": {"adhesive_over_elastic": 0.1}}  # k1/k2 = 0.2 (default): χ_f = 4/11
 

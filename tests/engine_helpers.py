@@ -5,7 +5,7 @@
 - `polydisperse_radii_m`, `random_packing_m`: spec §1 radii and a random
   non-overlapping (or, with `shrink`, compressed) packing made in plain numpy;
 - `Scene`: a system, particles, law and initial state ready to run;
-- `run_chunks`: chunks through `jdem.engine.run_chunk` (overflow growth included);
+- `run_chunks`: chunks through `jdem.simulate.engine.run_chunk` (overflow growth included);
 - measurements on a state: touching-pair history, momenta, elastic energy.
 """
 
@@ -19,12 +19,12 @@ import numpy as np
 
 from jdem.contact import HystereticSpring, LinearAdhesion, NormalDashpot, TangentialSpring
 from jdem.contact.law import ContactLaw
-from jdem.contact_list import ContactList, ContactListSpec
-from jdem.engine import ChunkDiagnostics, ContactNetwork, SimulationState, System, initialize, run_chunk
-from jdem.particles import Particles, make_particles, sample_radii_m
-from jdem.space import Space
-from jdem.timestep import collision_time_s
-from jdem.walls import Wall
+from jdem.simulate.contact_list import ContactList, ContactListSpec
+from jdem.simulate.engine import ChunkDiagnostics, ContactNetwork, SimulationState, System, initialize, run_chunk
+from jdem.simulate.particles import Particles, make_particles, sample_radii_m
+from jdem.simulate.space import Space
+from jdem.contact.timestep import collision_time_s
+from jdem.simulate.walls import Wall
 from reference_dem import ReferenceLaw
 
 DENSITY_KG_PER_M3 = 2000.0  # spec §1
@@ -141,7 +141,7 @@ class Scene:
     """Everything needed to run a simulation, and its initial state.
 
     Attributes:
-        system, particles, law, initial: as for `jdem.engine.run_chunk`.
+        system, particles, law, initial: as for `jdem.simulate.engine.run_chunk`.
         parameters: the `LawParameters` the law came from.
         position_m, velocity_m_per_s, angular_velocity_rad_per_s: the initial conditions (N, 3) as given.
     """

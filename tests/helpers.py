@@ -20,11 +20,11 @@ import jax
 import numpy as np
 import pytest
 
-from jdem.collision import CollisionConfig, CollisionRecord, CollisionSummary, simulate_collision, summarize
+from jdem.scenarios.collision import CollisionConfig, CollisionRecord, CollisionSummary, simulate_collision, summarize
 from jdem.config import ContactConfig
 from jdem.contact.law import ContactForces, ContactLaw, luding_law
 from jdem.contact.loading_path import overlap_path_response
-from jdem.integrator import Motion
+from jdem.simulate.integrator import Motion
 
 # The paper's first parameter set (Sect. 2.2).
 K2_N_PER_M = 500.0

@@ -17,12 +17,12 @@ sections 2-4 directly:
   reset to the sliding force;
 - forces at c, torques (c − x) × F.
 
-The time integrator has the order of `jdem.integrator` (velocity Verlet, kick-drift-kick,
+The time integrator has the order of `jdem.simulate.integrator` (velocity Verlet, kick-drift-kick,
 one force evaluation per step at the drifted positions and half-step velocities):
 
     v += a dt/2, ω += α dt/2;  x += v dt;  wrap periodic axes;  a = F/m + g, α = T/I;  v += a dt/2, ω += α dt/2
 
-and, as `jdem.engine.initialize`, a first force evaluation at t = 0 with dt = 0.
+and, as `jdem.simulate.engine.initialize`, a first force evaluation at t = 0 with dt = 0.
 
 Summation order: the force on a particle is the sum over its touching pairs
 in the order of the pair key (i, j), first the pairs where it is i and then

@@ -1,4 +1,4 @@
-"""Synthetic ring-cell run files with a known shear band, written with `jdem.io`'s writer (no simulation).
+"""Synthetic ring-cell run files with a known shear band, written with `jdem.runs.run_file`'s writer (no simulation).
 
 Free particles sit at random in a 60° sector of the cell Ri = 10 mm, Rs = 20 mm,
 Ro = 26 mm, at heights up to 12 mm, and turn rigidly about the axis at
@@ -6,7 +6,7 @@ Ro = 26 mm, at heights up to 12 mm, and turn rigidly about the axis at
 and W(z) = `WIDTH_M` + `WIDTH_SLOPE` z; snapshot k holds them turned by ω t_k
 (wrapped into the sector, so some cross the periodic seam) with v = ω ẑ × x.
 Fixed particles line the bottom, at rest inside Rs and turning with Ω_o outside.
-The closed form here is independent of `jdem.band_profile`.
+The closed form here is independent of `jdem.analysis.band_profile`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jdem.driver import canonical_config_toml
-from jdem.io import Contacts, RunHeader, Snapshot, append_snapshot, create_run_file
+from jdem.runs.driver import canonical_config_toml
+from jdem.runs.run_file import Contacts, RunHeader, Snapshot, append_snapshot, create_run_file
 from jdem.scenarios import parse_config
 
 INNER_RADIUS_M, SPLIT_RADIUS_M, OUTER_RADIUS_M = 0.010, 0.020, 0.026

@@ -41,9 +41,9 @@ import tomli_w
 from ring_helpers import BOX_TABLE, RING_TABLE, write_ring_run
 
 from jdem.cli import EXIT_CONFIG_ERROR, main
-from jdem.coarse_graining import ToroidalFields
-from jdem.driver import canonical_config_toml
-from jdem.fields_io import FIELD_UNITS, AveragingSetup, write_fields
+from jdem.analysis.coarse_graining import ToroidalFields
+from jdem.runs.driver import canonical_config_toml
+from jdem.runs.fields_file import FIELD_UNITS, AveragingSetup, write_fields
 from jdem.scenarios import parse_config
 
 SNAPSHOT_TIMES_S = np.linspace(0.0, 1.0, 11)

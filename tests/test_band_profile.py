@@ -1,7 +1,7 @@
 """The shear-band profile: kinematics, slice profiles, the error-function fit, Fenistein–van Hecke, `jdem profile`.
 
 Synthetic data only: the closed forms here (math.erf, the rigid turn of each
-particle) are written independently of `jdem.band_profile`, so a wrong formula
+particle) are written independently of `jdem.analysis.band_profile`, so a wrong formula
 there fails a test.
 """
 
@@ -22,7 +22,7 @@ from ring_helpers import (
     write_ring_run,
 )
 
-from jdem.band_profile import (
+from jdem.analysis.band_profile import (
     BandFitError,
     fenistein_van_hecke_surface_centre,
     fit_error_function,

@@ -14,9 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from engine_helpers import GRAVITY_M_PER_S2, LawParameters, make_scene, polydisperse_radii_m, random_packing_m
-from jdem.engine import compiled_chunk, initialize
-from jdem.space import PeriodicBox
-from jdem.walls import PlaneWall
+from jdem.simulate.engine import compiled_chunk, initialize
+from jdem.simulate.space import PeriodicBox
+from jdem.simulate.walls import PlaneWall
 
 COUNT, WIDTH_M, STEPS = 60, 10e-3, 400
 RATIOS = (0.0, 0.1, 0.2)

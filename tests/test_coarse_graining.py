@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import jdem  # noqa: F401  (float64)
-from jdem.coarse_graining import (
+from jdem.analysis.coarse_graining import (
     CellBounds,
     Frame,
     Grains,
@@ -32,7 +32,7 @@ from jdem.coarse_graining import (
     stack_frames,
     stress_invariants,
 )
-from jdem.space import PeriodicSector
+from jdem.simulate.space import PeriodicSector
 
 QUARTER = math.pi / 2
 SPACE = PeriodicSector(QUARTER, 0.0, 0.2, -0.01, 0.1)

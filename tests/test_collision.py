@@ -28,8 +28,8 @@ from helpers import (
     unloading_stiffness,
 )
 
-from jdem.collision import CollisionConfig, relative_normal_velocity, simulate_collision, summarize
-from jdem.integrator import Motion
+from jdem.scenarios.collision import CollisionConfig, relative_normal_velocity, simulate_collision, summarize
+from jdem.simulate.integrator import Motion
 
 BELOW_LIMIT = [("sphere", 0.04), ("sphere", 0.1), ("sphere", 0.2), ("wall", 0.1), ("wall", 0.25)]
 

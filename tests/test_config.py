@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from jdem.collision import CollisionConfig
+from jdem.scenarios.collision import CollisionConfig
 from jdem.config import from_mapping, load_toml
 from jdem.errors import ConfigError
 

@@ -51,8 +51,8 @@ from engine_helpers import (
     random_velocities,
     run_chunks,
 )
-from jdem.space import FreeSpace, PeriodicBox
-from jdem.walls import PlaneWall
+from jdem.simulate.space import FreeSpace, PeriodicBox
+from jdem.simulate.walls import PlaneWall
 
 # --- energy
 GAS_COUNT = 64

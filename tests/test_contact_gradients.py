@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from helpers import PAIR_LIMIT_MAX_OVERLAP_M, RADIUS_M, collision_config, paper_law
 
-from jdem.collision import CollisionConfig, outgoing_normal_speed, simulate_collision
+from jdem.scenarios.collision import CollisionConfig, outgoing_normal_speed, simulate_collision
 from jdem.contact.geometry import sphere_sphere_kinematics
 from jdem.contact.history import ContactHistory
 from jdem.contact.law import ContactLaw

@@ -1,4 +1,4 @@
-"""The contact list (`jdem.contact_list`): candidates, history re-keying, overflow, and the
+"""The contact list (`jdem.simulate.contact_list`): candidates, history re-keying, overflow, and the
 trajectories of runs that rebuild every step or grow their capacities mid-run (issue 3).
 
 Unit tests compare the cell-list candidates with brute-force candidate sets
@@ -49,10 +49,10 @@ from engine_helpers import (
     touching_pair_history,
 )
 from jdem.contact.history import ContactHistory
-from jdem.contact_list import ContactListSpec, build, rekey
+from jdem.simulate.contact_list import ContactListSpec, build, rekey
 from jdem.errors import ConfigError
-from jdem.space import FreeSpace, PeriodicBox, PeriodicSector, rotation_about_z
-from jdem.walls import PlaneWall
+from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, rotation_about_z
+from jdem.simulate.walls import PlaneWall
 
 # ---------------------------------------------------------------------------------------------
 # candidates against brute force

@@ -1,7 +1,7 @@
 """The contact list's candidates against jax-md's neighbour list, an independent implementation.
 
 jax-md cannot do jdem's rotated sector images, so jdem has its own cell list
-(`jdem.cells`, `jdem.contact_list`); in a periodic box both must find the same pairs.
+(`jdem.simulate.cells`, `jdem.simulate.contact_list`); in a periodic box both must find the same pairs.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import numpy as np
 from jax_md import partition, space
 
 import jdem  # noqa: F401
-from jdem.contact_list import ContactListSpec, build
-from jdem.space import PeriodicBox
+from jdem.simulate.contact_list import ContactListSpec, build
+from jdem.simulate.space import PeriodicBox
 
 
 def test_periodic_box_candidates_equal_jax_md_neighbour_pairs():

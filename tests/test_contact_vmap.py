@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from helpers import PAIR_EFFECTIVE_DIAMETER_M, PAIR_LIMIT_MAX_OVERLAP_M, collision_config, paper_law, stack_laws
 
-from jdem.collision import simulate_collision
+from jdem.scenarios.collision import simulate_collision
 from jdem.contact.history import ContactHistory, ContactKinematics
 from jdem.contact.law import ContactForces, ContactLaw
 

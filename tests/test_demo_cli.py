@@ -8,7 +8,7 @@ import tomllib
 import pytest
 
 from jdem.cli import main
-from jdem.io import open_run
+from jdem.runs.run_file import open_run
 
 # 120 particles, 0.04 s of shear at f_o = 2 1/s: the whole pipeline in about a minute
 SMALL = [

@@ -45,8 +45,8 @@ from engine_helpers import (
     touching_pair_history,
     wall_history_dict,
 )
-from jdem.space import PeriodicBox
-from jdem.walls import PlaneWall
+from jdem.simulate.space import PeriodicBox
+from jdem.simulate.walls import PlaneWall
 from reference_dem import ReferencePlane, ReferenceSimulation
 
 PARTICLE_COUNT = 200

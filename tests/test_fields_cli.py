@@ -4,7 +4,7 @@ The run: three free spheres (a = 1.1 mm) in the 60° sector, turning rigidly at
 Ω; two of them touch along r̂ with δ = 10 µm and a normal force that differs
 between the snapshots (9, 1, 3 mN at t = 0, 1, 2 s); a heavy fixed sphere
 (part of a wall) is at rest. With one bin over the whole cell every field is a
-closed form (written out here, independently of jdem.coarse_graining).
+closed form (written out here, independently of jdem.analysis.coarse_graining).
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ from contact_runs import contacts, cylindrical_point, write_run
 from ring_helpers import BOX_TABLE, INNER_RADIUS_M, OUTER_RADIUS_M, RING_TABLE, SECTOR_ANGLE_RAD
 
 from jdem.cli import EXIT_CONFIG_ERROR, main
-from jdem.coarse_graining import CellBounds, Grains, Kernel, ToroidalGrid, coarse_grain, make_frame, stack_frames
-from jdem.fields_io import FIELD_UNITS, read_fields
-from jdem.io import open_run
-from jdem.space import PeriodicSector
+from jdem.analysis.coarse_graining import CellBounds, Grains, Kernel, ToroidalGrid, coarse_grain, make_frame, stack_frames
+from jdem.runs.fields_file import FIELD_UNITS, read_fields
+from jdem.runs.run_file import open_run
+from jdem.simulate.space import PeriodicSector
 
 RADIUS_M = 1.1e-3
 OVERLAP_M = 1e-5
@@ -113,7 +113,7 @@ def test_the_reader_needs_no_jax(one_bin_fields: tuple[Path, str, str]) -> None:
     out, _, _ = one_bin_fields
     code = (
         "import json, sys\n"
-        "from jdem.fields_io import read_fields\n"
+        "from jdem.runs.fields_file import read_fields\n"
         "stored = read_fields(sys.argv[1])\n"
         "print(json.dumps({'jax': sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib')),\n"
         "                  'pressure': stored.arrays['pressure_Pa'].tolist(), 'kernel': stored.setup.kernel}))\n"

@@ -13,11 +13,11 @@ import jax
 import numpy as np
 import pytest
 
-from jdem import checkpoint as ckpt
-from jdem.contact_list import ContactListSpec
-from jdem.driver import _state_template
+from jdem.runs import checkpoint as ckpt
+from jdem.simulate.contact_list import ContactListSpec
+from jdem.runs.driver import _state_template
 from jdem.errors import ConfigError
-from jdem.io import (
+from jdem.runs.run_file import (
     SCHEMA_VERSION,
     Contacts,
     CorruptFileError,
@@ -165,7 +165,7 @@ KILL_DURING_APPEND = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from test_io import make_snapshot
     import numpy as np
-    from jdem.io import append_snapshot
+    from jdem.runs.run_file import append_snapshot
 
     calls = 0
     original = h5py.Dataset.__setitem__

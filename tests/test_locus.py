@@ -9,7 +9,7 @@ import pytest
 from helpers import PAPER_ADHESION_RATIOS, PAPER_LIMIT_ADHESION
 from test_coarse_graining import band_fields
 
-from jdem.locus import (
+from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
     fit_cohesive_locus,

@@ -1,6 +1,6 @@
 """`jdem locus`: selection, CSV, fits, plot and errors on a synthetic fields file with a known locus.
 
-The fields file is written with `jdem.fields_io.write_fields` from hand-made
+The fields file is written with `jdem.runs.fields_file.write_fields` from hand-made
 arrays on a 4 × 5 grid: p from 20 to 400 Pa, |τ| = 0.15 p + 15 (p/200)² exactly
 (the paper's μ* and c2 for kc/k2 = 1/10), strain rates from 0.01 to 0.5 1/s, one
 bin with a high rate but no valid strain rate and one empty bin (both to be
@@ -20,10 +20,10 @@ from contact_runs import ADHESIVE_TABLE
 
 from jdem.cli import EXIT_CONFIG_ERROR, main
 from jdem.cli.locus import CSV_COLUMNS
-from jdem.coarse_graining import ToroidalFields
-from jdem.driver import canonical_config_toml
-from jdem.fields_io import AveragingSetup, write_fields
-from jdem.locus import fit_cohesive_locus
+from jdem.analysis.coarse_graining import ToroidalFields
+from jdem.runs.driver import canonical_config_toml
+from jdem.runs.fields_file import AveragingSetup, write_fields
+from jdem.analysis.locus import fit_cohesive_locus
 from jdem.scenarios import parse_config
 
 RADIAL_EDGES_M = np.linspace(0.010, 0.026, 5)

@@ -31,7 +31,7 @@ dissipation covers. The test checks W_n ≥ U_n (up to round-off) at every step
 and W ≥ 0 when the loop closes. (The trapezoidal work of coarse steps is not
 bounded below: it converges to the continuum's W ≥ 0 only as the steps shrink.)
 
-Config loader (`jdem.config`, `jdem.run_config`, `jdem.scenarios`): random
+Config loader (`jdem.config`, `jdem.scenarios.run_config`, `jdem.scenarios`): random
 TOML text (valid configs with random edits) and random tables (valid configs
 with keys set to values of any TOML type, near-miss and unknown keys) either
 load or raise `jdem.errors.ConfigError` (never KeyError, TypeError, a bare
@@ -56,7 +56,7 @@ import tomli_w
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from jdem.collision import CollisionConfig
+from jdem.scenarios.collision import CollisionConfig
 from jdem.config import from_mapping, load_toml
 from jdem.contact.history import ContactHistory, ContactKinematics, NormalBranch
 from jdem.contact.law import COULOMB_REFERENCES, luding_law

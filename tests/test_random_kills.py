@@ -10,7 +10,7 @@ and resumed with `--resume` after each kill. The kill points come from a seeded
   during an append or a checkpoint, wherever the process is then;
 - "append": the run kills itself (SIGKILL) inside its k-th snapshot append,
   after the j-th of the datasets has grown and before the commit marker
-  `/time` is extended (`KILLER`, which wraps `jdem.io._append_rows`);
+  `/time` is extended (`KILLER`, which wraps `jdem.runs.run_file._append_rows`);
 - "checkpoint": the run kills itself inside its k-th checkpoint, while the
   temporary file is being written, or once it is complete but not yet renamed,
   or after the rename but before the XDMF sidecar is rewritten.
@@ -44,8 +44,8 @@ import pytest
 import tomli_w
 from helpers import attributes_but_run_id, checkpoint_attributes, finish, start_run, wait_for_checkpoint_after
 
-from jdem.checkpoint import read_checkpoint_file
-from jdem.io import differing_datasets, open_run
+from jdem.runs.checkpoint import read_checkpoint_file
+from jdem.runs.run_file import differing_datasets, open_run
 
 KILL_SEED = 20240607
 STEPS_PER_CHUNK = 200
@@ -74,9 +74,9 @@ KILLS = ("external", "external", "append", "append", "checkpoint", "checkpoint")
 KILLER = '''
 import json, os, signal, sys
 
-import jdem.checkpoint
-import jdem.driver
-import jdem.io
+import jdem.runs.checkpoint
+import jdem.runs.driver
+import jdem.runs.run_file
 from jdem.cli import main
 
 plan = json.loads(sys.argv[1])
@@ -101,7 +101,7 @@ def due():
 
 
 if plan["event"] == "append":
-    append_rows = jdem.io._append_rows
+    append_rows = jdem.runs.run_file._append_rows
 
     def rows(dataset, values):
         append_rows(dataset, values)
@@ -109,11 +109,11 @@ if plan["event"] == "append":
         if due() and count["rows"] == plan["part"]:
             die(f"in append {count['append']} after {dataset.name} grew")
 
-    jdem.io._append_rows = rows
-    jdem.driver.append_snapshot = counted("append", jdem.driver.append_snapshot)
+    jdem.runs.run_file._append_rows = rows
+    jdem.runs.driver.append_snapshot = counted("append", jdem.runs.driver.append_snapshot)
 else:
-    jdem.driver.save_checkpoint = counted("checkpoint", jdem.driver.save_checkpoint)
-    digest, replace, write_xdmf = jdem.checkpoint.digest, jdem.checkpoint.replace_atomically, jdem.driver.write_xdmf
+    jdem.runs.driver.save_checkpoint = counted("checkpoint", jdem.runs.driver.save_checkpoint)
+    digest, replace, write_xdmf = jdem.runs.checkpoint.digest, jdem.runs.checkpoint.replace_atomically, jdem.runs.driver.write_xdmf
 
     def at(part, function):
         def wrapper(*args, **kwargs):
@@ -122,9 +122,9 @@ else:
             return function(*args, **kwargs)
         return wrapper
 
-    jdem.checkpoint.digest = at("writing", digest)  # the datasets are in the temporary file, its attributes not yet
-    jdem.checkpoint.replace_atomically = at("written", replace)
-    jdem.driver.write_xdmf = at("renamed", write_xdmf)
+    jdem.runs.checkpoint.digest = at("writing", digest)  # the datasets are in the temporary file, its attributes not yet
+    jdem.runs.checkpoint.replace_atomically = at("written", replace)
+    jdem.runs.driver.write_xdmf = at("renamed", write_xdmf)
 
 sys.exit(main(sys.argv[2:]))
 '''

@@ -17,7 +17,7 @@ from pathlib import Path
 import tomli_w
 from helpers import attributes_but_run_id, checkpoint_attributes, finish, start_run, wait_for_checkpoint_after
 
-from jdem.io import differing_datasets, open_run
+from jdem.runs.run_file import differing_datasets, open_run
 
 STEPS_PER_CHUNK = 1000
 CHECKPOINT_CHUNKS = 10

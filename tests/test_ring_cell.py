@@ -10,9 +10,9 @@ import pytest
 
 import jdem  # noqa: F401
 from jdem.config import from_mapping
-from jdem.engine import initialize, run_chunk
+from jdem.simulate.engine import initialize, run_chunk
 from jdem.errors import ConfigError
-from jdem.ring_cell import RingGeometry, lattice_in_sector, wall_particles
+from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, wall_particles
 from jdem.scenarios.ring_cell import RingRunConfig, _particles, _system, expected_filling_height_m, make_cell, particles_for_height
 
 TINY = {

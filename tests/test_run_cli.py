@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import tomli_w
 
-from jdem import driver
-from jdem.checkpoint import read_checkpoint_file
+from jdem.runs import driver
+from jdem.runs.checkpoint import read_checkpoint_file
 from jdem.cli import main
-from jdem.driver import _state_template
-from jdem.io import differing_datasets, open_run
+from jdem.runs.driver import _state_template
+from jdem.runs.run_file import differing_datasets, open_run
 from jdem.pytree import replace
 from jdem.scenarios import build_scenario, parse_config
 

@@ -19,10 +19,10 @@ import h5py
 import pytest
 import tomli_w
 
-from jdem import driver
-from jdem.checkpoint import read_checkpoint_file
+from jdem.runs import driver
+from jdem.runs.checkpoint import read_checkpoint_file
 from jdem.cli import main
-from jdem.io import differing_datasets, open_run
+from jdem.runs.run_file import differing_datasets, open_run
 
 TIME_STEP_S = 4e-6
 CONFIG = {

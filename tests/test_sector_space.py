@@ -23,7 +23,7 @@ through the seam, by a further −Φ. So after every chunk of 500 steps
 
 to round-off: positions to 1e-12 of their scale, the rest to 1e-9 of their
 largest value (measured: ≤ 6e-15 and ≤ 7e-11). Before the fix in
-`jdem.engine._wrap` (wall springs were not rotated when a sphere wrapped) the
+`jdem.simulate.engine._wrap` (wall springs were not rotated when a sphere wrapped) the
 bottom sphere's wall spring kept pointing in its pre-wrap direction and every
 quantity differed at order one after its crossing.
 """
@@ -37,9 +37,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from engine_helpers import DENSITY_KG_PER_M3, GRAVITY_M_PER_S2, LawParameters, Scene, contact_history_dict, make_scene
-from jdem.engine import SimulationState, run_chunk
-from jdem.space import PeriodicSector, rotation_about_z
-from jdem.walls import PlaneWall
+from jdem.simulate.engine import SimulationState, run_chunk
+from jdem.simulate.space import PeriodicSector, rotation_about_z
+from jdem.simulate.walls import PlaneWall
 
 SECTOR_RAD = 0.5 * math.pi
 INTERIOR_TURN_RAD = -0.25 * math.pi  # θ: the seam configuration rotated into the middle of the sector

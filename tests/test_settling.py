@@ -14,7 +14,7 @@ free-fall scale sqrt(g a0) ≈ 0.1 m/s). Chunks of 2,500 steps run until then,
 at most 40 chunks (0.74 s of simulated time); it takes about 0.2 s.
 
 At rest the wall's force, re-evaluated from the state with
-`jdem.engine.wall_forces` (dt = 0, so the history is not advanced), must equal
+`jdem.simulate.engine.wall_forces` (dt = 0, so the history is not advanced), must equal
 the bed's weight Σ m g within 1 %.
 
 Measured: at rest after 11 chunks (27,500 steps, 0.21 s), kinetic energy
@@ -29,9 +29,9 @@ import numpy as np
 import pytest
 
 from engine_helpers import GRAVITY_M_PER_S2, MEAN_RADIUS_M, LawParameters, make_scene, polydisperse_radii_m, random_packing_m
-from jdem.engine import run_chunk, wall_forces
-from jdem.space import PeriodicBox
-from jdem.walls import PlaneWall
+from jdem.simulate.engine import run_chunk, wall_forces
+from jdem.simulate.space import PeriodicBox
+from jdem.simulate.walls import PlaneWall
 
 COUNT = 200
 WIDTH_M = 10e-3

@@ -3,7 +3,7 @@
 Two equal spheres (or a sphere and a flat wall) start touching (δ = 0) with
 relative speed v_rel at an impact angle to the line of centres. The run is
 configured through the same typed config as everything else
-(`jdem.collision.CollisionConfig`), so the allowed ranges and the error
+(`jdem.scenarios.collision.CollisionConfig`), so the allowed ranges and the error
 messages are the config's; an error names the option, the config key and the
 allowed range, and nothing is written.
 
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from jdem.collision import (
+from jdem.scenarios.collision import (
     CollisionConfig,
     CollisionRecord,
     CollisionSummary,

@@ -30,8 +30,8 @@ import numpy as np
 from jdem.cli.collide import check_output_path
 from jdem.cli.snapshot import check_time_in_run, parse_floats, ring_run, run_time_range
 from jdem.errors import ConfigError
-from jdem.io import RunFile, Snapshot, open_run
-from jdem.space import Space
+from jdem.runs.run_file import RunFile, Snapshot, open_run
+from jdem.simulate.space import Space
 
 DEFAULT_SLICE_THICKNESS_M = 2e-3
 MILLIMETRES_PER_M = 1e3

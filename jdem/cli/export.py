@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 from jdem.errors import ConfigError
-from jdem.io import write_xdmf, xdmf_path
+from jdem.runs.run_file import write_xdmf, xdmf_path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -5,7 +5,7 @@ run's end) over the sector and over time (spec section 8, paper Sect. 3.2;
 docs/averaging.md): ν, C, mean overlap and force, the mean flow, γ̇ of Eq. 4
 and the shear-plane angle, the stress tensor (contact normal, contact
 tangential and kinetic parts and their sum), p, |τ|, q and σ_D. The snapshots
-are streamed one at a time (`jdem.coarse_graining.frame_sums`, added with
+are streamed one at a time (`jdem.analysis.coarse_graining.frame_sums`, added with
 `combine`), so memory does not grow with the window.
 
 Grid: bins uniform in r over the cell, Ri ≤ r ≤ Ro, and in z from the bottom
@@ -18,7 +18,7 @@ plain bin average). The wall correction uses the analytic walls r = Ri, r = Ro
 and z = 0; the free surface is not corrected. Sector angle and cell dimensions
 come from the config recorded in the run file.
 
-Output: fields.h5 (`jdem.fields_io`, schema in docs/averaging.md). Errors (a
+Output: fields.h5 (`jdem.runs.fields_file`, schema in docs/averaging.md). Errors (a
 missing or corrupt file, a run that is not a ring-cell run, a window with no
 snapshots, bad grid or kernel options, an existing output without `--force`)
 are one line on stderr and exit code 2, and nothing is written.
@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from jdem.cli.collide import check_output_path
 from jdem.cli.snapshot import TIME_TOLERANCE_S, RingRun, ring_run, run_time_range
-from jdem.coarse_graining import (
+from jdem.analysis.coarse_graining import (
     KERNEL_SHAPES,
     BinSums,
     CellBounds,
@@ -51,10 +51,10 @@ from jdem.coarse_graining import (
     make_frame,
 )
 from jdem.errors import ConfigError
-from jdem.fields_io import AveragingSetup, write_fields
-from jdem.io import RunFile, open_run
-from jdem.locus import PAPER_MIN_STRAIN_RATE_PER_S
-from jdem.space import Space
+from jdem.runs.fields_file import AveragingSetup, write_fields
+from jdem.runs.run_file import RunFile, open_run
+from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
+from jdem.simulate.space import Space
 
 MILLIMETRES_PER_M = 1e3
 INCLUDE_TANGENTIAL = True  # the library's default: stress_Pa includes the (small) tangential contact stress

@@ -7,9 +7,9 @@ occupied bins with a valid strain rate γ̇ ≥ γ̇_c, where γ̇_c is
 window, t_av the time between the first and the last snapshot averaged); or with
 `--scaled-paper-threshold` the paper's 0.08 1/s scaled by the wall speed at the
 split, f_o Rs / (0.01 1/s · 85 mm), from the run's config (for reduced or faster
-cells; `jdem.locus.scaled_min_strain_rate_per_s`).
+cells; `jdem.analysis.locus.scaled_min_strain_rate_per_s`).
 
-Fits (`jdem.locus`, least squares, standard errors from the covariance, rms
+Fits (`jdem.analysis.locus`, least squares, standard errors from the covariance, rms
 residual):
 - Eq. 5, |τ| = μ* p + c2 (p/p_f)², with p_f = `--pressure-scale` (default
   200 N/m²), or with `--free-pressure-scale` the saturating form
@@ -20,7 +20,7 @@ residual):
   from k1/k2 and kc/k2 (default: the run's config, recorded in the fields file);
 - with `--fixed-friction MU`, the paper's two regimes at μ* = MU (the paper's 0.15):
   c2 of |τ| − μ* p = c2 (p/p_f)² on p < p_f and c = χ_f c_f, the mean of |τ| − μ* p,
-  on p ≥ p_f (`jdem.locus.fit_at_fixed_friction`).
+  on p ≥ p_f (`jdem.analysis.locus.fit_at_fixed_friction`).
 A fit with too few points is reported as such and left out.
 
 Output: the counts and fits on stdout; `--out` CSV, one row per bin on the
@@ -40,10 +40,10 @@ from pathlib import Path
 
 from jdem.cli.collide import check_output_path
 from jdem.cli.snapshot import recorded_config
-from jdem.coarse_graining import ToroidalFields
+from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.errors import ConfigError
-from jdem.fields_io import StoredFields, read_fields
-from jdem.locus import (
+from jdem.runs.fields_file import StoredFields, read_fields
+from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
     CohesiveLocusFit,

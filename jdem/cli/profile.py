@@ -8,10 +8,10 @@ snapshots from `--from` (default half the run's last time) on are binned by r
 averages v_φ/(Ω_o r) (each particle normalised by its own r; Ω_o from the run's
 recorded config). The fit v_φ/(Ω_o r) ≈ ½ + ½ erf((r − R_c)/W) gives the band
 centre R_c(z) and width W(z) with their standard errors and the rms residual
-(`jdem.band_profile`). The last line compares R_c at the top slice with the
+(`jdem.analysis.band_profile`). The last line compares R_c at the top slice with the
 Fenistein–van Hecke surface position Rs (1 − (H/Rs)^{5/2}) for the measured H
 (H is the median column top of the free particles, averaged over the snapshots
-used, `jdem.ring_cell.surface_height_m`).
+used, `jdem.scenarios.ring_geometry.surface_height_m`).
 
 `--out` CSV: one row per height and radial bin, columns `CSV_COLUMNS` (SI
 units, as their names say; `nan` where a bin is empty or a fit failed; the fit
@@ -38,11 +38,11 @@ import numpy as np
 from jdem.cli.collide import check_output_path
 from jdem.cli.snapshot import RingRun, check_time_in_run, parse_floats, ring_run, run_time_range
 from jdem.errors import ConfigError
-from jdem.io import RunFile, open_run
-from jdem.ring_cell import surface_height_m
+from jdem.runs.run_file import RunFile, open_run
+from jdem.scenarios.ring_geometry import surface_height_m
 
-if TYPE_CHECKING:  # jdem.band_profile imports scipy: the handler imports it, not every `jdem` command
-    from jdem.band_profile import ErrorFunctionFit, SliceProfiles
+if TYPE_CHECKING:  # jdem.analysis.band_profile imports scipy: the handler imports it, not every `jdem` command
+    from jdem.analysis.band_profile import ErrorFunctionFit, SliceProfiles
 
 DEFAULT_HEIGHT_COUNT = 5
 CSV_COLUMNS = (
@@ -162,7 +162,7 @@ def _millimetres(value_m: float) -> str:
 
 def fit_and_print(profiles: SliceProfiles) -> list[ErrorFunctionFit | None]:
     """Fit each slice's profile and print the table of R_c, W and the rms residual; None where a fit failed."""
-    from jdem.band_profile import BandFitError, fit_error_function
+    from jdem.analysis.band_profile import BandFitError, fit_error_function
 
     print(f"{'z (mm)':>8} {'samples':>8} {'R_c (mm)':>16} {'W (mm)':>16} {'rms':>7}")
     fits: list[ErrorFunctionFit | None] = []
@@ -186,7 +186,7 @@ def handle(args: argparse.Namespace) -> int:
     for flag, path, suffix in (("--out", args.out, ".csv"), ("--plot", args.plot, ".png")):
         if path is not None:
             check_output_path(flag, path, args.force, suffix)
-    from jdem.band_profile import fenistein_van_hecke_surface_centre, slice_profiles  # imports scipy
+    from jdem.analysis.band_profile import fenistein_van_hecke_surface_centre, slice_profiles  # imports scipy
 
     with open_run(args.run) as run:
         cell = ring_run(run)

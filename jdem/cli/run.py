@@ -1,4 +1,4 @@
-"""`jdem run CONFIG.toml --out run.h5`: run a scenario from a TOML config (see `jdem.driver`).
+"""`jdem run CONFIG.toml --out run.h5`: run a scenario from a TOML config (see `jdem.runs.driver`).
 
 Options beyond the config file:
 - `--set KEY=VALUE` (repeatable) overrides one config key, e.g.
@@ -10,11 +10,11 @@ Options beyond the config file:
 - `--resume --until T` continues a run to the new end time T (s), also past its
   configured duration: the config may differ from the run's in `run.duration_s`
   only, and the result is bitwise the run configured with duration T from the
-  start (`jdem.driver.resume` with `extend`). The run file records the new duration.
+  start (`jdem.runs.driver.resume` with `extend`). The run file records the new duration.
 - `--estimate` prints the particle count, steps, particle-steps and the expected
   wall time at a rate measured on a short chunk of the run itself (for a ring
   cell whose filling is not cached, on the filling, whose cost is added), then
-  exits without writing anything (`jdem.driver.estimate`).
+  exits without writing anything (`jdem.runs.driver.estimate`).
 
 Exit codes: 0 completed (or already complete, or estimated), 2 invalid config,
 options or files (nothing written), 3 a runtime fault stopped the run (the last
@@ -32,7 +32,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from jdem import driver
+from jdem.runs import driver
 from jdem.config import load_toml
 from jdem.errors import ConfigError
 from jdem.scenarios import RunnableConfig, parse_config

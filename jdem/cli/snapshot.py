@@ -33,8 +33,8 @@ import numpy as np
 
 from jdem.cli.collide import check_output_path
 from jdem.errors import ConfigError
-from jdem.io import CorruptFileError, RunFile, Snapshot, open_run
-from jdem.ring_cell import RingGeometry
+from jdem.runs.run_file import CorruptFileError, RunFile, Snapshot, open_run
+from jdem.scenarios.ring_geometry import RingGeometry
 from jdem.scenarios import RunnableConfig, parse_config
 from jdem.scenarios.ring_cell import RingRunConfig, geometry_of
 
@@ -119,7 +119,7 @@ class TangentialRate:
 
 def tangential_rate(run: RunFile, cell: RingRun, index: int, later: Snapshot, average_over_s: float | None) -> TangentialRate:
     """The displacement rate over `average_over_s` before snapshot `index` (`later`), or its velocity (module doc)."""
-    from jdem.band_profile import tangential_displacement_rate_m_per_s, tangential_velocity_m_per_s  # imports scipy
+    from jdem.analysis.band_profile import tangential_displacement_rate_m_per_s, tangential_velocity_m_per_s  # imports scipy
 
     sector = cell.geometry.sector_angle_rad
     rotation = cell.rotation_rad_per_s

@@ -2,7 +2,7 @@
 
 All functions take batches of contacts (leading axes `...`) and are pure.
 The separation vector is supplied by the caller, so that periodic images and
-rotated sector images are handled by the space (`jdem.space`), not here.
+rotated sector images are handled by the space (`jdem.simulate.space`), not here.
 """
 
 from __future__ import annotations

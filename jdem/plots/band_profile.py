@@ -19,8 +19,8 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from jdem.band_profile import ErrorFunctionFit, SliceProfiles
-from jdem.ring_cell import RingGeometry
+from jdem.analysis.band_profile import ErrorFunctionFit, SliceProfiles
+from jdem.scenarios.ring_geometry import RingGeometry
 
 MILLIMETRES_PER_M = 1e3
 CURVE_POINTS = 300

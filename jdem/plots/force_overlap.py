@@ -20,7 +20,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from jdem.collision import CollisionRecord
+from jdem.scenarios.collision import CollisionRecord
 from jdem.contact.law import ContactLaw
 
 MICROMETRES_PER_M = 1e6

@@ -18,7 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm, Normalize
 from matplotlib.figure import Figure
 
-from jdem.locus import (
+from jdem.analysis.locus import (
     PAPER_PRESSURE_SCALE_PA,
     CohesiveLocusFit,
     LocusPoints,

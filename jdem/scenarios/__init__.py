@@ -5,7 +5,7 @@ A scenario module provides a top-level config dataclass (with the sections
 a `build(config) -> Scenario`. The top-level key `scenario` of a config file
 picks one (default ``"box"``); `parse_config` validates the file against that
 scenario's schema and `build_scenario` builds it. The general driver
-(`jdem.driver`) only sees a `Scenario`.
+(`jdem.runs.driver`) only sees a `Scenario`.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import numpy as np
 
 from jdem.config import ContactConfig, ParticlesConfig, from_mapping
 from jdem.contact.law import ContactLaw
-from jdem.engine import System
+from jdem.simulate.engine import System
 from jdem.errors import ConfigError
-from jdem.particles import Particles
-from jdem.run_config import ContactListConfig, RunConfig, RunSchedule
+from jdem.simulate.particles import Particles
+from jdem.scenarios.run_config import ContactListConfig, RunConfig, RunSchedule
 
 
 class RunnableConfig(Protocol):

@@ -4,13 +4,13 @@ The box spans [0, size] (m) along x, y, z. Each axis is periodic or not; any
 face of a non-periodic axis may carry a plane wall (`walls`, faces named
 "x-", "x+", "y-", "y+", "z-", "z+"; "z-" is the bottom). Free particles with
 radii drawn from `[particles]` start on a loose jittered lattice filling the
-box from the bottom (`jdem.packing.loose_lattice`) and fall under gravity.
+box from the bottom (`jdem.scenarios.packing.loose_lattice`) and fall under gravity.
 
 A particle has escaped (a runtime fault) when its centre is outside the box
 along a non-periodic axis.
 
 Config sections: `[box]` (`BoxConfig`), `[run]`, `[contact_list]`
-(`jdem.run_config`), `[particles]`, `[contact]` (`jdem.config`).
+(`jdem.scenarios.run_config`), `[particles]`, `[contact]` (`jdem.config`).
 """
 
 from __future__ import annotations
@@ -21,14 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jdem.config import ContactConfig, ParticlesConfig, param
-from jdem.engine import System
+from jdem.simulate.engine import System
 from jdem.errors import ConfigError
-from jdem.packing import loose_lattice
-from jdem.particles import make_particles, sample_radii_m
-from jdem.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
+from jdem.scenarios.packing import loose_lattice
+from jdem.simulate.particles import make_particles, sample_radii_m
+from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
 from jdem.scenarios import Scenario
-from jdem.space import PeriodicBox
-from jdem.walls import PlaneWall
+from jdem.simulate.space import PeriodicBox
+from jdem.simulate.walls import PlaneWall
 
 FACES = ("x-", "x+", "y-", "y+", "z-", "z+")
 AXES = "xyz"

@@ -15,7 +15,7 @@ multiplies g, so that a cell scaled by s with gravity_scale = 1/s keeps the
 full cell's pressure range (p ~ ρ ν g H).
 
 Building the scenario fills the cell: free particles start on a loose
-lattice (`jdem.ring_cell.lattice_in_sector`) and settle under gravity with the
+lattice (`jdem.scenarios.ring_geometry.lattice_in_sector`) and settle under gravity with the
 walls at rest (`fill`), until the kinetic energy per free particle is below
 `[filling] rest_energy_over_mgd` m g d̄ or `max_duration_s` has passed. The
 settled packing is cached (`[filling] file`, by default in
@@ -39,13 +39,13 @@ import tomli_w
 from tqdm import tqdm
 
 from jdem.config import ContactConfig, ParticlesConfig, param, to_mapping
-from jdem.engine import System, initialize, run_chunk
+from jdem.simulate.engine import System, initialize, run_chunk
 from jdem.errors import ConfigError
-from jdem.particles import Particles, make_particles, sample_radii_m
-from jdem.ring_cell import RingGeometry, lattice_in_sector, surface_height_m, wall_particles
-from jdem.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
+from jdem.simulate.particles import Particles, make_particles, sample_radii_m
+from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, surface_height_m, wall_particles
+from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
 from jdem.scenarios import Scenario
-from jdem.space import PeriodicSector
+from jdem.simulate.space import PeriodicSector
 
 PAPER_INNER_RADIUS_M = 14.67e-3
 PAPER_SPLIT_RADIUS_M = 85e-3

@@ -14,7 +14,7 @@ apart than the skin).
 
 Fixed capacity: `pair_capacity` pair slots and `cell_capacity` particles per
 cell. A build that needs more sets `overflow` (sticky) and records what it
-needed; the host grows the capacities and redoes the chunk (`jdem.engine`).
+needed; the host grows the capacities and redoes the chunk (`jdem.simulate.engine`).
 Empty slots hold the sentinel pair (N, N) and key N².
 """
 
@@ -31,7 +31,7 @@ from jax import Array
 from jdem.contact.history import ContactHistory
 from jdem.pytree import pytree_dataclass, replace
 from jdem.safe_math import safe_norm
-from jdem.space import Space
+from jdem.simulate.space import Space
 
 
 @dataclasses.dataclass(frozen=True)

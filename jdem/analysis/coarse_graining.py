@@ -91,7 +91,7 @@ from jax.scipy.special import ndtr
 
 from jdem.pytree import pytree_dataclass, static_field
 from jdem.safe_math import safe_divide, safe_norm
-from jdem.space import Space
+from jdem.simulate.space import Space
 
 KernelShape = Literal["bin", "gaussian"]
 KERNEL_SHAPES: tuple[str, ...] = ("bin", "gaussian")
@@ -566,7 +566,7 @@ def frame_sums(
         frame: one snapshot (no leading axis).
         grains: the particles' radii, masses and free mask.
         grid, kernel: the bins and the kernel.
-        space: the run's `jdem.space` space; only `space.image` is used (seam contacts).
+        space: the run's `jdem.simulate.space` space; only `space.image` is used (seam contacts).
         chunk_size: particles per kernel-sum chunk (memory ~ chunk_size · Nz · 40 floats).
     """
     packed, layout = _pack(_particle_quantities(grains, frame) | _contact_quantities(space, grains, frame))

@@ -6,7 +6,7 @@ time step, contact-list sizes); `SimulationState` is everything that evolves
 contact law and the `Particles` are passed as arguments, so both can be
 differentiated or batched with `vmap`.
 
-One step (see `jdem.integrator`): half kick, drift, then in the force
+One step (see `jdem.simulate.integrator`): half kick, drift, then in the force
 evaluation: fixed particles take their prescribed kinematics, particles wrap
 into the primary cell (sector images rotate v, ω, a, α and the tangential
 springs of their contacts), the contact list is rebuilt if the skin is used
@@ -31,13 +31,13 @@ from jax import Array
 from jdem.contact.geometry import contact_torque, sphere_sphere_kinematics, sphere_wall_kinematics
 from jdem.contact.history import ContactHistory, ContactKinematics
 from jdem.contact.law import ContactLaw
-from jdem.contact_list import ContactList, ContactListSpec, build, clear_overflow, maybe_rebuild
+from jdem.simulate.contact_list import ContactList, ContactListSpec, build, clear_overflow, maybe_rebuild
 from jdem.errors import SimulationError
-from jdem.integrator import Motion, velocity_verlet_step
-from jdem.particles import Particles
+from jdem.simulate.integrator import Motion, velocity_verlet_step
+from jdem.simulate.particles import Particles
 from jdem.pytree import pytree_dataclass, replace
-from jdem.space import Space
-from jdem.walls import Wall
+from jdem.simulate.space import Space
+from jdem.simulate.walls import Wall
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +45,7 @@ class System:
     """Static description of a simulation (hashable; a change recompiles).
 
     Attributes:
-        space: `jdem.space` space.
+        space: `jdem.simulate.space` space.
         walls: analytic walls, each with its own contact history.
         gravity_m_per_s2: gravitational acceleration vector (m/s²).
         time_step_s: dt (s).
@@ -418,7 +418,7 @@ def make_step(
 
     `batch_axis_name`: for a step traced under `jax.vmap(..., axis_name=batch_axis_name)` (a batch of
     parameter sets or states): the contact-list rebuild is then decided for the whole batch
-    (`jdem.contact_list.maybe_rebuild`). A plain vmap without it works but rebuilds at every step.
+    (`jdem.simulate.contact_list.maybe_rebuild`). A plain vmap without it works but rebuilds at every step.
     """
     dt = system.time_step_s
     space, spec = system.space, system.contact_list

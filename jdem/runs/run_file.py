@@ -63,7 +63,7 @@ import numpy as np
 from jdem.errors import ConfigError
 
 if TYPE_CHECKING:  # the reader needs h5py and numpy only, not JAX
-    from jdem.engine import ContactNetwork
+    from jdem.simulate.engine import ContactNetwork
 
 FORMAT = "jdem-run"
 SCHEMA_VERSION = 2

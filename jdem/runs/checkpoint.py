@@ -34,11 +34,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jdem.contact_list import ContactListSpec
-from jdem.engine import SimulationState
+from jdem.simulate.contact_list import ContactListSpec
+from jdem.simulate.engine import SimulationState
 from jdem.errors import ConfigError
-from jdem.io import CorruptFileError, check_schema, open_h5, read_all, replace_atomically, temporary_path
-from jdem.particles import Particles
+from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all, replace_atomically, temporary_path
+from jdem.simulate.particles import Particles
 
 FORMAT = "jdem-checkpoint"
 SCHEMA_VERSION = 1

@@ -29,8 +29,8 @@ import math
 import numpy as np
 
 from jdem.errors import ConfigError
-from jdem.space import PeriodicSector
-from jdem.walls import CylinderWall, PlaneWall
+from jdem.simulate.space import PeriodicSector
+from jdem.simulate.walls import CylinderWall, PlaneWall
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,9 +24,9 @@ import dataclasses
 import math
 
 from jdem.config import ContactConfig, ParticlesConfig, param
-from jdem.contact_list import ContactListSpec
+from jdem.simulate.contact_list import ContactListSpec
 from jdem.errors import ConfigError
-from jdem.timestep import DEFAULT_STEPS_PER_COLLISION, check_time_step
+from jdem.contact.timestep import DEFAULT_STEPS_PER_COLLISION, check_time_step
 
 PRECISIONS = ("float64", "float32")
 DEFAULT_SKIN_OVER_MEAN_RADIUS = 0.2

@@ -12,7 +12,7 @@ import numpy as np
 from jax import Array
 
 from jdem.pytree import pytree_dataclass
-from jdem.space import rotation_about_z
+from jdem.simulate.space import rotation_about_z
 
 
 @pytree_dataclass

@@ -25,9 +25,9 @@ from jdem.contact.geometry import contact_torque, sphere_sphere_kinematics, sphe
 from jdem.contact.history import ContactHistory, NormalBranch
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
-from jdem.integrator import Motion, velocity_verlet_step
+from jdem.simulate.integrator import Motion, velocity_verlet_step
 from jdem.pytree import pytree_dataclass, replace
-from jdem.timestep import DEFAULT_STEPS_PER_COLLISION, check_time_step, sphere_mass_kg
+from jdem.contact.timestep import DEFAULT_STEPS_PER_COLLISION, check_time_step, sphere_mass_kg
 
 
 MAX_COLLISION_STEPS = 1_000_000  # a collision record of this many steps takes about 100 MB

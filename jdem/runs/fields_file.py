@@ -14,7 +14,7 @@ Schema (version 1; the table with units and meanings is in docs/averaging.md,
     /grid/radial_edges_m  (Nr + 1,)      m
     /grid/height_edges_m  (Nz + 1,)      m
     /grid/volume_m3       (Nr, Nz)       m³   bin volumes Φ r_b Δr Δz
-    /fields/<name>        every field of `jdem.coarse_graining.ToroidalFields`, under its own
+    /fields/<name>        every field of `jdem.analysis.coarse_graining.ToroidalFields`, under its own
                           name, shapes (Nr,), (Nz,), (), (Nr, Nz), (Nr, Nz, 3) or (Nr, Nz, 3, 3)
                           in (r, φ, z), with its `units` attribute (`FIELD_UNITS`)
 
@@ -22,7 +22,7 @@ Every dataset has the Fletcher-32 checksum filter. The file is written under a
 temporary name and renamed into place. This module imports h5py and numpy
 only (not JAX), so reading is fast and works where JAX is not installed:
 
-    from jdem.fields_io import read_fields
+    from jdem.runs.fields_file import read_fields
     stored = read_fields("fields.h5")
     pressure = stored.arrays["pressure_Pa"]          # (Nr, Nz), Pa
 """
@@ -37,10 +37,10 @@ import h5py
 import numpy as np
 
 from jdem import __version__
-from jdem.io import CorruptFileError, check_schema, open_h5, replace_atomically, temporary_path
+from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, replace_atomically, temporary_path
 
 if TYPE_CHECKING:
-    from jdem.coarse_graining import ToroidalFields
+    from jdem.analysis.coarse_graining import ToroidalFields
 
 FORMAT = "jdem-fields"
 SCHEMA_VERSION = 1
@@ -186,7 +186,7 @@ def _attribute(value: object) -> object:
 
 
 def read_fields(path: str | Path) -> StoredFields:
-    """Read a fields file; raises `jdem.io.CorruptFileError` (a `ConfigError`) if it is missing, corrupt or not one."""
+    """Read a fields file; raises `jdem.runs.run_file.CorruptFileError` (a `ConfigError`) if it is missing, corrupt or not one."""
     path = Path(path)
     handle, _ = open_h5(path)
     with handle:

@@ -8,7 +8,7 @@ A space is a frozen, hashable dataclass (static under `jit`) with methods:
   about z (identity except in `PeriodicSector`); used for j's velocity, angular velocity and
   force when j is seen through a rotated image, and for wrapping;
 - `wrap(position) -> (position, turns)`: maps positions back into the primary cell;
-- `cell_grid(cutoff_m)`: the contact list's cell grid (`jdem.cells`), cached per cutoff.
+- `cell_grid(cutoff_m)`: the contact list's cell grid (`jdem.simulate.cells`), cached per cutoff.
 
 Three spaces: `FreeSpace` (open, bounded only for binning), `PeriodicBox` (periodic along
 chosen axes), `PeriodicSector` (a wedge 0 ≤ φ < angle about the z axis, periodic in φ: a
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jdem.cells import RegularGrid, SectorGrid
+from jdem.simulate.cells import RegularGrid, SectorGrid
 
 
 def _no_turns(position: Array) -> Array:

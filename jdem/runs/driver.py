@@ -1,12 +1,12 @@
 """The general run driver behind `jdem run`: chunks, snapshots, checkpoints, resume, interrupts, faults.
 
 A run is a `Scenario` (`jdem.scenarios`) advanced chunk by chunk with
-`jdem.engine.run_chunk` (which grows the contact list and redoes a chunk on
+`jdem.simulate.engine.run_chunk` (which grows the contact list and redoes a chunk on
 overflow). Its outputs, beside `--out run.h5`:
 
-- `run.h5`: the trajectory (`jdem.io`), snapshot 0 at t = 0, then one after
+- `run.h5`: the trajectory (`jdem.runs.run_file`), snapshot 0 at t = 0, then one after
   every `snapshot_every_chunks` chunks and after the last;
-- `run.checkpoint.h5`: the latest checkpoint (`jdem.checkpoint`), written at
+- `run.checkpoint.h5`: the latest checkpoint (`jdem.runs.checkpoint`), written at
   the start, after every `checkpoint_every_chunks` chunks, whenever
   `checkpoint_interval_wall_s` of wall-clock time have passed, on SIGINT or
   SIGTERM, and at the end;
@@ -63,9 +63,9 @@ import tomli_w
 from tqdm import tqdm
 
 import jdem
-from jdem.checkpoint import Checkpoint, RunProgress, checkpoint_path, load_checkpoint, save_checkpoint
+from jdem.runs.checkpoint import Checkpoint, RunProgress, checkpoint_path, load_checkpoint, save_checkpoint
 from jdem.config import to_mapping
-from jdem.engine import (
+from jdem.simulate.engine import (
     ChunkDiagnostics,
     ContactNetwork,
     SimulationState,
@@ -76,7 +76,7 @@ from jdem.engine import (
     run_chunk,
 )
 from jdem.errors import ConfigError, SimulationError
-from jdem.io import (
+from jdem.runs.run_file import (
     LIBVER,
     Contacts,
     RunHeader,
@@ -90,8 +90,8 @@ from jdem.io import (
     write_xdmf,
     xdmf_path,
 )
-from jdem.particles import Particles
-from jdem.run_config import RunSchedule, make_schedule, resolve_time_step
+from jdem.simulate.particles import Particles
+from jdem.scenarios.run_config import RunSchedule, make_schedule, resolve_time_step
 from jdem.scenarios import RunnableConfig, Scenario, build_scenario
 
 Log = Callable[[str], None]

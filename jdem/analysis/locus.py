@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jdem.coarse_graining import ToroidalFields
+from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.pytree import pytree_dataclass, static_field
 
 PAPER_PRESSURE_SCALE_PA = 200.0  # p_f of Eq. 5
