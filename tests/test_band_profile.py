@@ -31,7 +31,7 @@ from jdem.analysis.band_profile import (
     tangential_velocity_m_per_s,
 )
 from jdem.cli import main
-from jdem.cli.profile import CSV_COLUMNS
+from jdem.runs.csv_files import PROFILE_CSV_COLUMNS
 
 SNAPSHOT_TIMES_S = np.linspace(0.0, 1.0, 11)
 
@@ -145,7 +145,7 @@ def test_profile_recovers_the_band_of_a_synthetic_run_and_writes_csv_and_plot(sy
     assert code == 0, printed
     with out.open() as stream:
         rows = list(csv.DictReader(stream))
-    assert len(rows) == 3 * 15 and list(rows[0]) == list(CSV_COLUMNS)
+    assert len(rows) == 3 * 15 and list(rows[0]) == list(PROFILE_CSV_COLUMNS)
     fits = read_fits(out)
     for height in heights:
         fit = fits[height]

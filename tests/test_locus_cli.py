@@ -19,7 +19,7 @@ import pytest
 from contact_runs import ADHESIVE_TABLE
 
 from jdem.cli import EXIT_CONFIG_ERROR, main
-from jdem.cli.locus import CSV_COLUMNS
+from jdem.runs.csv_files import LOCUS_CSV_COLUMNS
 from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.runs.driver import canonical_config_toml
 from jdem.runs.fields_file import AveragingSetup, write_fields
@@ -102,7 +102,7 @@ def test_the_locus_csv_fits_and_plot(fields_file: Path, tmp_path: Path, capsys) 
     assert main(["locus", str(fields_file), "--out", str(out), "--plot", str(plot), "--paper-curves"]) == 0
     printed = capsys.readouterr().out
     expected = expected_rows(0.08)
-    assert [name for name, _ in CSV_COLUMNS] == ["pressure_Pa", "shear_stress_Pa", "strain_rate_per_s", "r_m", "z_m", "volume_fraction", "coordination"]
+    assert [name for name, _ in LOCUS_CSV_COLUMNS] == ["pressure_Pa", "shear_stress_Pa", "strain_rate_per_s", "r_m", "z_m", "volume_fraction", "coordination"]
     np.testing.assert_allclose(read_rows(out), expected, rtol=1e-8)
     assert expected.shape[0] == 16  # rates 0.01 + 0.49 k/19 >= 0.08 from k = 3 on, less the empty bin (k = 19)
     assert "16 of 18 bins qualified (occupied, with a valid strain rate; 20 bins in all) at strain rate >= 0.08 1/s" in printed

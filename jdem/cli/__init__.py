@@ -3,7 +3,10 @@
 Each subcommand module defines `register(subparsers)` (adds its parser and
 sets `handler`) and a handler `(args) -> int`. `main` turns a `ConfigError`
 into a one-line message on stderr and exit code 2, and a `SimulationError`
-into a message and exit code 3.
+into a message and exit code 3. Code shared by several subcommands is library
+code in `jdem.runs` (reading runs back, output paths, CSV files) or, for pure
+command-line parsing, `jdem.cli.options`: a subcommand module never imports
+another.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from jdem.errors import ConfigError, SimulationError
 
 EXIT_CONFIG_ERROR = 2
 EXIT_SIMULATION_ERROR = 3
+EXIT_INTERRUPTED = 130  # `jdem run` (and `jdem demo`) stopped by SIGINT/SIGTERM with a checkpoint
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,7 +10,7 @@ allowed range, and nothing is written.
 Output:
 - stdout: δ_max reached, coefficient of restitution (−v_n,out/v_n,in), contact
   duration and whether the pair separated;
-- `--out` CSV, columns time_s, overlap_m, normal_force_N, tangential_force_N
+- `--out` CSV (`jdem.runs.csv_files`), columns time_s, overlap_m, normal_force_N, tangential_force_N
   (|f_t|), branch (loading, unloading, limit, adhesive, no_contact): every
   step from the first one up to and including the first step after the
   particles separated (every simulated step if they did not separate);
@@ -22,27 +22,17 @@ Output:
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import typing
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from jdem.scenarios.collision import (
-    CollisionConfig,
-    CollisionRecord,
-    CollisionSummary,
-    branch_names,
-    simulate_collision,
-    summarize,
-)
 from jdem.config import describe_range, from_mapping
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
-
-CSV_COLUMNS = ("time_s", "overlap_m", "normal_force_N", "tangential_force_N", "branch")
+from jdem.runs.csv_files import write_collision_csv
+from jdem.runs.paths import check_output_path
+from jdem.scenarios.collision import CollisionConfig, CollisionSummary, simulate_collision, summarize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,39 +151,6 @@ def build_config(args: argparse.Namespace) -> CollisionConfig:
         raise ConfigError(option.flag, error.value, error.allowed, message) from None
 
 
-def check_output_path(flag: str, path: Path, overwrite: bool, suffix: str) -> None:
-    """Raise `ConfigError` unless `path` can be written: right suffix, existing folder, no file unless `overwrite`."""
-    if path.suffix.lower() != suffix:
-        raise ConfigError(flag, str(path), f"a file name ending in {suffix}")
-    if not path.parent.is_dir():
-        raise ConfigError(flag, str(path), "a file in an existing directory")
-    if path.exists() and not overwrite:
-        raise ConfigError(flag, str(path), "a file that does not exist yet (or pass --force to overwrite)")
-
-
-def rows_to_write(overlap_m: np.ndarray) -> int:
-    """Rows from the first step up to the first step after the last contact (all if still in contact).
-
-    `overlap_m` is the per-step overlap (m), shape (steps,).
-    """
-    touching = np.flatnonzero(overlap_m > 0.0)
-    return overlap_m.size if touching.size == 0 else min(int(touching[-1]) + 2, overlap_m.size)
-
-
-def write_csv(path: Path, record: CollisionRecord) -> int:
-    """Write the collision record as CSV (columns `CSV_COLUMNS`); returns the number of data rows."""
-    overlap = np.asarray(record.overlap_m)
-    rows = rows_to_write(overlap)
-    columns = [np.asarray(getattr(record, name))[:rows] for name in CSV_COLUMNS[:-1]]
-    branches = branch_names(np.asarray(record.branch)[:rows])
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(CSV_COLUMNS)
-        for values, branch in zip(zip(*columns), branches):
-            writer.writerow([f"{value:.12e}" for value in values] + [branch])
-    return rows
-
-
 def report(config: CollisionConfig, law: ContactLaw, summary: CollisionSummary) -> str:
     """The lines `jdem collide` prints."""
     contact = config.contact
@@ -236,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
     law = config.contact.law()
     _, record = simulate_collision(law, config)
     summary = summarize(config, record)
-    rows = write_csv(out, record)
+    rows = write_collision_csv(out, record)
     print(report(config, law, summary))
     print(f"wrote {out} ({rows} rows)")
     if plot is not None:

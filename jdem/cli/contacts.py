@@ -27,9 +27,10 @@ from typing import Iterable
 
 import numpy as np
 
-from jdem.cli.collide import check_output_path
-from jdem.cli.snapshot import check_time_in_run, parse_floats, ring_run, run_time_range
+from jdem.cli.options import parse_floats
 from jdem.errors import ConfigError
+from jdem.runs.paths import check_output_path
+from jdem.runs.ring_run import check_time_in_run, ring_run, run_time_range
 from jdem.runs.run_file import RunFile, Snapshot, open_run
 from jdem.simulate.space import Space
 

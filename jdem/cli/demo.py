@@ -27,7 +27,8 @@ from pathlib import Path
 
 import tomli_w
 
-from jdem.cli.run import EXIT_INTERRUPTED, SET_EXAMPLE, parse_assignment, with_overrides
+from jdem.cli import EXIT_INTERRUPTED
+from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
 from jdem.config import load_toml
 from jdem.errors import ConfigError
 from jdem.scenarios import parse_config

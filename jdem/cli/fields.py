@@ -5,8 +5,9 @@ run's end) over the sector and over time (spec section 8, paper Sect. 3.2;
 docs/averaging.md): ν, C, mean overlap and force, the mean flow, γ̇ of Eq. 4
 and the shear-plane angle, the stress tensor (contact normal, contact
 tangential and kinetic parts and their sum), p, |τ|, q and σ_D. The snapshots
-are streamed one at a time (`jdem.analysis.coarse_graining.frame_sums`, added with
-`combine`), so memory does not grow with the window.
+are streamed one at a time (`jdem.runs.run_averaging.window_sums`: the
+`jdem.analysis.coarse_graining.frame_sums` of each, added with `combine`), so
+memory does not grow with the window.
 
 Grid: bins uniform in r over the cell, Ri ≤ r ≤ Ro, and in z from the bottom
 up to the highest free-particle top in the window. `--bin-size B` (default the
@@ -27,34 +28,26 @@ are one line on stderr and exit code 2, and nothing is written.
 from __future__ import annotations
 
 import argparse
-import functools
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from jdem.cli.collide import check_output_path
-from jdem.cli.snapshot import TIME_TOLERANCE_S, RingRun, ring_run, run_time_range
 from jdem.analysis.coarse_graining import (
     KERNEL_SHAPES,
-    BinSums,
     CellBounds,
-    Grains,
     Kernel,
     ToroidalFields,
     ToroidalGrid,
-    combine,
     fields_from_sums,
-    frame_sums,
-    make_frame,
 )
+from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.errors import ConfigError
 from jdem.runs.fields_file import AveragingSetup, write_fields
-from jdem.runs.run_file import RunFile, open_run
-from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
-from jdem.simulate.space import Space
+from jdem.runs.paths import check_output_path
+from jdem.runs.ring_run import RingRun, ring_run, run_time_range
+from jdem.runs.run_averaging import material_top_m, window_indices, window_sums
+from jdem.runs.run_file import open_run
 
 MILLIMETRES_PER_M = 1e3
 INCLUDE_TANGENTIAL = True  # the library's default: stress_Pa includes the (small) tangential contact stress
@@ -81,34 +74,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite an existing fields file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=handle)
-
-
-def window_indices(run: RunFile, start_s: float, end_s: float | None) -> np.ndarray:
-    """Indices of the snapshots with start ≤ t ≤ end (s); raises `ConfigError` naming --from/--to if there are none."""
-    end = math.inf if end_s is None else end_s
-    for flag, value in (("--from", start_s), ("--to", end)):
-        if math.isnan(value) or value == -math.inf:
-            raise ConfigError(flag, value, "a time (s)")
-    if end < start_s:
-        raise ConfigError("--to", end, f">= --from ({start_s:g} s)")
-    times = run.time_s
-    indices = np.flatnonzero((times >= start_s - TIME_TOLERANCE_S) & (times <= end + TIME_TOLERANCE_S))
-    if indices.size == 0:
-        window = f"--from {start_s:g}" + ("" if end_s is None else f" --to {end_s:g}")
-        raise ConfigError(
-            "--from/--to", window, f"a window holding at least one snapshot; the run has {run_time_range(run)}",
-            f"no snapshots in the window {window} s: the run has {run_time_range(run)}",
-        )
-    return indices
-
-
-def material_top_m(run: RunFile, indices: np.ndarray) -> float:
-    """The highest top z + a of a free particle over the snapshots `indices` (m)."""
-    free = ~run.fixed
-    if not free.any():
-        raise ConfigError("run", str(run.path), "a run with free particles")
-    positions = run.dataset("particles/position")
-    return max(float(np.max(positions[index, :, 2][free] + run.radius_m[free])) for index in indices)
 
 
 def averaging_grid(args: argparse.Namespace, cell: RingRun, top_m: float) -> ToroidalGrid:
@@ -143,26 +108,6 @@ def averaging_kernel(args: argparse.Namespace, cell: RingRun) -> Kernel:
     if not 0.0 < width < math.inf:
         raise ConfigError("--width", width, "a standard deviation > 0 (m)")
     return Kernel.gaussian(width)
-
-
-def window_sums(
-    run: RunFile, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, space: Space, show_progress: bool
-) -> BinSums:
-    """`BinSums` of the snapshots `indices`, read and added one at a time (contacts padded to the window's most)."""
-    grains = Grains(radius_m=run.radius_m, mass_kg=run.mass_kg, free=~run.fixed)
-    capacity = max(1, int(np.max(np.diff(run.offsets)[indices])))  # at least one (empty) slot: `frame_sums` needs C > 0
-
-    def snapshot_sums(index: int) -> BinSums:
-        snapshot = run.snapshot(int(index))
-        contacts = snapshot.contacts
-        frame = make_frame(
-            snapshot.position_m, snapshot.velocity_m_per_s, contacts.pairs, contacts.overlap_m,
-            contacts.normal_force_N, contacts.tangential_force_N, capacity,
-        )
-        return frame_sums(frame, grains, grid, kernel, space)
-
-    progress = tqdm(indices, desc="averaging", unit="snapshot", disable=not show_progress, file=sys.stderr)
-    return functools.reduce(combine, map(snapshot_sums, progress))
 
 
 def _summary(fields: ToroidalFields) -> list[str]:

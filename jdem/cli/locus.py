@@ -24,7 +24,7 @@ residual):
 A fit with too few points is reported as such and left out.
 
 Output: the counts and fits on stdout; `--out` CSV, one row per bin on the
-locus, columns `CSV_COLUMNS` (SI); `--plot` PNG in the style of Fig. 5
+locus, columns `jdem.runs.csv_files.LOCUS_CSV_COLUMNS` (SI); `--plot` PNG in the style of Fig. 5
 (`jdem.plots.locus`), with `--paper-curves` the paper's fitted curves beside
 them. Errors (a missing or corrupt file, bad options, no bin on the locus, an
 existing output without `--force`) are one line on stderr and exit code 2, and
@@ -34,20 +34,14 @@ nothing is written.
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 from pathlib import Path
 
-from jdem.cli.collide import check_output_path
-from jdem.cli.snapshot import recorded_config
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.errors import ConfigError
-from jdem.runs.fields_file import StoredFields, read_fields
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
     CohesiveLocusFit,
-    LocusPoints,
     ParabolicLocusFit,
     fit_at_fixed_friction,
     fit_cohesive_locus,
@@ -57,19 +51,12 @@ from jdem.analysis.locus import (
     scaled_min_strain_rate_per_s,
     select_locus_points,
 )
+from jdem.errors import ConfigError
+from jdem.runs.csv_files import write_locus_csv
+from jdem.runs.fields_file import StoredFields, read_fields
+from jdem.runs.paths import check_output_path
+from jdem.runs.ring_run import recorded_config
 from jdem.scenarios.ring_cell import geometry_of
-
-# (CSV column, `LocusPoints` attribute)
-CSV_COLUMNS = (
-    ("pressure_Pa", "pressure_Pa"),
-    ("shear_stress_Pa", "shear_stress_Pa"),
-    ("strain_rate_per_s", "strain_rate_per_s"),
-    ("r_m", "radius_m"),
-    ("z_m", "height_m"),
-    ("volume_fraction", "volume_fraction"),
-    ("coordination", "coordination_number"),
-)
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -154,15 +141,6 @@ def stiffness_ratios(args: argparse.Namespace, stored: StoredFields) -> tuple[fl
     if not 0.0 < plastic <= 1.0:
         raise ConfigError("--k1-over-k2", plastic, "0 < k1/k2 <= 1")
     return plastic, _finite("--kc-over-k2", adhesive, 0.0, low_open=False)
-
-
-def write_csv(path: Path, points: LocusPoints) -> None:
-    """The locus points, one row per bin, columns `CSV_COLUMNS`."""
-    columns = [getattr(points, attribute) for _, attribute in CSV_COLUMNS]
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow([name for name, _ in CSV_COLUMNS])
-        writer.writerows([f"{value:.9g}" for value in row] for row in zip(*columns))
 
 
 def _parabolic_line(fit: ParabolicLocusFit) -> str:
@@ -260,7 +238,7 @@ def handle(args: argparse.Namespace) -> int:
         except ValueError as error:
             print(f"  no fit: {error}")
     if args.out is not None:
-        write_csv(args.out, points)
+        write_locus_csv(args.out, points)
         print(f"wrote {args.out} ({points.count} rows)")
     if args.plot is not None:
         # matplotlib is imported only when a plot is asked for: it costs every other run its start-up time

@@ -13,7 +13,8 @@ Fenistein–van Hecke surface position Rs (1 − (H/Rs)^{5/2}) for the measured 
 (H is the median column top of the free particles, averaged over the snapshots
 used, `jdem.scenarios.ring_geometry.surface_height_m`).
 
-`--out` CSV: one row per height and radial bin, columns `CSV_COLUMNS` (SI
+`--out` CSV: one row per height and radial bin, columns
+`jdem.runs.csv_files.PROFILE_CSV_COLUMNS` (SI
 units, as their names say; `nan` where a bin is empty or a fit failed; the fit
 columns repeat on every row of a height). `--plot` PNG: the profiles with their
 fits, and R_c(z) ± W/2 against z (`jdem.plots.band_profile`).
@@ -26,7 +27,6 @@ are one line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import functools
 import operator
@@ -35,9 +35,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jdem.cli.collide import check_output_path
-from jdem.cli.snapshot import RingRun, check_time_in_run, parse_floats, ring_run, run_time_range
+from jdem.cli.options import parse_floats
 from jdem.errors import ConfigError
+from jdem.runs.csv_files import write_profile_csv
+from jdem.runs.paths import check_output_path
+from jdem.runs.ring_run import RingRun, check_time_in_run, ring_run, run_time_range
 from jdem.runs.run_file import RunFile, open_run
 from jdem.scenarios.ring_geometry import surface_height_m
 
@@ -45,22 +47,6 @@ if TYPE_CHECKING:  # jdem.analysis.band_profile imports scipy: the handler impor
     from jdem.analysis.band_profile import ErrorFunctionFit, SliceProfiles
 
 DEFAULT_HEIGHT_COUNT = 5
-CSV_COLUMNS = (
-    "height_m",
-    "bin_inner_m",
-    "bin_outer_m",
-    "bin_centre_m",
-    "samples",
-    "tangential_velocity_m_per_s",
-    "normalised_velocity",
-    "normalised_velocity_standard_error",
-    "fit_normalised_velocity",
-    "fit_centre_m",
-    "fit_centre_error_m",
-    "fit_width_m",
-    "fit_width_error_m",
-    "fit_residual_rms",
-)
 MILLIMETRES_PER_M = 1e3
 
 
@@ -127,33 +113,6 @@ def profile_request(run: RunFile, cell: RingRun, args: argparse.Namespace) -> Pr
     width = _positive("--bin-width", args.bin_width, 0.5 * mean_diameter, span)
     edges = np.linspace(geometry.inner_radius_m, geometry.outer_radius_m, max(1, round(span / width)) + 1)
     return ProfileRequest(indices, height, heights, thickness, edges)
-
-
-def _csv_rows(profiles: SliceProfiles, fits: list[ErrorFunctionFit | None]) -> list[list[str]]:
-    """The CSV rows (see `CSV_COLUMNS`) of `profiles` and their fits (None where a fit failed)."""
-    rows = []
-    edges, centres = profiles.bin_edges_m, profiles.bin_centres_m
-    for index, (height, fit) in enumerate(zip(profiles.heights_m, fits)):
-        fitted = np.full(centres.shape, np.nan) if fit is None else fit(centres)
-        parameters = (
-            [np.nan] * 5 if fit is None
-            else [fit.centre_m, fit.centre_error_m, fit.width_m, fit.width_error_m, fit.residual_rms]
-        )
-        for radial in range(centres.size):
-            values = [
-                height,
-                edges[radial],
-                edges[radial + 1],
-                centres[radial],
-                profiles.sample_count[index, radial],
-                profiles.tangential_velocity_m_per_s[index, radial],
-                profiles.normalised_velocity[index, radial],
-                profiles.normalised_standard_error[index, radial],
-                fitted[radial],
-                *parameters,
-            ]
-            rows.append([str(value) if isinstance(value, (int, np.integer)) else f"{value:.9g}" for value in values])
-    return rows
 
 
 def _millimetres(value_m: float) -> str:
@@ -231,10 +190,7 @@ def handle(args: argparse.Namespace) -> int:
         f"(Rs - R_c)/Rs = (H/Rs)^(5/2) for H = {height * 1e3:.4g} mm: R_c = {predicted * 1e3:.2f} mm{beyond}"
     )
     if args.out is not None:
-        with args.out.open("w", newline="") as stream:
-            writer = csv.writer(stream)
-            writer.writerow(CSV_COLUMNS)
-            writer.writerows(_csv_rows(profiles, fits))
+        write_profile_csv(args.out, profiles, fits)
         print(f"wrote {args.out}")
     if args.plot is not None:
         # matplotlib is imported only when a plot is asked for

@@ -25,20 +25,16 @@ written; continue with `--resume`).
 from __future__ import annotations
 
 import argparse
-import copy
 import math
 import sys
-import tomllib
 from pathlib import Path
-from typing import Any
 
-from jdem.runs import driver
+from jdem.cli import EXIT_INTERRUPTED
+from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
 from jdem.config import load_toml
 from jdem.errors import ConfigError
+from jdem.runs import driver
 from jdem.scenarios import RunnableConfig, parse_config
-
-EXIT_INTERRUPTED = 130
-SET_EXAMPLE = "KEY=VALUE with a dotted key, e.g. contact.adhesive_over_elastic=0.2"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -62,32 +58,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=handle)
-
-
-def parse_assignment(text: str) -> tuple[list[str], Any]:
-    """`--set` text -> (key path, value): the value as TOML, or the plain string if it is not TOML."""
-    key, equals, value = text.partition("=")
-    path = key.strip().split(".")
-    if not equals or not all(path):
-        raise ConfigError("--set", text, SET_EXAMPLE)
-    try:
-        return path, tomllib.loads(f"value = {value}")["value"]
-    except tomllib.TOMLDecodeError:
-        return path, value
-
-
-def with_overrides(table: dict[str, Any], overrides: list[tuple[str, list[str], Any]]) -> dict[str, Any]:
-    """A copy of the config `table` with each (option text, key path, value) of `overrides` set."""
-    table = copy.deepcopy(table)
-    for text, path, value in overrides:
-        section = table
-        for depth, name in enumerate(path[:-1]):
-            section = section.setdefault(name, {})
-            if not isinstance(section, dict):
-                dotted = ".".join(path[: depth + 1])
-                raise ConfigError("--set", text, f"a key inside a table ({dotted} is not a table)")
-        section[path[-1]] = value
-    return table
 
 
 def build_config(args: argparse.Namespace) -> RunnableConfig:

@@ -26,64 +26,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from jdem.cli.collide import check_output_path
+from jdem.cli.options import parse_floats
 from jdem.errors import ConfigError
-from jdem.runs.run_file import CorruptFileError, RunFile, Snapshot, open_run
-from jdem.scenarios.ring_geometry import RingGeometry
-from jdem.scenarios import RunnableConfig, parse_config
-from jdem.scenarios.ring_cell import RingRunConfig, geometry_of
+from jdem.runs.paths import check_output_path
+from jdem.runs.ring_run import TIME_TOLERANCE_S, RingRun, check_time_in_run, ring_run
+from jdem.runs.run_file import RunFile, Snapshot, open_run
 
 DEFAULT_AVERAGE_OVER_S = 1.0
 DEFAULT_TURN_OVER_SECTOR = 0.25  # the default window is shortened so that the outer wall turns at most Φ/4 in it
-TIME_TOLERANCE_S = 1e-9
-
-
-@dataclasses.dataclass(frozen=True)
-class RingRun:
-    """A ring-cell run's config and cell geometry, from the config its run file records."""
-
-    config: RingRunConfig
-    geometry: RingGeometry
-
-    @property
-    def rotation_rad_per_s(self) -> float:
-        """Ω_o = 2π f_o of the outer cylinder and bottom (rad/s)."""
-        return self.geometry.rotation_rad_per_s
-
-
-def recorded_config(path: Path, config_toml: str) -> RunnableConfig:
-    """The config that a run or fields file at `path` records; raises `CorruptFileError` (a `ConfigError`) if it is
-    not valid TOML or not a config this jdem reads."""
-    try:
-        return parse_config(tomllib.loads(config_toml))
-    except tomllib.TOMLDecodeError as error:
-        raise CorruptFileError(path, f"its recorded config (config_toml) is not valid TOML ({error})") from None
-    except ConfigError as error:
-        raise CorruptFileError(path, f"its recorded config is not one this jdem reads ({error})") from None
-
-
-def ring_run(run: RunFile) -> RingRun:
-    """The ring cell of `run`; raises `ConfigError` for another scenario or an unreadable recorded config."""
-    config = recorded_config(run.path, run.config_toml)
-    if config.scenario != "ring_cell":
-        message = f"{run.path} is a {config.scenario!r} run, not a ring-cell run"
-        raise ConfigError("run", str(run.path), "a ring-cell run", message)
-    return RingRun(config=config, geometry=geometry_of(config.ring, wall_height_m=0.0))
-
-
-def run_time_range(run: RunFile) -> str:
-    return f"{run.time_s[0]:.6g} to {run.time_s[-1]:.6g} s ({run.snapshot_count} snapshots)"
-
-
-def check_time_in_run(flag: str, run: RunFile, time_s: float) -> None:
-    """Raise `ConfigError` unless `time_s` lies between the run's first and last snapshot."""
-    if not (run.time_s[0] - TIME_TOLERANCE_S <= time_s <= run.time_s[-1] + TIME_TOLERANCE_S):
-        raise ConfigError(flag, time_s, f"a time within the run, {run_time_range(run)}")
 
 
 def snapshot_index(run: RunFile, time_s: float | None, index: int | None) -> int:
@@ -96,17 +50,6 @@ def snapshot_index(run: RunFile, time_s: float | None, index: int | None) -> int
         return run.snapshot_count - 1
     check_time_in_run("--time", run, time_s)
     return int(np.argmin(np.abs(run.time_s - time_s)))
-
-
-def parse_floats(flag: str, text: str) -> tuple[float, ...]:
-    """A comma-separated list of finite numbers; raises `ConfigError` naming `flag`."""
-    try:
-        values = tuple(float(item) for item in text.split(","))
-    except ValueError:
-        raise ConfigError(flag, text, "comma-separated numbers, e.g. 0.5,2,4") from None
-    if not all(math.isfinite(value) for value in values):
-        raise ConfigError(flag, text, "finite numbers")
-    return values
 
 
 @dataclasses.dataclass(frozen=True)

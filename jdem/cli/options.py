@@ -1,0 +1,58 @@
+"""Command-line pieces that several `jdem` subcommands share (argparse-level parsing only).
+
+- `parse_floats`: a comma-separated list of finite numbers (`--z`,
+  `--heights`, `--classes-mm-per-s`);
+- `--set KEY=VALUE` overrides of a config table (`jdem run`, `jdem demo`):
+  `SET_EXAMPLE`, `parse_assignment` and `with_overrides`.
+
+Errors are `ConfigError`s naming the option (exit code 2). Subcommand modules
+import these from here, never from each other.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from typing import Any
+
+from jdem.errors import ConfigError
+
+SET_EXAMPLE = "KEY=VALUE with a dotted key, e.g. contact.adhesive_over_elastic=0.2"
+
+
+def parse_floats(flag: str, text: str) -> tuple[float, ...]:
+    """A comma-separated list of finite numbers; raises `ConfigError` naming `flag`."""
+    try:
+        values = tuple(float(item) for item in text.split(","))
+    except ValueError:
+        raise ConfigError(flag, text, "comma-separated numbers, e.g. 0.5,2,4") from None
+    if not all(math.isfinite(value) for value in values):
+        raise ConfigError(flag, text, "finite numbers")
+    return values
+
+
+def parse_assignment(text: str) -> tuple[list[str], Any]:
+    """`--set` text -> (key path, value): the value as TOML, or the plain string if it is not TOML."""
+    key, equals, value = text.partition("=")
+    path = key.strip().split(".")
+    if not equals or not all(path):
+        raise ConfigError("--set", text, SET_EXAMPLE)
+    try:
+        return path, tomllib.loads(f"value = {value}")["value"]
+    except tomllib.TOMLDecodeError:
+        return path, value
+
+
+def with_overrides(table: dict[str, Any], overrides: list[tuple[str, list[str], Any]]) -> dict[str, Any]:
+    """A copy of the config `table` with each (option text, key path, value) of `overrides` set."""
+    table = copy.deepcopy(table)
+    for text, path, value in overrides:
+        section = table
+        for depth, name in enumerate(path[:-1]):
+            section = section.setdefault(name, {})
+            if not isinstance(section, dict):
+                dotted = ".".join(path[: depth + 1])
+                raise ConfigError("--set", text, f"a key inside a table ({dotted} is not a table)")
+        section[path[-1]] = value
+    return table

@@ -1,0 +1,129 @@
+"""The CSV files the commands write: a pair collision's record, shear-band profiles, termination-locus points.
+
+Each format is a column tuple and a writer; the header row is the column names.
+
+- `COLLISION_CSV_COLUMNS`, `write_collision_csv` (`jdem collide --out`): one
+  row per time step of a `CollisionRecord`, from the first step up to and
+  including the first step after the particles separated (every step if they
+  did not); the branch as its name (loading, unloading, limit, adhesive,
+  no_contact).
+- `PROFILE_CSV_COLUMNS`, `write_profile_csv` (`jdem profile --out`): one row
+  per height and radial bin of `SliceProfiles` (SI units as the names say;
+  `nan` where a bin is empty or a fit failed; the fit columns repeat on every
+  row of a height). Described in docs/ring_cell.md.
+- `LOCUS_CSV_COLUMNS`, `write_locus_csv` (`jdem locus --out`): one row per bin
+  on the locus (`LocusPoints`), SI. Described in docs/averaging.md.
+
+This module imports no JAX (writing the collision record imports
+`jdem.scenarios.collision` for the branch names).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from jdem.analysis.band_profile import ErrorFunctionFit, SliceProfiles
+    from jdem.analysis.locus import LocusPoints
+    from jdem.scenarios.collision import CollisionRecord
+
+COLLISION_CSV_COLUMNS = ("time_s", "overlap_m", "normal_force_N", "tangential_force_N", "branch")
+PROFILE_CSV_COLUMNS = (
+    "height_m",
+    "bin_inner_m",
+    "bin_outer_m",
+    "bin_centre_m",
+    "samples",
+    "tangential_velocity_m_per_s",
+    "normalised_velocity",
+    "normalised_velocity_standard_error",
+    "fit_normalised_velocity",
+    "fit_centre_m",
+    "fit_centre_error_m",
+    "fit_width_m",
+    "fit_width_error_m",
+    "fit_residual_rms",
+)
+# (CSV column, `LocusPoints` attribute)
+LOCUS_CSV_COLUMNS = (
+    ("pressure_Pa", "pressure_Pa"),
+    ("shear_stress_Pa", "shear_stress_Pa"),
+    ("strain_rate_per_s", "strain_rate_per_s"),
+    ("r_m", "radius_m"),
+    ("z_m", "height_m"),
+    ("volume_fraction", "volume_fraction"),
+    ("coordination", "coordination_number"),
+)
+
+
+def collision_rows_to_write(overlap_m: np.ndarray) -> int:
+    """Rows from the first step up to the first step after the last contact (all if still in contact).
+
+    `overlap_m` is the per-step overlap (m), shape (steps,).
+    """
+    touching = np.flatnonzero(overlap_m > 0.0)
+    return overlap_m.size if touching.size == 0 else min(int(touching[-1]) + 2, overlap_m.size)
+
+
+def write_collision_csv(path: Path, record: CollisionRecord) -> int:
+    """Write the collision record as CSV (columns `COLLISION_CSV_COLUMNS`); returns the number of data rows."""
+    from jdem.scenarios.collision import branch_names
+
+    overlap = np.asarray(record.overlap_m)
+    rows = collision_rows_to_write(overlap)
+    columns = [np.asarray(getattr(record, name))[:rows] for name in COLLISION_CSV_COLUMNS[:-1]]
+    branches = branch_names(np.asarray(record.branch)[:rows])
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(COLLISION_CSV_COLUMNS)
+        for values, branch in zip(zip(*columns), branches):
+            writer.writerow([f"{value:.12e}" for value in values] + [branch])
+    return rows
+
+
+def profile_csv_rows(profiles: SliceProfiles, fits: list[ErrorFunctionFit | None]) -> list[list[str]]:
+    """The CSV rows (see `PROFILE_CSV_COLUMNS`) of `profiles` and their fits (None where a fit failed)."""
+    rows = []
+    edges, centres = profiles.bin_edges_m, profiles.bin_centres_m
+    for index, (height, fit) in enumerate(zip(profiles.heights_m, fits)):
+        fitted = np.full(centres.shape, np.nan) if fit is None else fit(centres)
+        parameters = (
+            [np.nan] * 5 if fit is None
+            else [fit.centre_m, fit.centre_error_m, fit.width_m, fit.width_error_m, fit.residual_rms]
+        )
+        for radial in range(centres.size):
+            values = [
+                height,
+                edges[radial],
+                edges[radial + 1],
+                centres[radial],
+                profiles.sample_count[index, radial],
+                profiles.tangential_velocity_m_per_s[index, radial],
+                profiles.normalised_velocity[index, radial],
+                profiles.normalised_standard_error[index, radial],
+                fitted[radial],
+                *parameters,
+            ]
+            rows.append([str(value) if isinstance(value, (int, np.integer)) else f"{value:.9g}" for value in values])
+    return rows
+
+
+def write_profile_csv(path: Path, profiles: SliceProfiles, fits: list[ErrorFunctionFit | None]) -> None:
+    """Write the profiles and their fits as CSV (columns `PROFILE_CSV_COLUMNS`)."""
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(PROFILE_CSV_COLUMNS)
+        writer.writerows(profile_csv_rows(profiles, fits))
+
+
+def write_locus_csv(path: Path, points: LocusPoints) -> None:
+    """The locus points, one row per bin, columns `LOCUS_CSV_COLUMNS`."""
+    columns = [getattr(points, attribute) for _, attribute in LOCUS_CSV_COLUMNS]
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow([name for name, _ in LOCUS_CSV_COLUMNS])
+        writer.writerows([f"{value:.9g}" for value in row] for row in zip(*columns))

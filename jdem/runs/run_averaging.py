@@ -1,0 +1,74 @@
+"""Averaging a time window of a run file into coarse-graining sums (`BinSums`), one snapshot at a time.
+
+`window_indices` picks the snapshots with T0 ≤ t ≤ T1 (the `--from`/`--to`
+window of `jdem fields`; a `ConfigError` naming those options if it holds no
+snapshot), `material_top_m` the highest free-particle top z + a in them (the
+top of the averaging grid), and `window_sums` reads the snapshots one by one,
+turns each into a frame (`jdem.analysis.coarse_graining.make_frame`, contacts
+padded to the window's largest count) and adds up their `frame_sums` with
+`combine`, so memory does not grow with the window. `fields_from_sums` turns
+the result into fields. Importing this module imports JAX (the coarse graining).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+
+import numpy as np
+from tqdm import tqdm
+
+from jdem.analysis.coarse_graining import BinSums, Grains, Kernel, ToroidalGrid, combine, frame_sums, make_frame
+from jdem.errors import ConfigError
+from jdem.runs.ring_run import TIME_TOLERANCE_S, run_time_range
+from jdem.runs.run_file import RunFile
+from jdem.simulate.space import Space
+
+
+def window_indices(run: RunFile, start_s: float, end_s: float | None) -> np.ndarray:
+    """Indices of the snapshots with start ≤ t ≤ end (s); raises `ConfigError` naming --from/--to if there are none."""
+    end = math.inf if end_s is None else end_s
+    for flag, value in (("--from", start_s), ("--to", end)):
+        if math.isnan(value) or value == -math.inf:
+            raise ConfigError(flag, value, "a time (s)")
+    if end < start_s:
+        raise ConfigError("--to", end, f">= --from ({start_s:g} s)")
+    times = run.time_s
+    indices = np.flatnonzero((times >= start_s - TIME_TOLERANCE_S) & (times <= end + TIME_TOLERANCE_S))
+    if indices.size == 0:
+        window = f"--from {start_s:g}" + ("" if end_s is None else f" --to {end_s:g}")
+        raise ConfigError(
+            "--from/--to", window, f"a window holding at least one snapshot; the run has {run_time_range(run)}",
+            f"no snapshots in the window {window} s: the run has {run_time_range(run)}",
+        )
+    return indices
+
+
+def material_top_m(run: RunFile, indices: np.ndarray) -> float:
+    """The highest top z + a of a free particle over the snapshots `indices` (m)."""
+    free = ~run.fixed
+    if not free.any():
+        raise ConfigError("run", str(run.path), "a run with free particles")
+    positions = run.dataset("particles/position")
+    return max(float(np.max(positions[index, :, 2][free] + run.radius_m[free])) for index in indices)
+
+
+def window_sums(
+    run: RunFile, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, space: Space, show_progress: bool
+) -> BinSums:
+    """`BinSums` of the snapshots `indices`, read and added one at a time (contacts padded to the window's most)."""
+    grains = Grains(radius_m=run.radius_m, mass_kg=run.mass_kg, free=~run.fixed)
+    capacity = max(1, int(np.max(np.diff(run.offsets)[indices])))  # at least one (empty) slot: `frame_sums` needs C > 0
+
+    def snapshot_sums(index: int) -> BinSums:
+        snapshot = run.snapshot(int(index))
+        contacts = snapshot.contacts
+        frame = make_frame(
+            snapshot.position_m, snapshot.velocity_m_per_s, contacts.pairs, contacts.overlap_m,
+            contacts.normal_force_N, contacts.tangential_force_N, capacity,
+        )
+        return frame_sums(frame, grains, grid, kernel, space)
+
+    progress = tqdm(indices, desc="averaging", unit="snapshot", disable=not show_progress, file=sys.stderr)
+    return functools.reduce(combine, map(snapshot_sums, progress))
