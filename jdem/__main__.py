@@ -1,3 +1,5 @@
+"""`python -m jdem`: the `jdem` command line (`jdem.cli.main`)."""
+
 import sys
 
 from jdem.cli import main
