@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -378,4 +379,107 @@ def fit_cohesive_locus(
         covariance=covariance,
         rms_residual_Pa=math.sqrt(rss / pressure.shape[0]),
         point_count=int(pressure.shape[0]),
+    )
+
+
+# --------------------------------------------------------------------------- differentiable locus (fixed shapes)
+
+
+@pytree_dataclass
+class LocusBins:
+    """Every bin of a grid as a candidate locus point, with a weight; B = Nr · Nz bins in grid order.
+
+    The fixed-shape, jittable counterpart of `LocusPoints` (no boolean indexing): the points of
+    `select_locus_points` are exactly the bins with weight 1.
+
+    Attributes:
+        pressure_Pa, shear_stress_Pa: (B,) p and |τ| of each bin (Pa).
+        strain_rate_per_s: (B,) γ̇ (1/s).
+        weight: (B,) 1.0 for a bin on the locus (occupied, valid γ̇ ≥ γ̇_c), else 0.0. The selection is
+            taken on the primal values and carries no gradient (`lax.stop_gradient`): within a window
+            the set of bins is held fixed, and derivatives are those of p and |τ| of the chosen bins.
+    """
+
+    pressure_Pa: Array
+    shear_stress_Pa: Array
+    strain_rate_per_s: Array
+    weight: Array
+
+    @property
+    def count(self) -> Array:
+        """() number of bins on the locus."""
+        return jnp.sum(self.weight)
+
+
+def locus_bins(fields: ToroidalFields, min_strain_rate_per_s: Array | float) -> LocusBins:
+    """The bins of `fields` (jax.numpy, fixed shape), weighted by the selection of `select_locus_points`."""
+    chosen = fields.strain_rate_valid & fields.occupied & (fields.strain_rate_per_s >= min_strain_rate_per_s)
+    dtype = fields.pressure_Pa.dtype
+    return LocusBins(
+        pressure_Pa=fields.pressure_Pa.reshape(-1),
+        shear_stress_Pa=fields.shear_stress_Pa.reshape(-1),
+        strain_rate_per_s=fields.strain_rate_per_s.reshape(-1),
+        weight=jax.lax.stop_gradient(chosen.reshape(-1).astype(dtype)),
+    )
+
+
+@pytree_dataclass
+class WeightedLocusFit:
+    """Eq. 5 at a fixed p_f fitted to weighted bins in closed form (jax.numpy; all entries () arrays).
+
+    Attributes:
+        friction, friction_error: μ* and its standard error.
+        cohesion_Pa, cohesion_error_Pa: c2 and its standard error (Pa).
+        pressure_scale_Pa: p_f (given).
+        rms_residual_Pa: sqrt(Σ w r² / Σ w) (Pa).
+        point_count: Σ w.
+    The fit is undefined (NaN entries, zero gradients) with fewer than two points, or fewer than
+    three for the errors.
+    """
+
+    friction: Array
+    friction_error: Array
+    cohesion_Pa: Array
+    cohesion_error_Pa: Array
+    pressure_scale_Pa: Array
+    rms_residual_Pa: Array
+    point_count: Array
+
+
+def fit_parabolic_locus_weighted(bins: LocusBins, pressure_scale_Pa: Array | float = PAPER_PRESSURE_SCALE_PA) -> WeightedLocusFit:
+    """Weighted least squares of |τ| = μ* p + c2 (p/p_f)² over `bins` (Eq. 5, p_f fixed), in closed form.
+
+    With x = p/p_f the model is θ1 x + θ2 x² (θ1 = μ* p_f, θ2 = c2); the 2 × 2 normal equations
+    (Σ w x^(i+j)) θ = Σ w x^i |τ| are solved by Cramer's rule, and the covariance is s² (XᵀWX)⁻¹ with
+    s² = Σ w r² / (Σ w − 2), as `fit_parabolic_locus` gives for the points with weight 1. Differentiable
+    in p and |τ| of the bins; safe (no NaN gradient) where the fit is undefined.
+    """
+    weight = bins.weight
+    x = bins.pressure_Pa / pressure_scale_Pa
+    x2 = x * x
+    tau = bins.shear_stress_Pa
+    a11, a12, a22 = jnp.sum(weight * x2), jnp.sum(weight * x * x2), jnp.sum(weight * x2 * x2)
+    b1, b2 = jnp.sum(weight * x * tau), jnp.sum(weight * x2 * tau)
+    determinant = a11 * a22 - a12 * a12
+    count = jnp.sum(weight)
+    solvable = (count >= 2.0) & (determinant > 1e-12 * a22 * a22)
+    safe_determinant = jnp.where(solvable, determinant, 1.0)
+    theta1 = (a22 * b1 - a12 * b2) / safe_determinant
+    theta2 = (a11 * b2 - a12 * b1) / safe_determinant
+    residual = tau - theta1 * x - theta2 * x2
+    rss = jnp.sum(weight * residual * residual)
+    with_errors = solvable & (count > 2.0)
+    variance = rss / jnp.where(with_errors, count - 2.0, 1.0)
+    # (XᵀWX)⁻¹ = [[a22, −a12], [−a12, a11]] / det; sqrt made safe at 0 (a perfect fit)
+    error1 = jnp.sqrt(jnp.maximum(variance * a22 / safe_determinant, 1e-300))
+    error2 = jnp.sqrt(jnp.maximum(variance * a11 / safe_determinant, 1e-300))
+    nan = jnp.asarray(jnp.nan, x.dtype)
+    return WeightedLocusFit(
+        friction=jnp.where(solvable, theta1 / pressure_scale_Pa, nan),
+        friction_error=jnp.where(with_errors, error1 / pressure_scale_Pa, nan),
+        cohesion_Pa=jnp.where(solvable, theta2, nan),
+        cohesion_error_Pa=jnp.where(with_errors, error2, nan),
+        pressure_scale_Pa=jnp.asarray(pressure_scale_Pa, x.dtype),
+        rms_residual_Pa=jnp.where(solvable, jnp.sqrt(jnp.maximum(rss, 1e-300) / jnp.where(solvable, count, 1.0)), nan),
+        point_count=count,
     )

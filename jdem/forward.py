@@ -1,0 +1,297 @@
+"""The forward map: contact parameters → a window of steps → coarse-grained fields → termination locus.
+
+`make_window_map(system, spec, kernel)` returns a pure function
+
+    window(state, law, particles) -> WindowResult
+
+that runs `spec.steps` steps from `state` (typically a pre-sheared ring cell, loaded with
+`jdem.runs.restart.load_restart`) with the contact law `law`, and returns the state at the
+window's end, the (r, z) fields of the window and its locus with the Eq. 5 fit at fixed p_f. It
+is jittable, vmappable over parameter sets and differentiable with `jax.grad` (in the law, the
+particles and the start state), with no files and no host round trip:
+
+- Frames: after every `spec.steps_per_frame` steps the state's positions and velocities and the
+  contact network of that step are added to the window's `BinSums` inside the scan, with the
+  same kernels and definitions as `jdem fields` (`jdem.analysis.coarse_graining.frame_sums`).
+  A `jdem run` whose snapshots are `steps_per_frame` steps apart, averaged with `jdem fields`
+  over the snapshots after the start, gives the same fields to round-off (tests/test_forward.py).
+- Locus: every bin is a candidate point with a weight (`jdem.analysis.locus.locus_bins`): 1 where
+  the bin is occupied with a valid γ̇ ≥ `spec.min_strain_rate_per_s`, else 0. The selection is
+  taken on the primal values and is held fixed for the window (no gradient flows through it);
+  the fit is the closed-form weighted least squares of Eq. 5 at fixed p_f
+  (`fit_parabolic_locus_weighted`), equal to `jdem locus --pressure-scale p_f` on the same points.
+- Contact list: its capacities are those of `system.contact_list`, fixed before tracing. An
+  overflow anywhere in the window is reported in `WindowResult.overflow` (with the needs); the
+  result of such a window is wrong and must be redone with grown capacities: `run_window` does
+  that from the host. Nothing is dropped silently.
+- Reverse-mode memory: the window is a scan over segments of `steps_per_checkpoint` steps, each
+  under `jax.checkpoint`, so the backward pass stores one state per segment and recomputes the
+  steps of one segment at a time: memory ~ (W/S + S) states instead of W (S ≈ √W by default).
+
+Shapes: N particles, C pair slots, Nr × Nz bins, B = Nr · Nz.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jdem.analysis.coarse_graining import (
+    BinSums,
+    CellBounds,
+    Frame,
+    Grains,
+    Kernel,
+    ToroidalFields,
+    ToroidalGrid,
+    combine,
+    fields_from_sums,
+    frame_sums,
+)
+from jdem.analysis.locus import PAPER_PRESSURE_SCALE_PA, LocusBins, WeightedLocusFit, fit_parabolic_locus_weighted, locus_bins
+from jdem.contact.law import ContactLaw
+from jdem.errors import ConfigError, SimulationError
+from jdem.pytree import pytree_dataclass
+from jdem.simulate.engine import ContactNetwork, SimulationState, System, make_step, with_capacity
+from jdem.simulate.particles import Particles
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowSpec:
+    """What a window runs and how it is averaged (static: a change recompiles).
+
+    Attributes:
+        steps: W, steps in the window.
+        steps_per_frame: k, steps between the frames added to the average (divides W); the frames
+            are the states after k, 2k, ..., W steps (the start state is not one).
+        grid: the toroidal bins (fixed before tracing; e.g. up to the material's top at the start).
+        bounds: the cell's walls for the wall correction of densities (None: none), as `jdem fields`.
+        min_strain_rate_per_s: γ̇_c of the locus selection (1/s).
+        pressure_scale_Pa: p_f of Eq. 5 (Pa).
+        steps_per_checkpoint: S, steps per `jax.checkpoint` segment (a multiple of k that divides W);
+            None: the divisor closest to √W.
+        include_tangential: whether the stress includes the tangential contact forces.
+        occupied_volume_fraction: bins with ν at or below this are empty for the strain rate.
+    """
+
+    steps: int
+    steps_per_frame: int
+    grid: ToroidalGrid
+    bounds: CellBounds | None
+    min_strain_rate_per_s: float
+    pressure_scale_Pa: float = PAPER_PRESSURE_SCALE_PA
+    steps_per_checkpoint: int | None = None
+    include_tangential: bool = True
+    occupied_volume_fraction: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError("steps", self.steps, "a number of steps >= 1")
+        if not 1 <= self.steps_per_frame <= self.steps or self.steps % self.steps_per_frame:
+            raise ConfigError("steps_per_frame", self.steps_per_frame, f"a divisor of steps = {self.steps}")
+        segment = self.steps_per_checkpoint
+        if segment is not None and (segment < 1 or segment % self.steps_per_frame or self.steps % segment):
+            raise ConfigError(
+                "steps_per_checkpoint", segment,
+                f"a multiple of steps_per_frame = {self.steps_per_frame} that divides steps = {self.steps}",
+            )
+        if not (math.isfinite(self.min_strain_rate_per_s) and self.min_strain_rate_per_s >= 0.0):
+            raise ConfigError("min_strain_rate_per_s", self.min_strain_rate_per_s, "a finite rate >= 0 (1/s)")
+        if not (math.isfinite(self.pressure_scale_Pa) and self.pressure_scale_Pa > 0.0):
+            raise ConfigError("pressure_scale_Pa", self.pressure_scale_Pa, "a finite pressure > 0 (Pa)")
+
+    @property
+    def frame_count(self) -> int:
+        """Frames in the window, W/k."""
+        return self.steps // self.steps_per_frame
+
+    @property
+    def segment_steps(self) -> int:
+        """S, the steps of one checkpointed segment (see `steps_per_checkpoint`)."""
+        if self.steps_per_checkpoint is not None:
+            return self.steps_per_checkpoint
+        frames = self.frame_count
+        target = math.sqrt(self.steps) / self.steps_per_frame
+        divisors = [d for d in range(1, frames + 1) if frames % d == 0]
+        return self.steps_per_frame * min(divisors, key=lambda d: (abs(math.log(d / target)) if target > 0 else d))
+
+
+@pytree_dataclass
+class WindowResult:
+    """What a window gives (leading batch axes under vmap).
+
+    Attributes:
+        state: the state after the window (continue the next window from it).
+        sums: the window's `BinSums` (add windows with `combine`).
+        fields: the window's `ToroidalFields`, (Nr, Nz, ...).
+        locus: `LocusBins`, (B,).
+        fit: `WeightedLocusFit` of Eq. 5 at p_f.
+        overflow: () bool, a contact-list build in the window overflowed: the window is wrong, redo it
+            with grown capacities (`run_window`).
+        needed_pairs, needed_per_cell: () int32, what the builds needed (for the growth).
+        nonfinite: () bool, a position or force became NaN or Inf.
+        moving_boundary_torque_Nm, resting_boundary_torque_Nm: () axial torques on the free particles
+            from the moving and the resting boundary, means over the window's steps (N m).
+    """
+
+    state: SimulationState
+    sums: BinSums
+    fields: ToroidalFields
+    locus: LocusBins
+    fit: WeightedLocusFit
+    overflow: Array
+    needed_pairs: Array
+    needed_per_cell: Array
+    nonfinite: Array
+    moving_boundary_torque_Nm: Array
+    resting_boundary_torque_Nm: Array
+
+
+def grains_of(particles: Particles) -> Grains:
+    """The coarse-graining view of the engine's particles (radius, mass, free mask)."""
+    return Grains(radius_m=particles.radius_m, mass_kg=particles.mass_kg, free=~particles.fixed)
+
+
+def frame_of(state: SimulationState, network: ContactNetwork) -> Frame:
+    """The frame of a state and the contact network of the step that produced it (as a run file's snapshot)."""
+    return Frame(
+        position_m=state.motion.position_m,
+        velocity_m_per_s=state.motion.velocity_m_per_s,
+        pairs=network.pairs,
+        overlap_m=network.overlap_m,
+        normal_force_N=network.normal_force_N,
+        tangential_force_N=network.tangential_force_N,
+    )
+
+
+@pytree_dataclass
+class _Carry:
+    state: SimulationState
+    sums: BinSums
+    nonfinite: Array
+    moving_torque_sum_Nm: Array
+    resting_torque_sum_Nm: Array
+
+
+def make_window_map(
+    system: System, spec: WindowSpec, kernel: Kernel, batch_axis_name: str | None = None
+) -> Callable[[SimulationState, ContactLaw, Particles], WindowResult]:
+    """The forward map of one window (module doc): a pure function (state, law, particles) -> `WindowResult`.
+
+    Not jitted: wrap it in `jax.jit` (and `jax.vmap`, `jax.grad`) as needed. `batch_axis_name`: the
+    axis name of an enclosing `jax.vmap(..., axis_name=...)` over parameter sets or states, so that
+    contact-list rebuilds are decided for the whole batch (`jdem.simulate.engine.make_step`).
+    """
+    step = make_step(system, batch_axis_name)
+    frames_per_segment = spec.segment_steps // spec.steps_per_frame
+    segments = spec.steps // spec.segment_steps
+
+    def window(state: SimulationState, law: ContactLaw, particles: Particles) -> WindowResult:
+        grains = grains_of(particles)
+
+        def advance_frame(carry: _Carry, _) -> tuple[_Carry, None]:
+            def advance_step(inner, _):
+                state, nonfinite, moving, resting, _ = inner
+                state, (network, statistics) = step(state, law, particles)
+                boundary = statistics.boundary
+                inner = (
+                    state,
+                    nonfinite | statistics.nonfinite,
+                    moving + boundary.moving_torque_Nm,
+                    resting + boundary.resting_torque_Nm,
+                    network,
+                )
+                return inner, None
+
+            network_shape = jax.eval_shape(step, carry.state, law, particles)[1][0]
+            empty_network = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), network_shape)
+            inner = (carry.state, carry.nonfinite, carry.moving_torque_sum_Nm, carry.resting_torque_sum_Nm, empty_network)
+            (state, nonfinite, moving, resting, network), _ = jax.lax.scan(
+                advance_step, inner, None, length=spec.steps_per_frame
+            )
+            sums = combine(carry.sums, frame_sums(frame_of(state, network), grains, spec.grid, kernel, system.space))
+            return _Carry(state, sums, nonfinite, moving, resting), None
+
+        @jax.checkpoint
+        def advance_segment(carry: _Carry, _) -> tuple[_Carry, None]:
+            return jax.lax.scan(advance_frame, carry, None, length=frames_per_segment)
+
+        dtype = state.motion.position_m.dtype
+        sums_shape = jax.eval_shape(
+            lambda s: frame_sums(frame_of(s, _network_like(s)), grains, spec.grid, kernel, system.space), state
+        )
+        zero_sums = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), sums_shape)
+        zero = jnp.zeros((), dtype)
+        carry = _Carry(state, zero_sums, jnp.zeros((), bool), zero, zero)
+        carry, _ = jax.lax.scan(advance_segment, carry, None, length=segments)
+        fields = fields_from_sums(
+            carry.sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction
+        )
+        bins = locus_bins(fields, spec.min_strain_rate_per_s)
+        contacts = carry.state.contacts
+        return WindowResult(
+            state=carry.state,
+            sums=carry.sums,
+            fields=fields,
+            locus=bins,
+            fit=fit_parabolic_locus_weighted(bins, spec.pressure_scale_Pa),
+            overflow=contacts.overflow,
+            needed_pairs=contacts.needed_pairs,
+            needed_per_cell=contacts.needed_per_cell,
+            nonfinite=carry.nonfinite,
+            moving_boundary_torque_Nm=carry.moving_torque_sum_Nm / spec.steps,
+            resting_boundary_torque_Nm=carry.resting_torque_sum_Nm / spec.steps,
+        )
+
+    return window
+
+
+def _network_like(state: SimulationState) -> ContactNetwork:
+    """A network of the shapes the state's contact list gives (for shape evaluation only)."""
+    capacity = state.contacts.pairs.shape[0]
+    dtype = state.motion.position_m.dtype
+    return ContactNetwork(
+        pairs=state.contacts.pairs,
+        overlap_m=jnp.zeros((capacity,), dtype),
+        normal_force_N=jnp.zeros((capacity,), dtype),
+        tangential_force_N=jnp.zeros((capacity, 3), dtype),
+        branch=jnp.zeros((capacity,), jnp.int8),
+        max_overlap_m=jnp.zeros((capacity,), dtype),
+    )
+
+
+def run_window(
+    system: System, spec: WindowSpec, kernel: Kernel, state: SimulationState, law: ContactLaw, particles: Particles
+) -> tuple[System, WindowResult]:
+    """Run one window from the host, growing the contact list and redoing the window until none overflows.
+
+    Returns the (possibly grown) system and the result. The window function is jitted once per system
+    (a growth recompiles). Raises `jdem.errors.SimulationError` if the window became non-finite.
+    """
+    while True:
+        result = _jitted_window(system, spec, kernel)(state, law, particles)
+        if not bool(result.overflow):
+            break
+        spec_grown = system.contact_list.grown(int(result.needed_pairs), int(result.needed_per_cell))
+        system, state = with_capacity(system, state, particles, spec_grown)
+    if bool(result.nonfinite):
+        raise SimulationError(
+            f"a position or force became NaN/Inf in the window from t = {float(state.time_s):.6g} s "
+            f"({spec.steps} steps)"
+        )
+    return system, result
+
+
+_WINDOW_CACHE: dict = {}
+
+
+def _jitted_window(system: System, spec: WindowSpec, kernel: Kernel) -> Callable:
+    key = (system, spec, kernel.shape, float(kernel.radial_width_m), float(kernel.height_width_m))
+    if key not in _WINDOW_CACHE:
+        _WINDOW_CACHE[key] = jax.jit(make_window_map(system, spec, kernel))
+    return _WINDOW_CACHE[key]

@@ -1,0 +1,68 @@
+"""A run's checkpoint as an in-memory start for the forward map, the calibration and sweeps.
+
+`load_restart(checkpoint)` reads a checkpoint (`jdem.runs.checkpoint`) and rebuilds what the
+engine needs to continue from it without the driver: the config it records, the `System` with the
+checkpoint's contact-list sizes, the contact law of the config, the particles and the state. The
+scenario is rebuilt from the recorded config (a ring cell loads its filling from the cache, as
+`jdem run --resume` does); the state and the particles are the checkpoint's, bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from jdem.contact.law import ContactLaw
+from jdem.errors import ConfigError
+from jdem.runs.checkpoint import load_checkpoint, read_checkpoint_file
+from jdem.runs.run_file import CorruptFileError
+from jdem.scenarios import RunnableConfig, Scenario, build_scenario, parse_config
+from jdem.simulate.engine import SimulationState, System, initialize
+from jdem.simulate.particles import Particles
+
+
+@dataclasses.dataclass(frozen=True)
+class Restart:
+    """A checkpoint ready to continue in memory.
+
+    Attributes:
+        config: the config the checkpoint records.
+        system: the scenario's `System` with the checkpoint's contact-list sizes.
+        law: the contact law of the config (replace it to run other parameters).
+        particles: the checkpoint's particles (N,).
+        state: the checkpoint's state.
+    """
+
+    config: RunnableConfig
+    system: System
+    law: ContactLaw
+    particles: Particles
+    state: SimulationState
+
+
+def state_template(scenario: Scenario) -> SimulationState:
+    """The structure and dtypes of the scenario's state (`jax.eval_shape`: nothing is computed)."""
+    position = jnp.asarray(scenario.initial_position_m, scenario.dtype)
+    build = functools.partial(initialize, scenario.system, dtype=scenario.dtype)
+    return jax.eval_shape(build, scenario.law, scenario.particles, position)
+
+
+def load_restart(checkpoint_file: str | Path) -> Restart:
+    """The checkpoint at `checkpoint_file` as a `Restart`; raises `ConfigError` for a missing or corrupt file."""
+    path = Path(checkpoint_file)
+    if not path.is_file():
+        raise ConfigError("checkpoint", str(path), "an existing checkpoint file (run.checkpoint.h5 beside a run)")
+    _, metadata = read_checkpoint_file(path)
+    try:
+        config = parse_config(tomllib.loads(metadata["config_toml"]))
+    except (tomllib.TOMLDecodeError, ConfigError) as error:
+        raise CorruptFileError(path, f"its recorded config is not one this jdem reads ({error})") from None
+    scenario = build_scenario(config)
+    checkpoint = load_checkpoint(path, state_template(scenario), scenario.particles)
+    system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
+    return Restart(config=config, system=system, law=scenario.law, particles=checkpoint.particles, state=checkpoint.state)
