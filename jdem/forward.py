@@ -274,7 +274,7 @@ def run_window(
     (a growth recompiles). Raises `jdem.errors.SimulationError` if the window became non-finite.
     """
     while True:
-        result = _jitted_window(system, spec, kernel)(state, law, particles)
+        result = jitted_window_map(system, spec, kernel)(state, law, particles)
         if not bool(result.overflow):
             break
         spec_grown = system.contact_list.grown(int(result.needed_pairs), int(result.needed_per_cell))
@@ -290,7 +290,9 @@ def run_window(
 _WINDOW_CACHE: dict = {}
 
 
-def _jitted_window(system: System, spec: WindowSpec, kernel: Kernel) -> Callable:
+def jitted_window_map(system: System, spec: WindowSpec, kernel: Kernel) -> Callable[[SimulationState, ContactLaw, Particles], WindowResult]:
+    """`jax.jit(make_window_map(system, spec, kernel))`, cached per (system, spec, kernel) so that windows of the same
+    cell share one compilation."""
     key = (system, spec, kernel.shape, float(kernel.radial_width_m), float(kernel.height_width_m))
     if key not in _WINDOW_CACHE:
         _WINDOW_CACHE[key] = jax.jit(make_window_map(system, spec, kernel))
