@@ -168,3 +168,71 @@ def test_locus_points_are_the_valid_bins_at_or_above_the_strain_rate_threshold()
     np.testing.assert_array_equal(points.radius_m, np.asarray(fields.radius_m)[radius_index])
     np.testing.assert_array_equal(points.height_m, np.asarray(fields.height_m)[height_index])
     np.testing.assert_array_equal(points.volume_fraction, np.asarray(fields.volume_fraction)[expected])
+
+
+# --------------------------------------------------------------------------- the differentiable (weighted) fit
+
+
+def _weighted_bins(pressure, shear, weight):
+    import jax.numpy as jnp
+
+    from jdem.analysis.locus import LocusBins
+
+    return LocusBins(jnp.asarray(pressure), jnp.asarray(shear), jnp.zeros(len(pressure)), jnp.asarray(weight, float))
+
+
+def test_weighted_fit_equals_the_numpy_fit_on_the_points_of_weight_one():
+    from jdem.analysis.locus import fit_parabolic_locus_weighted
+
+    pressure, shear = synthetic_points(68.0, 3.0, seed=11, count=60)
+    weight = (np.arange(60) % 3 != 0).astype(float)  # a third of the bins off the locus
+    shear_off = np.where(weight == 1.0, shear, 1e3)  # off-locus values must not matter
+    fit = fit_parabolic_locus_weighted(_weighted_bins(pressure, shear_off, weight), 200.0)
+    chosen = weight == 1.0
+    reference = fit_parabolic_locus(pressure[chosen], shear[chosen], 200.0)
+    for got, want in ((fit.friction, reference.friction), (fit.cohesion_Pa, reference.cohesion_Pa),
+                      (fit.friction_error, reference.friction_error), (fit.cohesion_error_Pa, reference.cohesion_error_Pa),
+                      (fit.rms_residual_Pa, reference.rms_residual_Pa)):
+        assert float(got) == pytest.approx(want, rel=1e-9)
+    assert float(fit.point_count) == chosen.sum()
+
+
+def test_weighted_fit_gradient_is_the_least_squares_pseudo_inverse_and_safe_without_points():
+    import jax
+    import jax.numpy as jnp
+
+    import jdem  # noqa: F401  (float64)
+    from jdem.analysis.locus import fit_parabolic_locus_weighted
+
+    pressure, shear = synthetic_points(15.0, 1.0, seed=5, count=12)
+    weight = np.ones(12)
+
+    def friction(tau):
+        return fit_parabolic_locus_weighted(_weighted_bins(pressure, tau, weight), 200.0).friction
+
+    gradient = np.asarray(jax.grad(friction)(jnp.asarray(shear)))
+    design = np.stack([pressure, (pressure / 200.0) ** 2], axis=-1)
+    np.testing.assert_allclose(gradient, np.linalg.pinv(design)[0], rtol=1e-9, atol=1e-15)
+    # one point: the fit is undefined (NaN) and its gradient is zero, not NaN
+    one = np.zeros(12)
+    one[3] = 1.0
+
+    def undefined(tau):
+        fit = fit_parabolic_locus_weighted(_weighted_bins(pressure, tau, one), 200.0)
+        return jnp.nan_to_num(fit.friction) + jnp.nan_to_num(fit.cohesion_error_Pa)
+
+    assert math.isnan(float(fit_parabolic_locus_weighted(_weighted_bins(pressure, shear, one), 200.0).friction))
+    assert np.all(np.asarray(jax.grad(undefined)(jnp.asarray(shear))) == 0.0)
+
+
+def test_locus_bins_select_the_same_bins_as_select_locus_points():
+    from jdem.analysis.locus import locus_bins
+
+    fields = band_fields(4)
+    threshold = float(np.median(np.asarray(fields.strain_rate_per_s)[np.asarray(fields.strain_rate_valid)]))
+    points = select_locus_points(fields, threshold)
+    bins = locus_bins(fields, threshold)
+    chosen = np.asarray(bins.weight) == 1.0
+    assert 0 < chosen.sum() == points.count < chosen.size
+    np.testing.assert_array_equal(np.asarray(bins.pressure_Pa)[chosen], points.pressure_Pa)
+    np.testing.assert_array_equal(np.asarray(bins.shear_stress_Pa)[chosen], points.shear_stress_Pa)

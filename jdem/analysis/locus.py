@@ -17,12 +17,17 @@ Jacobian of the model in its parameters, and the rms residual sqrt(RSS/n):
   parameters (`limit_adhesion_ratio`); for χ_f = 0 (no adhesion) only c is
   defined (the paper's Fig. 5a "arbitrary fit τ_max + 12 N/m²").
 
-The model functions are in jax.numpy (they accept numpy arrays too), so a
-differentiable calibration can reuse them; the fits are numpy.
+The model functions are in jax.numpy (they accept numpy arrays too). The fits above are numpy, on
+the selected points (`select_locus_points`: boolean indexing, results as plain dataclasses). Their
+differentiable counterparts for the forward map (`jdem.forward`) keep fixed shapes: `locus_bins`
+weights every bin (1 on the locus, 0 off it, the selection held fixed: no gradient through it) and
+`fit_parabolic_locus_weighted` solves Eq. 5 at fixed p_f in closed form, equal to
+`fit_parabolic_locus` on the points of weight 1.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -31,7 +36,7 @@ import numpy as np
 from jax import Array
 
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.pytree import pytree_dataclass, static_field
+from jdem.pytree import pytree_dataclass
 
 PAPER_PRESSURE_SCALE_PA = 200.0  # p_f of Eq. 5
 PAPER_MIN_STRAIN_RATE_PER_S = 0.08  # γ̇_c for t_av ≈ 10 s (Sect. 3.2)
@@ -39,7 +44,7 @@ _GRID_POINTS = 256  # p_f candidates (log-spaced over the data's pressures) befo
 _GOLDEN_STEPS = 80
 
 
-@pytree_dataclass
+@dataclasses.dataclass(frozen=True)
 class LocusPoints:
     """The bins on the locus, P points (arrays (P,), SI).
 
@@ -137,7 +142,7 @@ def cohesive_locus_Pa(pressure_Pa: Array, friction: Array | float, cohesion_Pa: 
     return friction * jnp.asarray(pressure_Pa) + cohesion_Pa
 
 
-@pytree_dataclass
+@dataclasses.dataclass(frozen=True)
 class ParabolicLocusFit:
     """Fit of Eq. 5 (see the module docstring for the free-p_f form).
 
@@ -160,7 +165,7 @@ class ParabolicLocusFit:
     covariance: np.ndarray
     rms_residual_Pa: float
     point_count: int
-    pressure_scale_fitted: bool = static_field()
+    pressure_scale_fitted: bool
 
     def predict_Pa(self, pressure_Pa: Array) -> Array:
         """|τ*| of the fitted curve at `pressure_Pa` (Pa)."""
@@ -169,7 +174,7 @@ class ParabolicLocusFit:
         )
 
 
-@pytree_dataclass
+@dataclasses.dataclass(frozen=True)
 class CohesiveLocusFit:
     """Fit of the high-pressure form μ* p + χ_f c_f on the points with p ≥ min_pressure_Pa.
 
@@ -201,7 +206,7 @@ class CohesiveLocusFit:
         return cohesive_locus_Pa(pressure_Pa, self.friction, self.cohesion_Pa)
 
 
-@pytree_dataclass
+@dataclasses.dataclass(frozen=True)
 class FixedFrictionFit:
     """The paper's two regimes at a given μ*: Eq. 5 below p_f and μ* p + χ_f c_f above it (Sect. 3.3).
 
