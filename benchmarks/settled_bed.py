@@ -151,7 +151,7 @@ def bottom_wall_pressure_Pa(system: System, state, law: ContactLaw, particles, s
     positions, velocities and wall-contact histories of `state` (what the next
     step would apply), not inferred from the weight.
     """
-    force = wall_forces(system.walls, law, particles, state.motion, state.wall_history, system.time_step_s)[0]
+    force = wall_forces(system.walls, law, particles, state.motion, state.wall_history, system.time_step_s).force_N
     return float(jnp.sum(force[:, 2])) / side_m**2
 
 

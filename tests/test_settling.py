@@ -79,7 +79,7 @@ def settled_bed() -> SettledBed:
         system, state, network, diagnostics = run_chunk(system, state, scene.law, scene.particles, STEPS_PER_CHUNK)
         if float(diagnostics.kinetic_energy_J) < REST_THRESHOLD * energy_scale_J:
             break
-    force, *_ = wall_forces(system.walls, scene.law, scene.particles, state.motion, state.wall_history, 0.0)
+    force = wall_forces(system.walls, scene.law, scene.particles, state.motion, state.wall_history, 0.0).force_N
     z = np.asarray(state.motion.position_m)[:, 2]
     bed_height = float(np.max(z + radius))
     return SettledBed(

@@ -199,6 +199,28 @@ def pair_forces(
     return force, torque, replace(contacts, history=forces.history), network
 
 
+@pytree_dataclass
+class WallContactForces:
+    """What the analytic walls do to the particles in one force evaluation (N particles, W walls).
+
+    Attributes:
+        force_N: (N, 3) total wall force on each particle (zero on fixed particles) (N).
+        torque_Nm: (N, 3) total wall torque on each particle about its centre (N m).
+        history: W `ContactHistory`s, the walls' new contact histories, shapes (N,) and (N, 3).
+        touching_count: () int32, touching particle–wall contacts.
+        max_overlap_m: () largest particle–wall overlap (m), ≤ 0 if none touches (0 without walls).
+        load: the walls' `BoundaryLoad` (their forces; their axial torques split into moving and
+            resting parts by whether the wall's surface moves at the contact).
+    """
+
+    force_N: Array
+    torque_Nm: Array
+    history: tuple[ContactHistory, ...]
+    touching_count: Array
+    max_overlap_m: Array
+    load: BoundaryLoad
+
+
 def wall_forces(
     walls: tuple[Wall, ...],
     law: ContactLaw,
@@ -206,11 +228,8 @@ def wall_forces(
     motion: Motion,
     wall_history: tuple[ContactHistory, ...],
     time_step_s: float,
-) -> tuple[Array, Array, tuple[ContactHistory, ...], Array, Array, BoundaryLoad]:
-    """Forces and torques (N, 3) from the walls on free particles, new histories,
-    the number of touching wall contacts, the largest wall overlap (m), and the
-    walls' load (their forces; their axial torques split into moving and resting
-    parts by whether the wall's surface moves at the contact)."""
+) -> WallContactForces:
+    """The forces, torques and new histories of the walls' contacts with the free particles (see `WallContactForces`)."""
     force = jnp.zeros_like(motion.position_m)
     torque = jnp.zeros_like(motion.position_m)
     histories = []
@@ -239,7 +258,14 @@ def wall_forces(
         resting_torque = resting_torque + jnp.sum(jnp.where(moving, 0.0, moment))
     wall_force_total = jnp.stack(wall_totals) if wall_totals else jnp.zeros((0, 3), motion.position_m.dtype)
     load = BoundaryLoad(wall_force_N=wall_force_total, moving_torque_Nm=moving_torque, resting_torque_Nm=resting_torque)
-    return force, torque, tuple(histories), touching, largest_overlap, load
+    return WallContactForces(
+        force_N=force,
+        torque_Nm=torque,
+        history=tuple(histories),
+        touching_count=touching,
+        max_overlap_m=largest_overlap,
+        load=load,
+    )
 
 
 def kinetic_energy_J(particles: Particles, motion: Motion) -> Array:
@@ -286,20 +312,19 @@ def _evaluate(
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...], ContactNetwork, _StepStatistics]:
     """Forces at the current positions; returns the motion with new accelerations."""
     force, torque, contacts, network = pair_forces(system.space, law, particles, motion, contacts, time_step_s)
-    force_w, torque_w, wall_history, wall_touching, wall_overlap, wall_load = wall_forces(
-        system.walls, law, particles, motion, wall_history, time_step_s
-    )
-    boundary = _layer_load(particles, motion, force, torque, wall_load)
-    force, torque = force + force_w, torque + torque_w
+    walls = wall_forces(system.walls, law, particles, motion, wall_history, time_step_s)
+    wall_history = walls.history
+    boundary = _layer_load(particles, motion, force, torque, walls.load)
+    force, torque = force + walls.force_N, torque + walls.torque_Nm
     free = ~particles.fixed[:, None]
     gravity = jnp.asarray(system.gravity_m_per_s2, force.dtype)
     acceleration = jnp.where(free, force * particles.inverse_mass_per_kg[:, None] + gravity, 0.0)
     angular_acceleration = torque * particles.inverse_inertia[:, None]
     motion = replace(motion, acceleration_m_per_s2=acceleration, angular_acceleration_rad_per_s2=angular_acceleration)
-    max_overlap = jnp.maximum(jnp.max(network.overlap_m), wall_overlap)
+    max_overlap = jnp.maximum(jnp.max(network.overlap_m), walls.max_overlap_m)
     statistics = _StepStatistics(
         max_overlap_over_min_radius=max_overlap / jnp.min(particles.radius_m),
-        wall_contact_count=wall_touching,
+        wall_contact_count=walls.touching_count,
         nonfinite=~(jnp.all(jnp.isfinite(motion.position_m)) & jnp.all(jnp.isfinite(force)) & jnp.all(jnp.isfinite(torque))),
         boundary=boundary,
     )
