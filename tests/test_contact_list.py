@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,7 @@ from engine_helpers import (
 from jdem.contact.history import ContactHistory
 from jdem.simulate.contact_list import ContactListSpec, build, rekey
 from jdem.errors import ConfigError
+from jdem.simulate.engine import System, grow_until_fits
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, rotation_about_z
 from jdem.simulate.walls import PlaneWall
 
@@ -246,6 +248,34 @@ def test_overflow_flag_and_needs(pair_capacity: int, cell_capacity: int, overflo
     # the flag is sticky across rebuilds until cleared
     rebuilt = _build(space, ContactListSpec(SKIN_M, float(radius.max()), 1000, 32), *args, contacts)
     assert bool(rebuilt.overflow) == overflows
+
+
+def test_grow_until_fits_grows_to_the_largest_need_of_a_batch_until_the_rebuild_fits() -> None:
+    """`jdem.simulate.engine.grow_until_fits` (the one growth loop of `run_chunk`, `initialize`'s regrowth, the
+    run driver and the batch runner) with a stand-in rebuild that reports batched needs."""
+    spec = ContactListSpec(SKIN_M, 1e-3, pair_capacity=20, cell_capacity=4)
+    system = System(FreeSpace((0.0, 0.0, 0.0), (1e-2, 1e-2, 1e-2)), (), (0.0, 0.0, 0.0), 1e-6, spec)
+
+    def needs(overflow, pairs, cells):
+        return types.SimpleNamespace(overflow=np.array(overflow), needed_pairs=np.array(pairs), needed_per_cell=np.array(cells))
+
+    reports = iter([needs([False, True], [40, 50], [3, 4]), needs([False, False], [50, 50], [5, 6])])
+    asked = []
+
+    def rebuild(system):
+        asked.append((system.contact_list.pair_capacity, system.contact_list.cell_capacity))
+        return next(reports)
+
+    chunk_needs = needs([False, True], [10, 30], [3, 2])  # an overflowed chunk of two members
+    grown, last = grow_until_fits(system, rebuild, needs=chunk_needs)
+    # 30 > 20 pairs: 45; then the rebuild needs 50 > 45: 75; the cells (at most 4) always fitted
+    assert asked == [(45, 4), (75, 4)] and grown.contact_list == dataclasses.replace(spec, pair_capacity=75)
+    assert last.needed_pairs.tolist() == [50, 50] and grown.space == system.space
+    # without needs, the rebuild is tried at the given capacities first (and kept if it fits)
+    fits = needs(False, 5, 1)
+    assert grow_until_fits(system, lambda s: fits) == (system, fits)
+    with pytest.raises(ValueError, match="nothing to grow"):
+        grow_until_fits(system, rebuild, needs=fits)
 
 
 @pytest.mark.parametrize(

@@ -70,6 +70,7 @@ from jdem.simulate.engine import (
     ContactNetwork,
     SimulationState,
     System,
+    grow_until_fits,
     initialize,
     kinetic_energy_J,
     pair_forces,
@@ -193,14 +194,11 @@ _pair_forces = jax.jit(pair_forces, static_argnums=(0,))
 def _initial_state(scenario: Scenario) -> tuple[System, SimulationState]:
     """The state at t = 0, with the contact list grown until the initial build fits (and the grown system)."""
     position = jnp.asarray(scenario.initial_position_m, scenario.dtype)
-    system = scenario.system
-    while True:
-        state = _initialize(system, scenario.law, scenario.particles, position, dtype=scenario.dtype)
-        contacts = state.contacts
-        if not bool(contacts.overflow):
-            return system, state
-        spec = system.contact_list.grown(int(contacts.needed_pairs), int(contacts.needed_per_cell))
-        system = dataclasses.replace(system, contact_list=spec)
+
+    def initialized(system: System) -> SimulationState:
+        return _initialize(system, scenario.law, scenario.particles, position, dtype=scenario.dtype)
+
+    return grow_until_fits(scenario.system, initialized)
 
 
 def _state_template(scenario: Scenario) -> SimulationState:

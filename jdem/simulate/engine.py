@@ -15,17 +15,21 @@ half kick.
 
 `run_chunk` runs a chunk from the host and handles contact-list overflow: it grows
 the capacities, rebuilds the list from the chunk's start state (re-keying the
-history) and redoes the chunk, so that no contact is ever dropped.
+history) and redoes the chunk, so that no contact is ever dropped. The growth
+itself is `grow_until_fits` (grow `system.contact_list` until a rebuild fits),
+which the run driver (`jdem.runs.driver`, the initial state) and the batch
+runner (`jdem.simulate.batch`) use too.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable
+from typing import Callable, Protocol, TypeVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from jdem.contact.geometry import contact_torque, sphere_sphere_kinematics, sphere_wall_kinematics
@@ -414,11 +418,10 @@ def _regrow_initial_state(
             f"the contact list of the state at step {int(state.step)} overflowed before the chunk started "
             "(only a state made by initialize may carry an overflowed list)"
         )
-    contacts = state.contacts
-    while bool(contacts.overflow):
-        spec = system.contact_list.grown(int(contacts.needed_pairs), int(contacts.needed_per_cell))
-        system = dataclasses.replace(system, contact_list=spec)
-        contacts = _jitted_build(system.space, spec, state.motion.position_m, particles.radius_m, particles.fixed)
+    def fresh_list(system: System) -> ContactList:
+        return _jitted_build(system.space, system.contact_list, state.motion.position_m, particles.radius_m, particles.fixed)
+
+    system, _ = grow_until_fits(system, fresh_list, needs=state.contacts)
     return system, _initial_state(system, law, particles, state.motion)
 
 
@@ -543,6 +546,59 @@ def with_capacity(system: System, state: SimulationState, particles: Particles, 
     return system, replace(state, contacts=contacts)
 
 
+class CapacityNeeds(Protocol):
+    """What contact-list builds record about their capacities: a `ContactList` or a `ChunkDiagnostics`, either
+    possibly batched (then each attribute has a leading member axis)."""
+
+    overflow: Array  # a build overflowed, () bool or (B,)
+    needed_pairs: Array  # the most pair slots a build needed, () int32 or (B,)
+    needed_per_cell: Array  # the largest cell occupancy a build found, () int32 or (B,)
+
+
+Rebuilt = TypeVar("Rebuilt", ContactList, SimulationState)
+
+
+def _capacity_needs(rebuilt: ContactList | SimulationState | ChunkDiagnostics) -> CapacityNeeds:
+    """The record of capacity needs in `rebuilt`: a state's contact list, else `rebuilt` itself."""
+    return rebuilt.contacts if isinstance(rebuilt, SimulationState) else rebuilt
+
+
+def overflowed(needs: CapacityNeeds) -> bool:
+    """Whether any build (of any batch member) overflowed its capacities."""
+    return bool(np.any(np.asarray(needs.overflow)))
+
+
+def _grown_for(system: System, needs: CapacityNeeds) -> System:
+    """`system` with `ContactListSpec.grown` capacities for the largest need of any batch member."""
+    needed_pairs = int(np.max(np.asarray(needs.needed_pairs)))
+    needed_per_cell = int(np.max(np.asarray(needs.needed_per_cell)))
+    return dataclasses.replace(system, contact_list=system.contact_list.grown(needed_pairs, needed_per_cell))
+
+
+def grow_until_fits(
+    system: System, rebuild: Callable[[System], Rebuilt], needs: CapacityNeeds | None = None
+) -> tuple[System, Rebuilt]:
+    """Grow `system.contact_list` until `rebuild(system)` does not overflow: (the grown system, that rebuild).
+
+    `rebuild` builds the contact list(s) for a system's capacities: a `ContactList` or a `SimulationState`
+    (its `contacts`), batched or not (a batch fits when no member overflows; it grows to the largest need of
+    any member). Each growth is `ContactListSpec.grown(needed_pairs, needed_per_cell)` of the last build's
+    needs. Without `needs`, `rebuild(system)` is tried first at the given capacities; with `needs` (what an
+    overflowed build needed, e.g. a chunk's `ChunkDiagnostics`), the first growth is to those and `rebuild`
+    is called only for grown systems. `rebuild` is called once per growth, so it can count them.
+    """
+    if needs is None:
+        rebuilt = rebuild(system)
+        needs = _capacity_needs(rebuilt)
+    elif not overflowed(needs):
+        raise ValueError("grow_until_fits: `needs` did not overflow, there is nothing to grow")
+    while overflowed(needs):
+        system = _grown_for(system, needs)
+        rebuilt = rebuild(system)
+        needs = _capacity_needs(rebuilt)
+    return system, rebuilt
+
+
 def run_chunk(
     system: System, state: SimulationState, law: ContactLaw, particles: Particles, num_steps: int
 ) -> tuple[System, SimulationState, ContactNetwork, ChunkDiagnostics]:
@@ -557,16 +613,14 @@ def run_chunk(
         system, state = _regrow_initial_state(system, law, particles, state)
     while True:
         new_state, network, diagnostics = compiled_chunk(system, num_steps)(state, law, particles)
-        if not bool(diagnostics.overflow):
+        if not overflowed(diagnostics):
             break
-        needed_pairs, needed_per_cell = int(diagnostics.needed_pairs), int(diagnostics.needed_per_cell)
-        while True:  # grow until the rebuild at the chunk's start fits
-            system, state = with_capacity(
-                system, state, particles, system.contact_list.grown(needed_pairs, needed_per_cell)
-            )
-            if not bool(state.contacts.overflow):
-                break
-            needed_pairs, needed_per_cell = int(state.contacts.needed_pairs), int(state.contacts.needed_per_cell)
+        start = state  # grow until the list rebuilt at the chunk's start (history re-keyed from it) fits
+
+        def rebuilt_at_start(system: System, start: SimulationState = start) -> SimulationState:
+            return with_capacity(system, start, particles, system.contact_list)[1]
+
+        system, state = grow_until_fits(system, rebuilt_at_start, needs=diagnostics)
     if bool(diagnostics.nonfinite):
         raise SimulationError(
             f"a position or force became NaN/Inf between t = {float(state.time_s):.6g} s and "
