@@ -4,31 +4,33 @@ The batch: the paper's six adhesion strengths kc/k2 = 0, 0.1, 0.2, 0.4, 0.6, 1
 (`luding_law(adhesive_over_elastic=...)`, the other parameters the paper's) on
 the settled Luding bed of `benchmarks.settled_bed` (N = 2,000 by default),
 every member starting from the same settled positions (`initialize` with its
-own law). The engine's `compiled_chunk(system, steps)` is vmapped over a
-leading axis of the state and the law, the particles shared (in_axes None).
+own law). The batch runner is the library's, `jdem.simulate.batch`: the engine's
+chunk vmapped over a leading axis of the state and the law, the particles
+shared (in_axes None).
 
 Two batched variants:
 
-- ``naive``: `jax.vmap(compiled_chunk(system, steps))`. The contact list's
-  `lax.cond(needs_rebuild, build, keep)` gets a batched predicate, which vmap
-  turns into a `select` of both branches: the list is built at every step for
-  every member. Timed on a short chunk only (it is far slower).
-- ``shared``: the engine's batch-aware chunk, `compiled_chunk(system, steps,
-  batch_axis_name)` vmapped with that axis name: the rebuild predicate is
-  reduced over the batch (`lax.psum`: rebuild every member when any member
-  needs it), so that the `cond` stays a `cond`. A rebuild that a member
-  did not need is harmless: a persisting pair keeps its history exactly and a
-  touching pair is a candidate in either list, so only the empty slots differ.
+- ``naive`` (here only, for the comparison): `jax.vmap(compiled_chunk(system,
+  steps))`. The contact list's `lax.cond(needs_rebuild, build, keep)` gets a
+  batched predicate, which vmap turns into a `select` of both branches: the
+  list is built at every step for every member. Timed on a short chunk only
+  (it is far slower).
+- ``shared``: `jdem.simulate.batch.batch_chunk` / `run_batch_chunk`, the
+  engine's batch-aware chunk `compiled_chunk(system, steps, batch_axis_name)`
+  vmapped with that axis name: the rebuild predicate is reduced over the batch
+  (`lax.psum`: rebuild every member when any member needs it), so that the
+  `cond` stays a `cond`. A rebuild that a member did not need is harmless: a
+  persisting pair keeps its history exactly and a touching pair is a candidate
+  in either list, so only the empty slots differ.
 
-Contact-list overflow (`run_batch_chunk`): after every batched chunk the
-overflow flag of every member is checked; if any overflowed, the capacities
-are grown for all (the spec grown to the largest need of any member), every
-member's list is rebuilt from the chunk's start state (history re-keyed, as
-`jdem.simulate.engine.with_capacity` does) and the chunk is redone, until no member
-overflows. `initialize_batch` does the same for the initial states. The
-check ``--overflow-check`` exercises both: a stirred bed (random velocities)
-with capacities cut to what the first build needed, batched and single, and
-compares the final states.
+Contact-list overflow (`jdem.simulate.batch.run_batch_chunk`): after every
+batched chunk the overflow flag of every member is checked; if any overflowed,
+the capacities are grown for all (to the largest need of any member), every
+member's list is rebuilt from the chunk's start state (history re-keyed) and
+the chunk is redone, until no member overflows. `initialize_batch` does the
+same for the initial states. The check ``--overflow-check`` exercises both: a
+stirred bed (random velocities) with capacities cut to what the first build
+needed, batched and single, and compares the final states.
 
 Correctness: every member's final state is compared with the single run of
 the same law after the same chunks (positions through the minimum image, as a
@@ -60,105 +62,25 @@ import numpy as np
 
 import jdem  # noqa: F401  (enables float64)
 import jax
-import jax.numpy as jnp
 
 import jdem.simulate.engine as engine
-from jdem.contact.law import luding_law
-from jdem.simulate.engine import compiled_chunk, run_chunk, with_capacity
-from jdem.errors import SimulationError
+from jdem.contact.law import ContactLaw, luding_law
+from jdem.simulate.batch import BatchChunk, batch_chunk, initialize_batch, run_batch_chunk, stack, unstack
+from jdem.simulate.engine import SimulationState, System, compiled_chunk, run_chunk
+from jdem.simulate.particles import Particles
 
-from benchmarks.prepared import PAPER_RATIOS, load_average, settled, stack, unstack
-
-MEMBER_AXIS = "member"
-
-
-# --------------------------------------------------------------------------- batched chunks
+from benchmarks.prepared import PAPER_RATIOS, load_average, settled
 
 
-_COMPILED: dict = {}
-
-
-def batch_chunk(system, num_steps: int, variant: str, state, laws, particles):
-    """The compiled batched chunk (state, laws, particles) -> (state, network, diagnostics), each with a leading
-    member axis (particles shared); cached per (system, steps, variant, batch size, dtype).
-
-    Returns (compiled, compile_s); compile_s is 0 for a cached one.
-    """
-    size = jax.tree_util.tree_leaves(laws)[0].shape[0]
-    key = (system, num_steps, variant, size, state.motion.position_m.dtype)
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
+def naive_batch_chunk(
+    system: System, num_steps: int, state: SimulationState, laws: ContactLaw, particles: Particles
+) -> BatchChunk:
+    """The plain vmap of the single-run chunk (the rebuild `cond` becomes a `select`: a build every step),
+    compiled for the batch's shapes: what `jdem.simulate.batch.batch_chunk` is measured against."""
     start = time.perf_counter()
-    if variant == "naive":
-        function = jax.jit(jax.vmap(compiled_chunk(system, num_steps), in_axes=(0, 0, None)))
-        compiled = function.lower(state, laws, particles).compile()
-    elif variant == "shared":
-        # the engine's batch-aware chunk: the rebuild is decided for the whole batch
-        chunk = compiled_chunk(system, num_steps, MEMBER_AXIS)
-        function = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS))
-        compiled = function.lower(state, laws, particles).compile()
-    else:
-        raise ValueError(f"unknown variant {variant!r}")
-    _COMPILED[key] = compiled
-    return compiled, time.perf_counter() - start
-
-
-def _rebuild_all(system, state, particles):
-    """Every member's list rebuilt at its state for `system`'s capacities (history re-keyed, overflow cleared)."""
-    return jax.vmap(lambda member: with_capacity(system, member, particles, system.contact_list)[1])(state)
-
-
-def initialize_batch(system, laws: list, particles, position_m, velocity_m_per_s=None, dtype=jnp.float64):
-    """`initialize` for every law at the same positions, with capacities grown (for all) until every list fits."""
-    while True:
-        states = [engine.initialize(system, law, particles, position_m, velocity_m_per_s, dtype=dtype) for law in laws]
-        overflow = [bool(state.contacts.overflow) for state in states]
-        if not any(overflow):
-            return system, stack(states)
-        needed_pairs = max(int(state.contacts.needed_pairs) for state in states)
-        needed_per_cell = max(int(state.contacts.needed_per_cell) for state in states)
-        system = dataclasses.replace(system, contact_list=system.contact_list.grown(needed_pairs, needed_per_cell))
-
-
-@dataclasses.dataclass
-class BatchRun:
-    """What `run_batch_chunk` did: growths, and the compile time it spent."""
-
-    growths: int = 0
-    compile_s: float = 0.0
-
-
-def run_batch_chunk(system, state, laws, particles, num_steps: int, variant: str = "shared", record: BatchRun | None = None):
-    """`jdem.simulate.engine.run_chunk` for a batch: (system, state, network, diagnostics), all but system batched.
-
-    On overflow of any member the capacities of all grow to the largest need, every member's list is rebuilt
-    from the chunk's start state and the chunk is redone (recompiled for the new capacities).
-    """
-    record = BatchRun() if record is None else record
-    if bool(jnp.any(state.contacts.overflow)):
-        raise SimulationError("a member's contact list overflowed before the chunk started (use initialize_batch)")
-    while True:
-        compiled, compile_s = batch_chunk(system, num_steps, variant, state, laws, particles)
-        record.compile_s += compile_s
-        new_state, network, diagnostics = compiled(state, laws, particles)
-        overflow = np.asarray(diagnostics.overflow)
-        if not overflow.any():
-            break
-        needed_pairs = int(np.max(np.asarray(diagnostics.needed_pairs)))
-        needed_per_cell = int(np.max(np.asarray(diagnostics.needed_per_cell)))
-        while True:  # grow until the rebuild of every member at the chunk's start fits
-            spec = system.contact_list.grown(needed_pairs, needed_per_cell)
-            system = dataclasses.replace(system, contact_list=spec)
-            state = _rebuild_all(system, state, particles)
-            record.growths += 1
-            if not bool(jnp.any(state.contacts.overflow)):
-                break
-            needed_pairs = int(jnp.max(state.contacts.needed_pairs))
-            needed_per_cell = int(jnp.max(state.contacts.needed_per_cell))
-    if bool(np.any(np.asarray(diagnostics.nonfinite))):
-        members = np.flatnonzero(np.asarray(diagnostics.nonfinite)).tolist()
-        raise SimulationError(f"a position or force became NaN/Inf in batch members {members}")
-    return system, new_state, network, diagnostics
+    function = jax.jit(jax.vmap(compiled_chunk(system, num_steps), in_axes=(0, 0, None)))
+    compiled = function.lower(state, laws, particles).compile()
+    return BatchChunk(compiled, time.perf_counter() - start)
 
 
 # --------------------------------------------------------------------------- comparison
@@ -225,7 +147,8 @@ def timed_comparison(count: int, steps: int, repetitions: int, ratios, naive_ste
     laws = [luding_law(adhesive_over_elastic=r) for r in ratios]
     size = len(laws)
     particles = bed.particles()
-    system, batch_state = initialize_batch(bed.system, laws, particles, bed.position_m)
+    start_batch = initialize_batch(bed.system, laws, particles, bed.position_m)
+    system, batch_state = start_batch.system, start_batch.state
     batch_laws = stack(laws)
     singles = unstack(batch_state, size)
     single_systems = [system] * size
@@ -234,10 +157,11 @@ def timed_comparison(count: int, steps: int, repetitions: int, ratios, naive_ste
     start = time.perf_counter()
     single_compiled = compiled_chunk(system, steps).lower(singles[0], laws[0], particles).compile()
     single_compile_s = time.perf_counter() - start
-    _, batch_compile_s = batch_chunk(system, steps, "shared", batch_state, batch_laws, particles)
-    memory = {"single": memory_MiB(single_compiled), "shared": memory_MiB(batch_chunk(system, steps, "shared", batch_state, batch_laws, particles)[0])}
+    shared_chunk = batch_chunk(system, steps, batch_state, batch_laws, particles)
+    batch_compile_s = shared_chunk.compile_s
+    memory = {"single": memory_MiB(single_compiled), "shared": memory_MiB(shared_chunk.compiled)}
 
-    record = BatchRun()
+    growths = 0
     single_seconds, batch_seconds, loads = [], [], []
     single_rebuilds = batch_rebuilds = None
     for repetition in range(repetitions + 1):  # the first is the warm-up
@@ -249,7 +173,10 @@ def timed_comparison(count: int, steps: int, repetitions: int, ratios, naive_ste
         jax.block_until_ready(singles)
         single_time = time.perf_counter() - start
         start = time.perf_counter()
-        system, batch_state, _, batch_diagnostics = run_batch_chunk(system, batch_state, batch_laws, particles, steps, "shared", record)
+        result = run_batch_chunk(system, batch_state, batch_laws, particles, steps)
+        system, batch_state, batch_diagnostics = result.system, result.state, result.diagnostics
+        growths += result.growths
+        batch_compile_s += result.compile_s
         jax.block_until_ready(batch_state)
         batch_time = time.perf_counter() - start
         if repetition > 0:
@@ -267,13 +194,14 @@ def timed_comparison(count: int, steps: int, repetitions: int, ratios, naive_ste
     # the naive vmap: one short chunk from the final batch state, after its compilation
     naive = None
     if naive_steps > 0:
-        compiled, naive_compile_s = batch_chunk(system, naive_steps, "naive", batch_state, batch_laws, particles)
+        naive_chunk = naive_batch_chunk(system, naive_steps, batch_state, batch_laws, particles)
+        compiled, naive_compile_s = naive_chunk.compiled, naive_chunk.compile_s
         compiled(batch_state, batch_laws, particles)[0].motion.position_m.block_until_ready()  # warm
         start = time.perf_counter()
         naive_state, _, naive_diagnostics = compiled(batch_state, batch_laws, particles)
         jax.block_until_ready(naive_state)
         naive_time = time.perf_counter() - start
-        shared, _ = batch_chunk(system, naive_steps, "shared", batch_state, batch_laws, particles)
+        shared = batch_chunk(system, naive_steps, batch_state, batch_laws, particles).compiled
         shared(batch_state, batch_laws, particles)[0].motion.position_m.block_until_ready()
         start = time.perf_counter()
         shared_state, _, _ = shared(batch_state, batch_laws, particles)
@@ -307,12 +235,12 @@ def timed_comparison(count: int, steps: int, repetitions: int, ratios, naive_ste
             "pair_capacity": [s.contact_list.pair_capacity for s in single_systems],
         },
         "shared": {
-            "compile_s": batch_compile_s + record.compile_s,
+            "compile_s": batch_compile_s,
             "seconds": batch_seconds,
             "particle_steps_per_s": batch_rate,
             "memory_MiB": memory["shared"],
             "rebuilds_per_member": batch_rebuilds,
-            "growths": record.growths,
+            "growths": growths,
             "pair_capacity": system.contact_list.pair_capacity,
         },
         "batch_over_single_rate": batch_rate / single_rate,
@@ -342,13 +270,16 @@ def overflow_check(count: int, steps: int, chunks: int, ratios, speed_m_per_s: f
     )
     start_system = dataclasses.replace(bed.system, contact_list=tight)
     states = [engine.initialize(start_system, law, particles, bed.position_m, velocity) for law in laws]
-    system, batch_state = initialize_batch(start_system, laws, particles, bed.position_m, velocity)
+    start_batch = initialize_batch(start_system, laws, particles, bed.position_m, velocity)
+    system, batch_state = start_batch.system, start_batch.state
     initial_growth = system.contact_list.pair_capacity
     batch_laws = stack(laws)
     singles, single_systems = list(states), [start_system] * size
-    record = BatchRun()
+    growths = 0
     for _ in range(chunks):
-        system, batch_state, _, diagnostics = run_batch_chunk(system, batch_state, batch_laws, particles, steps, "shared", record)
+        result = run_batch_chunk(system, batch_state, batch_laws, particles, steps)
+        system, batch_state, diagnostics = result.system, result.state, result.diagnostics
+        growths += result.growths
         for b in range(size):
             single_systems[b], singles[b], _, _ = run_chunk(single_systems[b], singles[b], laws[b], particles, steps)
     comparisons = [
@@ -361,7 +292,8 @@ def overflow_check(count: int, steps: int, chunks: int, ratios, speed_m_per_s: f
         "start_pair_capacity": tight.pair_capacity,
         "start_cell_capacity": tight.cell_capacity,
         "batch_pair_capacity_after_initialize": initial_growth,
-        "batch_growths": record.growths,
+        "batch_initial_growths": start_batch.growths,
+        "batch_growths": growths,
         "batch_pair_capacity": system.contact_list.pair_capacity,
         "batch_cell_capacity": system.contact_list.cell_capacity,
         "single_pair_capacities": [s.contact_list.pair_capacity for s in single_systems],

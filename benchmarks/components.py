@@ -52,11 +52,12 @@ import jdem  # noqa: F401  (enables float64)
 import jax
 
 from jdem.contact.law import luding_law
+from jdem.simulate.batch import MEMBER_AXIS, initialize_batch, run_batch_chunk, stack
 from jdem.simulate.contact_list import build, find_candidates, rekey
 from jdem.simulate.engine import make_step, pair_forces, run_chunk, wall_forces
 from jdem.pytree import replace
 
-from benchmarks.prepared import PAPER_RATIOS, load_average, settled, stack
+from benchmarks.prepared import PAPER_RATIOS, load_average, settled
 
 ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
@@ -110,14 +111,11 @@ def profile(count: int, chunk: int, calls: int, chunk_repetitions: int, batch_me
         "step + rebuild": median_time(step, due, law, particles, calls=calls),
     }
     if batch_members > 0:  # the same parts for a vmapped batch of laws (shared rebuild predicate), per member
-        from benchmarks.batch import MEMBER_AXIS, _shared_rebuild_while_tracing
-
         laws = stack([luding_law(adhesive_over_elastic=r) for r in PAPER_RATIOS[:batch_members]])
         states = stack([state] * batch_members)
         batched_pairs = jax.jit(jax.vmap(lambda law, contacts: pair_forces(space, law, particles, motion, contacts, dt)))
-        with _shared_rebuild_while_tracing():
-            batched_step = jax.jit(jax.vmap(make_step(system), in_axes=(0, 0, None), axis_name=MEMBER_AXIS))
-            batched_step = batched_step.lower(states, laws, particles).compile()
+        batched_step = jax.jit(jax.vmap(make_step(system, MEMBER_AXIS), in_axes=(0, 0, None), axis_name=MEMBER_AXIS))
+        batched_step = batched_step.lower(states, laws, particles).compile()
         label = f" (vmap x{batch_members}, per member)"
         times["pair forces" + label] = median_time(batched_pairs, laws, states.contacts, calls=calls) / batch_members
         times["step" + label] = median_time(batched_step, states, laws, particles, calls=calls) / batch_members
@@ -145,8 +143,6 @@ def profile(count: int, chunk: int, calls: int, chunk_repetitions: int, batch_me
 
 def worker(count: int, members: int, steps: int, repetitions: int, wait: bool) -> dict:
     """One timed job: a single run (members = 0) or a shared-rebuild batch of the first `members` paper laws."""
-    from benchmarks.batch import initialize_batch, run_batch_chunk
-
     bed = settled("luding", count)
     particles = bed.particles()
     if members == 0:
@@ -160,11 +156,12 @@ def worker(count: int, members: int, steps: int, repetitions: int, wait: bool) -
     else:
         laws = [luding_law(adhesive_over_elastic=r) for r in PAPER_RATIOS[:members]]
         batch_laws = stack(laws)
-        system, state = initialize_batch(bed.system, laws, particles, bed.position_m)
+        start = initialize_batch(bed.system, laws, particles, bed.position_m)
+        system, state = start.system, start.state
 
         def advance(system, state):
-            system, state, _, _ = run_batch_chunk(system, state, batch_laws, particles, steps, "shared")
-            return system, state
+            result = run_batch_chunk(system, state, batch_laws, particles, steps)
+            return result.system, result.state
         work = members * count * steps
     system, state = advance(system, state)  # compile and warm up
     jax.block_until_ready(state)

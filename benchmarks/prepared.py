@@ -9,7 +9,7 @@ repeated runs start from the same bits without re-settling. The timed runs then
 start from `initialize` at those positions (velocities zero, histories empty),
 as in `settled_bed.run_case`.
 
-Also: the load average, and `stack`/`unstack` for batches of pytrees.
+Also: the load average (`stack`/`unstack` for batches of pytrees are `jdem.simulate.batch`'s).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import sys
 import numpy as np
 
 import jdem  # noqa: F401  (enables float64)
-import jax
 import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw
@@ -87,12 +86,3 @@ def load_average() -> str:
     one, five, fifteen = os.getloadavg()
     return f"{one:.2f} {five:.2f} {fifteen:.2f}"
 
-
-def stack(trees):
-    """Stack pytrees of equal structure along a new leading axis."""
-    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-def unstack(tree, size: int):
-    """The `size` members of a stacked pytree."""
-    return [jax.tree_util.tree_map(lambda leaf: leaf[b], tree) for b in range(size)]

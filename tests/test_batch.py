@@ -1,52 +1,121 @@
-"""A batch of parameter sets under `jax.vmap` with the batch-aware chunk (`compiled_chunk(..., batch_axis_name)`).
+"""The batch runner `jdem.simulate.batch`: parameter sets under `jax.vmap` with the shared rebuild.
 
-Three adhesion strengths (kc/k2 = 0, 1/10, 1/5) on one falling polydisperse bed: the vmapped chunk must
-give each member the state of its own single run (to round-off: the batch rebuilds the contact list
-whenever any member needs it, which changes only empty slots), and the rebuilds must stay rare (a plain
-vmap of the chunk turns the rebuild `cond` into a `select` that builds at every step).
+Three adhesion strengths (kc/k2 = 0, 1/10, 1/5) on one falling polydisperse bed. Each member of the batch
+must follow its own single run (`run_chunk` with its law) to round-off: the batch rebuilds the contact list
+whenever any member needs it, which changes only empty slots. The rebuilds must stay rare (a plain vmap of
+the chunk turns the rebuild `cond` into a `select` that builds at every step). With capacities cut below
+what the bed needs, the batch must grow them for all members (in `initialize_batch` and in a chunk, redone)
+and still follow the single runs, which grow on their own.
 """
 
 from __future__ import annotations
 
+import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from engine_helpers import GRAVITY_M_PER_S2, LawParameters, make_scene, polydisperse_radii_m, random_packing_m
-from jdem.simulate.engine import compiled_chunk, initialize
+from jdem.errors import SimulationError
+from jdem.pytree import replace
+from jdem.simulate.batch import batch_size, initialize_batch, run_batch_chunk, stack, unstack
+from jdem.simulate.engine import initialize, run_chunk
 from jdem.simulate.space import PeriodicBox
 from jdem.simulate.walls import PlaneWall
 
-COUNT, WIDTH_M, STEPS = 60, 10e-3, 400
+COUNT, WIDTH_M = 60, 10e-3
+CHUNKS, STEPS = 2, 200
 RATIOS = (0.0, 0.1, 0.2)
 
 
-def test_vmapped_batch_matches_single_runs_and_rebuilds_rarely() -> None:
+@pytest.fixture(scope="module")
+def bed():
     radius = polydisperse_radii_m(COUNT, seed=7)
     height = float(np.sum(4.0 / 3.0 * np.pi * radius**3)) / (WIDTH_M**2 * 0.4)
     position = random_packing_m(radius, (0.0,) * 3, (WIDTH_M, WIDTH_M, height), (True, True, False), seed=8)
     space = PeriodicBox((0.0, 0.0, -1e-3), (WIDTH_M, WIDTH_M, height + 1e-3), (True, True, False))
     wall = PlaneWall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
     velocity = np.zeros_like(position)
-    velocity[:, 2] = -0.2  # every particle moving: rebuilds happen within the run
+    velocity[:, 2] = -0.2  # every particle moving: rebuilds happen within the run, and the bed compacts
     scene = make_scene(space, (wall,), GRAVITY_M_PER_S2, LawParameters.paper(0.0), radius, position, velocity)
     laws = [LawParameters.paper(ratio).jdem_law() for ratio in RATIOS]
-    singles = [compiled_chunk(scene.system, STEPS)(initialize(scene.system, law, scene.particles, position, velocity), law,
-                                                    scene.particles) for law in laws]
-    states = [initialize(scene.system, law, scene.particles, position, velocity) for law in laws]
-    stacked_state = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *states)
-    stacked_law = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *laws)
-    batched = jax.vmap(compiled_chunk(scene.system, STEPS, "batch"), in_axes=(0, 0, None), axis_name="batch")
-    state, _, diagnostics = batched(stacked_state, stacked_law, scene.particles)
-    rebuilds = np.asarray(diagnostics.rebuilds)
-    assert np.all(rebuilds == rebuilds[0]) and 1 < rebuilds[0] < STEPS // 10, rebuilds
-    assert not np.any(np.asarray(diagnostics.overflow))
-    for member, (single_state, _, single_diagnostics) in enumerate(singles):
-        assert int(single_diagnostics.rebuilds) <= rebuilds[member]
-        np.testing.assert_allclose(np.asarray(state.motion.position_m[member]), np.asarray(single_state.motion.position_m),
+    return scene, laws
+
+
+def _single_runs(system, laws, scene):
+    """Each law's own run: `initialize` at `system`, then `run_chunk` (growing on its own) chunk by chunk."""
+    finals = []
+    for law in laws:
+        single_system = system
+        state = initialize(single_system, law, scene.particles, scene.position_m, scene.velocity_m_per_s)
+        for _ in range(CHUNKS):
+            single_system, state, _, diagnostics = run_chunk(single_system, state, law, scene.particles, STEPS)
+        finals.append((single_system, state, diagnostics))
+    return finals
+
+
+def _run_batch(system, laws, scene):
+    start = initialize_batch(system, laws, scene.particles, scene.position_m, scene.velocity_m_per_s)
+    system, state, growths = start.system, start.state, []
+    stacked_laws = stack(laws)
+    for _ in range(CHUNKS):
+        result = run_batch_chunk(system, state, stacked_laws, scene.particles, STEPS)
+        system, state = result.system, result.state
+        growths.append(result.growths)
+    return start, system, state, result.diagnostics, growths
+
+
+def _assert_members_follow_single_runs(state, singles) -> None:
+    for member, (_, single_state, _) in zip(unstack(state), singles):
+        np.testing.assert_allclose(np.asarray(member.motion.position_m), np.asarray(single_state.motion.position_m),
                                    rtol=0, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(state.motion.velocity_m_per_s[member]),
+        np.testing.assert_allclose(np.asarray(member.motion.velocity_m_per_s),
                                    np.asarray(single_state.motion.velocity_m_per_s), rtol=0, atol=1e-9)
-    # the members differ (adhesion matters here), so the comparison above is not trivial
+    # the members differ (adhesion matters here), so the comparison is not trivial
     assert np.max(np.abs(np.asarray(state.motion.velocity_m_per_s[0] - state.motion.velocity_m_per_s[2]))) > 1e-6
+
+
+def test_batch_matches_single_runs_and_rebuilds_rarely(bed) -> None:
+    scene, laws = bed
+    start, system, state, diagnostics, growths = _run_batch(scene.system, laws, scene)
+    assert start.growths == 0 and growths == [0] * CHUNKS and system == scene.system  # ample capacities
+    assert batch_size(state) == len(laws)
+    for member, law in zip(unstack(start.state), laws):  # the start is bitwise each law's own `initialize`
+        single = initialize(scene.system, law, scene.particles, scene.position_m, scene.velocity_m_per_s)
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(member), jax.tree_util.tree_leaves(single)))
+    rebuilds = np.asarray(diagnostics.rebuilds)
+    assert np.all(rebuilds == rebuilds[0]) and 1 < rebuilds[0] < CHUNKS * STEPS // 10, rebuilds
+    assert not np.any(np.asarray(diagnostics.overflow))
+    singles = _single_runs(scene.system, laws, scene)
+    for rebuilt, (_, _, single_diagnostics) in zip(rebuilds, singles):
+        assert int(single_diagnostics.rebuilds) <= rebuilt  # the batch rebuilds when any member needs it
+    _assert_members_follow_single_runs(state, singles)
+
+
+def test_overflow_in_a_batch_grows_the_capacities_of_all_members(bed) -> None:
+    """One particle per cell fewer than the first build needs (`initialize_batch` grows the cells), and exactly
+    the pair slots of the first build (the compacting bed needs more in a chunk, which is grown and redone)."""
+    scene, laws = bed
+    needs = scene.initial.contacts
+    tight = dataclasses.replace(
+        scene.system.contact_list, pair_capacity=int(needs.needed_pairs), cell_capacity=int(needs.needed_per_cell) - 1
+    )
+    system = dataclasses.replace(scene.system, contact_list=tight)
+    start, grown, state, diagnostics, growths = _run_batch(system, laws, scene)
+    assert start.growths == 1 and start.system.contact_list == dataclasses.replace(tight, cell_capacity=grown.contact_list.cell_capacity)
+    assert grown.contact_list.cell_capacity > tight.cell_capacity
+    assert sum(growths) >= 1, growths  # a chunk overflowed and was redone
+    assert grown.contact_list.pair_capacity > tight.pair_capacity
+    assert not np.any(np.asarray(state.contacts.overflow))
+    singles = _single_runs(system, laws, scene)
+    assert all(single_system.contact_list != tight for single_system, _, _ in singles)  # the singles grew too
+    _assert_members_follow_single_runs(state, singles)
+
+
+def test_a_batch_that_starts_overflowed_is_refused(bed) -> None:
+    scene, laws = bed
+    states = stack([initialize(scene.system, law, scene.particles, scene.position_m) for law in laws])
+    overflowed = replace(states, contacts=replace(states.contacts, overflow=np.array([False, True, False])))
+    with pytest.raises(SimulationError, match="overflowed before the chunk"):
+        run_batch_chunk(scene.system, overflowed, stack(laws), scene.particles, STEPS)

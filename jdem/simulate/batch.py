@@ -1,0 +1,237 @@
+"""A batch of simulations under `jax.vmap` that share the contact-list rebuild, with overflow growth.
+
+A batch has B members, each with its own contact law and state, on one
+`System` (space, walls, time step and contact-list capacities, all static) and
+one `Particles` (shared, not batched). The laws are one `ContactLaw` pytree
+whose leaves carry a leading member axis (`stack` of B laws, e.g. the paper's
+adhesion strengths kc/k2 = 0 … 1); the states likewise (`initialize_batch`).
+
+Shared rebuild: a chunk of the batch is the engine's batch-aware chunk,
+`jdem.simulate.engine.compiled_chunk(system, steps, MEMBER_AXIS)`, vmapped with
+`axis_name=MEMBER_AXIS` and `in_axes=(0, 0, None)` (state, laws batched,
+particles shared). Inside it `jdem.simulate.contact_list.maybe_rebuild` reduces
+the rebuild predicate over the batch (`lax.psum`): every member's list is
+rebuilt when any member needs it, so the `lax.cond` stays a `cond`. A plain
+`jax.vmap(compiled_chunk(system, steps))` would hand the `cond` a batched
+predicate, which vmap turns into a `select` of both branches: the list would be
+built at every step for every member. A rebuild that a member did not need is
+harmless: a persisting pair keeps its history exactly and a touching pair is a
+candidate in either list, so only empty slots differ, and each member follows
+its single run (`jdem.simulate.engine.run_chunk` with its law) to round-off.
+
+Overflow: the capacities are shared. If any member's list overflows in a chunk
+(`run_batch_chunk`), the capacities of all members grow to the largest need of
+any member (`jdem.simulate.engine.grow_until_fits`), every member's list is
+rebuilt from the chunk's start state with its history re-keyed (as
+`jdem.simulate.engine.with_capacity` does), growing again until no member
+overflows, and the chunk is redone (compiled anew for the new capacities).
+`initialize_batch` grows the initial lists the same way. A member's capacities
+may thus end larger than its single run's; that changes only empty slots.
+
+Shapes (B members, N particles, C pair slots, W walls): a batched
+`SimulationState` holds motion arrays (B, N, 3), contact pairs (B, C, 2), keys
+and δ_max (B, C), springs (B, C, 3), wall histories (B, N) and (B, N, 3), time
+and step (B,); the chunk's `ContactNetwork` has (B, C, …) and its
+`ChunkDiagnostics` (B,) (wall forces (B, W, 3)). Units are the engine's (SI).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Sequence, TypeVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jdem.contact.law import ContactLaw
+from jdem.errors import SimulationError
+from jdem.simulate.engine import (
+    ChunkDiagnostics,
+    ContactNetwork,
+    SimulationState,
+    System,
+    compiled_chunk,
+    grow_until_fits,
+    initialize,
+    overflowed,
+    with_capacity,
+)
+from jdem.simulate.particles import Particles
+
+MEMBER_AXIS = "member"  # the vmap axis name of a batch (the rebuild predicate is reduced over it)
+
+Tree = TypeVar("Tree")
+
+
+def stack(trees: Sequence[Tree]) -> Tree:
+    """Pytrees of equal structure stacked along a new leading (member) axis."""
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def batch_size(tree: object) -> int:
+    """B, the length of the leading axis of a stacked pytree's leaves."""
+    return int(jax.tree_util.tree_leaves(tree)[0].shape[0])
+
+
+def unstack(tree: Tree, size: int | None = None) -> list[Tree]:
+    """The members of a stacked pytree (`size` of them; all by default)."""
+    size = batch_size(tree) if size is None else size
+    return [jax.tree_util.tree_map(lambda leaf: leaf[b], tree) for b in range(size)]
+
+
+# --------------------------------------------------------------------------- the compiled chunk
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchChunk:
+    """A compiled batched chunk.
+
+    Attributes:
+        compiled: (state, laws, particles) -> (state, network, diagnostics), state, laws and outputs batched
+            (leading axis B), the particles shared; an ahead-of-time `jax.stages.Compiled` (its
+            `memory_analysis()` gives XLA's buffer sizes).
+        compile_s: wall time spent compiling it (s); 0 when it came from the cache.
+    """
+
+    compiled: jax.stages.Compiled
+    compile_s: float
+
+
+_CACHE_SIZE = 16
+_compiled: dict[tuple, jax.stages.Compiled] = {}
+
+
+def _signature(*trees: object) -> tuple:
+    """What a compiled function depends on besides the system: tree structure, leaf shapes and dtypes."""
+    leaves, structure = jax.tree_util.tree_flatten(trees)
+    return structure, tuple((np.shape(leaf), jnp.result_type(leaf)) for leaf in leaves)
+
+
+def batch_chunk(
+    system: System, num_steps: int, state: SimulationState, laws: ContactLaw, particles: Particles
+) -> BatchChunk:
+    """The shared-rebuild chunk of `num_steps` steps for a batch shaped like (`state`, `laws`, `particles`).
+
+    `jax.vmap(compiled_chunk(system, num_steps, MEMBER_AXIS), in_axes=(0, 0, None), axis_name=MEMBER_AXIS)`,
+    jitted and compiled for these shapes; cached per (system, num_steps, shapes and dtypes), the
+    `_CACHE_SIZE` most recent.
+    """
+    key = (system, num_steps, _signature(state, laws, particles))
+    if key in _compiled:
+        return BatchChunk(_compiled[key], 0.0)
+    start = time.perf_counter()
+    chunk = compiled_chunk(system, num_steps, MEMBER_AXIS)
+    function = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS))
+    compiled = function.lower(state, laws, particles).compile()
+    compile_s = time.perf_counter() - start
+    if len(_compiled) >= _CACHE_SIZE:
+        del _compiled[next(iter(_compiled))]
+    _compiled[key] = compiled
+    return BatchChunk(compiled, compile_s)
+
+
+# --------------------------------------------------------------------------- initial states and chunks
+
+
+def _rebuilt_members(system: System, state: SimulationState, particles: Particles) -> SimulationState:
+    """Every member's list rebuilt at its positions for `system`'s capacities (history re-keyed, needs reset)."""
+    return jax.vmap(lambda member: with_capacity(system, member, particles, system.contact_list)[1])(state)
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchStart:
+    """The batch at t = 0 (`initialize_batch`).
+
+    Attributes:
+        system: the system with capacities grown until every member's initial list fits.
+        state: the members' states stacked, leading axis B.
+        growths: how often the capacities grew.
+    """
+
+    system: System
+    state: SimulationState
+    growths: int
+
+
+def initialize_batch(
+    system: System,
+    laws: Sequence[ContactLaw],
+    particles: Particles,
+    position_m: Array | np.ndarray,
+    velocity_m_per_s: Array | np.ndarray | None = None,
+    dtype: jnp.dtype = jnp.float64,
+) -> BatchStart:
+    """`jdem.simulate.engine.initialize` for each of the B `laws` at the same positions (N, 3) (m) and
+    velocities (N, 3) (m/s, zero by default), stacked; the capacities grown (for all) until every initial
+    list fits. Each member's state is bitwise the single `initialize` of its law at the returned system.
+    """
+    growths = -1  # `rebuild` is called once at the given capacities, then once per growth
+
+    def initialized(system: System) -> SimulationState:
+        nonlocal growths
+        growths += 1
+        return stack([initialize(system, law, particles, position_m, velocity_m_per_s, dtype=dtype) for law in laws])
+
+    system, state = grow_until_fits(system, initialized)
+    return BatchStart(system, state, growths)
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchChunkResult:
+    """What `run_batch_chunk` returns (all but `system`, `growths` and `compile_s` batched, leading axis B).
+
+    Attributes:
+        system: the system, with capacities grown if a member overflowed.
+        state: the members' states after the chunk.
+        network: the members' contact networks at the chunk's last step.
+        diagnostics: the members' chunk diagnostics.
+        growths: how often the capacities grew during this chunk (0 if none overflowed).
+        compile_s: wall time spent compiling chunks for it (s), 0 if all came from the cache.
+    """
+
+    system: System
+    state: SimulationState
+    network: ContactNetwork
+    diagnostics: ChunkDiagnostics
+    growths: int
+    compile_s: float
+
+
+def run_batch_chunk(
+    system: System, state: SimulationState, laws: ContactLaw, particles: Particles, num_steps: int
+) -> BatchChunkResult:
+    """`jdem.simulate.engine.run_chunk` for a batch: `num_steps` steps of every member with the shared rebuild.
+
+    `state` and `laws` are stacked (leading axis B), `particles` shared. If any member's list overflows,
+    the capacities of all grow to the largest need, every member's list is rebuilt from the chunk's start
+    state (until all fit) and the chunk is redone. Raises `SimulationError` if a member's list overflowed
+    before the chunk (start from `initialize_batch`), or if a position or force became NaN/Inf.
+    """
+    if overflowed(state.contacts):
+        raise SimulationError("a member's contact list overflowed before the chunk started (use initialize_batch)")
+    growths, compile_s = 0, 0.0
+    while True:
+        chunk = batch_chunk(system, num_steps, state, laws, particles)
+        compile_s += chunk.compile_s
+        new_state, network, diagnostics = chunk.compiled(state, laws, particles)
+        if not overflowed(diagnostics):
+            break
+        start = state
+
+        def rebuilt_at_start(system: System, start: SimulationState = start) -> SimulationState:
+            nonlocal growths
+            growths += 1
+            return _rebuilt_members(system, start, particles)
+
+        system, state = grow_until_fits(system, rebuilt_at_start, needs=diagnostics)
+    nonfinite = np.asarray(diagnostics.nonfinite)
+    if nonfinite.any():
+        members = np.flatnonzero(nonfinite).tolist()
+        raise SimulationError(
+            f"a position or force became NaN/Inf in batch members {members} between t = "
+            f"{float(np.min(np.asarray(state.time_s))):.6g} s and t = {float(np.max(np.asarray(new_state.time_s))):.6g} s"
+        )
+    return BatchChunkResult(system, new_state, network, diagnostics, growths, compile_s)
