@@ -45,7 +45,6 @@ import dataclasses
 import enum
 import functools
 import json
-import math
 import signal
 import sys
 import threading
@@ -93,7 +92,7 @@ from jdem.runs.run_file import (
 )
 from jdem.simulate.particles import Particles
 from jdem.scenarios.run_config import RunSchedule, make_schedule, resolve_time_step
-from jdem.scenarios import RunnableConfig, Scenario, build_scenario
+from jdem.scenarios import Preparation, RunnableConfig, Scenario, build_scenario, pending_preparation
 
 Log = Callable[[str], None]
 
@@ -464,7 +463,9 @@ class Estimate:
         total_steps: steps of the run.
         rate_particle_steps_per_s: the measured rate.
         startup_s: wall time of building the scenario and compiling (s), measured.
-        filling_particle_steps: at most this many particle-steps to fill a ring cell first (0 if cached or none).
+        preparation_particle_steps: at most this many particle-steps of what building the scenario would
+            compute first (a ring cell's filling; 0 if cached or none, see `jdem.scenarios.Preparation`).
+        preparation_name: what that preparation is called ("filling"), "" if none.
     """
 
     particle_count: int
@@ -472,7 +473,8 @@ class Estimate:
     total_steps: int
     rate_particle_steps_per_s: float
     startup_s: float
-    filling_particle_steps: int
+    preparation_particle_steps: int = 0
+    preparation_name: str = ""
 
     @property
     def particle_steps(self) -> int:
@@ -480,13 +482,13 @@ class Estimate:
 
     @property
     def wall_s(self) -> float:
-        """Expected wall time of the time loop (s), without start-up, filling and output."""
+        """Expected wall time of the time loop (s), without start-up, preparation and output."""
         return self.particle_steps / self.rate_particle_steps_per_s
 
     @property
-    def filling_wall_s(self) -> float:
-        """At most this long to fill the cell first (s)."""
-        return self.filling_particle_steps / self.rate_particle_steps_per_s
+    def preparation_wall_s(self) -> float:
+        """At most this long to prepare the scenario first (s)."""
+        return self.preparation_particle_steps / self.rate_particle_steps_per_s
 
 
 def human_duration(seconds: float) -> str:
@@ -504,58 +506,32 @@ def _timed(work: Callable[[], Any]) -> tuple[Any, float]:
     return result, time.monotonic() - started
 
 
-def _uncached_filling(config: RunnableConfig) -> Path | None:
-    """The cache file a ring-cell run would have to fill first, or None (another scenario, or cached)."""
-    if config.scenario != "ring_cell":
-        return None
-    from jdem.scenarios.ring_cell import filling_path
+def _estimate_with_preparation(
+    config: RunnableConfig, preparation: Preparation, started: float, steps: int, log: Log
+) -> Estimate:
+    """A scenario that building would first prepare (a ring cell's uncached filling): the rate is measured on
+    the preparation's first chunks.
 
-    path = filling_path(config)
-    return None if path.exists() else path
-
-
-def _estimate_with_filling(config: RunnableConfig, cache: Path, steps: int, log: Log) -> Estimate:
-    """A ring cell whose filling is not cached: the rate is measured on the filling's first chunks.
-
-    Filling a cell takes minutes to hours, so it is not done here: one chunk
-    of `steps`, then (timed) one and two such chunks of `jdem.scenarios.ring_cell.fill`
-    are run from the loose initial lattice; their difference gives the rate.
+    Preparing takes minutes to hours, so it is not done here: one chunk of `steps`, then (timed) one and two
+    such chunks of the preparation are run from its start; their difference gives the rate.
     """
-    from jdem.scenarios import ring_cell
-
-    started = time.monotonic()
-    cell = ring_cell.make_cell(config)
-    time_step, _ = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
-
-    def fill_chunks(count: int) -> float:
-        """Wall time (s) of filling for `count` chunks of `steps`, start-up included."""
-        short = dataclasses.replace(config.filling, steps_per_chunk=steps, max_duration_s=(count - 0.5) * steps * time_step)
-        probe = dataclasses.replace(config, filling=short)
-        return _timed(lambda: ring_cell.fill(probe, cell, show_progress=False))[1]
-
-    fill_chunks(1)  # compiles
+    preparation.time_chunks(1, steps)  # compiles
     startup = time.monotonic() - started
-    one, two = fill_chunks(1), fill_chunks(2)
+    one, two = preparation.time_chunks(1, steps), preparation.time_chunks(2, steps)
     chunk_s = two - one if two > one else two  # timing noise can hide the difference: then an upper bound
-    count = len(cell.radius_m)
+    count = preparation.particle_count
     rate = steps * count / chunk_s
-    filling_chunk = config.filling.steps_per_chunk
-    filling_steps = math.ceil(config.filling.max_duration_s / (filling_chunk * time_step)) * filling_chunk
+    time_step, _ = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
     total_steps = make_schedule(config.run, time_step).total_steps
-    log(
-        f"  filling: not cached ({cache}); it is computed first, for at most {filling_steps} steps "
-        f"([filling] max_duration_s = {config.filling.max_duration_s:g} s; it stops earlier once at rest)"
+    log(f"  {preparation.description}")
+    log(f"  rate: {rate:.3g} particle-steps/s, measured over {steps} steps of {preparation.measured_on}")
+    return Estimate(
+        count, preparation.fixed_count, total_steps, rate, startup, preparation.max_steps * count, preparation.name
     )
-    log(
-        f"  rate: {rate:.3g} particle-steps/s, measured over {steps} steps of the filling from its loose initial "
-        "lattice (the settled bed of the shear run has more contacts: expect the shear run to be slower)"
-    )
-    return Estimate(count, int(np.sum(cell.fixed)), total_steps, rate, startup, filling_steps * count)
 
 
-def _estimate_scenario(config: RunnableConfig, steps: int, log: Log) -> Estimate:
-    """Build the scenario (a ring cell's filling from its cache), compile, then time a chunk of `steps` steps."""
-    started = time.monotonic()
+def _estimate_scenario(config: RunnableConfig, started: float, steps: int, log: Log) -> Estimate:
+    """Build the scenario (what it prepares from its cache), compile, then time a chunk of `steps` steps."""
     scenario = build_scenario(config)
     system, state = _initial_state(scenario)
     system, state, *_ = run_chunk(system, state, scenario.law, scenario.particles, steps)  # compiles
@@ -563,36 +539,44 @@ def _estimate_scenario(config: RunnableConfig, steps: int, log: Log) -> Estimate
     _, elapsed = _timed(lambda: run_chunk(system, state, scenario.law, scenario.particles, steps)[1])
     particles = scenario.particles
     rate = steps * particles.count / elapsed
-    if config.scenario == "ring_cell":
-        from jdem.scenarios.ring_cell import filling_path
-
-        log(f"  filling: loaded from the cache {filling_path(config)}")
+    for note in scenario.notes:
+        log(f"  {note}")
     log(
         f"  rate: {rate:.3g} particle-steps/s, measured over {steps} steps from t = 0 "
         f"(after {startup:.3g} s of building and compiling)"
     )
     fixed = int(np.sum(np.asarray(particles.fixed)))
-    return Estimate(particles.count, fixed, scenario.schedule.total_steps, rate, startup, 0)
+    return Estimate(particles.count, fixed, scenario.schedule.total_steps, rate, startup)
 
 
 def estimate(config: RunnableConfig, log: Log, steps: int = ESTIMATE_STEPS) -> Estimate:
     """Measure what the run of `config` will cost and log it; writes no output (see `Estimate`).
 
     The rate is measured on the run itself (a chunk of `steps` steps from t = 0,
-    after compiling), or, for a ring cell whose filling is not cached yet, on
-    the filling (`_estimate_with_filling`), whose cost is then added.
+    after compiling), or, for a scenario that building would first prepare
+    (`jdem.scenarios.pending_preparation`: a ring cell whose filling is not
+    cached yet), on that preparation (`_estimate_with_preparation`), whose cost
+    is then added.
     """
     log(f"estimate for the {config.scenario} scenario (nothing is written):")
-    cache = _uncached_filling(config)
-    result = _estimate_scenario(config, steps, log) if cache is None else _estimate_with_filling(config, cache, steps, log)
+    started = time.monotonic()
+    preparation = pending_preparation(config)
+    if preparation is None:
+        result = _estimate_scenario(config, started, steps, log)
+    else:
+        result = _estimate_with_preparation(config, preparation, started, steps, log)
     free = result.particle_count - result.fixed_count
     log(
         f"  N = {result.particle_count} particles ({free} free, {result.fixed_count} fixed); "
         f"{result.total_steps} steps ({config.run.duration_s:g} s); {result.particle_steps:.3g} particle-steps"
     )
-    filling = f"up to {human_duration(result.filling_wall_s)} of filling, then " if result.filling_particle_steps else ""
+    prepared = (
+        f"up to {human_duration(result.preparation_wall_s)} of {result.preparation_name}, then "
+        if result.preparation_particle_steps
+        else ""
+    )
     log(
-        f"  expected wall time: {filling}{human_duration(result.wall_s)} in the time loop, after about "
+        f"  expected wall time: {prepared}{human_duration(result.wall_s)} in the time loop, after about "
         f"{human_duration(result.startup_s)} of start-up (snapshots and checkpoints add their I/O)"
     )
     return result

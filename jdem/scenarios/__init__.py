@@ -5,7 +5,9 @@ A scenario module provides a top-level config dataclass (with the sections
 a `build(config) -> Scenario`. The top-level key `scenario` of a config file
 picks one (default ``"box"``); `parse_config` validates the file against that
 scenario's schema and `build_scenario` builds it. The general driver
-(`jdem.runs.driver`) only sees a `Scenario`.
+(`jdem.runs.driver`) only sees a `Scenario`, and, for a cost estimate of a
+scenario that building would first have to prepare (a ring cell's filling,
+when it is not cached), its `Preparation` (`pending_preparation`).
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ class Scenario:
         schedule: chunks, snapshots and checkpoints.
         collision_time_s: t_c of the lightest pair (s).
         escaped: positions (N, 3) -> (ids of particles outside the domain, a description of the domain).
+        notes: lines on what building it loaded or computed first (e.g. where a ring cell's filling came
+            from), for a cost estimate's report.
     """
 
     system: System
@@ -57,12 +61,49 @@ class Scenario:
     schedule: RunSchedule
     collision_time_s: float
     escaped: Callable[[np.ndarray], tuple[np.ndarray, str]]
+    notes: tuple[str, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Preparation:
+    """What building a scenario would compute first because it is not cached (a ring cell's filling).
+
+    A cost estimate does not build such a scenario (that may take hours): it times the preparation's first
+    chunks instead (`time_chunks`) and adds its cost.
+
+    Attributes:
+        name: what it is called in messages, e.g. "filling".
+        description: one line: what is missing, and for how many steps at most it runs.
+        particle_count: N of the run, free and fixed.
+        fixed_count: particles fixed to walls.
+        max_steps: the preparation runs at most this many steps (of all N particles).
+        measured_on: what `time_chunks` runs, for the rate's message (e.g. "the filling from its loose
+            initial lattice (...)").
+        time_chunks: (chunks, steps) -> wall time (s) of `chunks` chunks of `steps` steps of the preparation
+            from its start, start-up and compilation included; computes nothing that is kept.
+    """
+
+    name: str
+    description: str
+    particle_count: int
+    fixed_count: int
+    max_steps: int
+    measured_on: str
+    time_chunks: Callable[[int, int], float]
+
+
+def _nothing_to_prepare(config: Any) -> Preparation | None:
+    return None
 
 
 @dataclasses.dataclass(frozen=True)
 class ScenarioType:
+    """A registered scenario: its config schema, its `build`, and what building it would prepare first
+    (`pending_preparation`: None when nothing is missing)."""
+
     config_class: type
     build: Callable[[Any], Scenario]
+    pending_preparation: Callable[[Any], Preparation | None] = _nothing_to_prepare
 
 
 def _registry() -> dict[str, ScenarioType]:
@@ -70,7 +111,7 @@ def _registry() -> dict[str, ScenarioType]:
 
     return {
         "box": ScenarioType(box.BoxRunConfig, box.build),
-        "ring_cell": ScenarioType(ring_cell.RingRunConfig, ring_cell.build),
+        "ring_cell": ScenarioType(ring_cell.RingRunConfig, ring_cell.build, ring_cell.pending_filling),
     }
 
 
@@ -86,3 +127,8 @@ def parse_config(table: Mapping[str, Any]) -> RunnableConfig:
 def build_scenario(config: RunnableConfig) -> Scenario:
     """Build the scenario of a validated config; raises `ConfigError` for what only building reveals."""
     return _registry()[config.scenario].build(config)
+
+
+def pending_preparation(config: RunnableConfig) -> Preparation | None:
+    """What building the scenario of `config` would compute first (not cached), or None; builds nothing."""
+    return _registry()[config.scenario].pending_preparation(config)

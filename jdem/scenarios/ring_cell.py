@@ -31,6 +31,7 @@ import hashlib
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -44,7 +45,7 @@ from jdem.errors import ConfigError
 from jdem.simulate.particles import Particles, make_particles, sample_radii_m
 from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, surface_height_m, wall_particles
 from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
-from jdem.scenarios import Scenario
+from jdem.scenarios import Preparation, Scenario
 from jdem.simulate.space import PeriodicSector
 
 PAPER_INNER_RADIUS_M = 14.67e-3
@@ -238,14 +239,58 @@ def fill(config: RingRunConfig, cell: Cell, show_progress: bool = True) -> tuple
     return np.asarray(state.motion.position_m), float(state.time_s)
 
 
+def _cached_filling(config: RingRunConfig, cell: Cell) -> np.ndarray | None:
+    """The cached settled packing of `config`'s cell, or None."""
+    path = filling_path(config)
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        position = data["position_m"]
+    return position if position.shape == cell.lattice_position_m.shape else None
+
+
+def pending_filling(config: RingRunConfig) -> Preparation | None:
+    """The filling that building the scenario of `config` would compute first, or None if it is cached."""
+    path = filling_path(config)
+    if path.exists():  # (a cached packing of another shape is not checked here: building refills it)
+        return None
+    cell = make_cell(config)
+    time_step, _ = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
+
+    def time_chunks(chunks: int, steps: int) -> float:
+        short = dataclasses.replace(config.filling, steps_per_chunk=steps, max_duration_s=(chunks - 0.5) * steps * time_step)
+        started = time.monotonic()
+        fill(dataclasses.replace(config, filling=short), cell, show_progress=False)
+        return time.monotonic() - started
+
+    chunk = config.filling.steps_per_chunk
+    max_steps = math.ceil(config.filling.max_duration_s / (chunk * time_step)) * chunk
+    return Preparation(
+        name="filling",
+        description=(
+            f"filling: not cached ({path}); it is computed first, for at most {max_steps} steps "
+            f"([filling] max_duration_s = {config.filling.max_duration_s:g} s; it stops earlier once at rest)"
+        ),
+        particle_count=len(cell.radius_m),
+        fixed_count=int(np.sum(cell.fixed)),
+        max_steps=max_steps,
+        measured_on=(
+            "the filling from its loose initial lattice (the settled bed of the shear run has more contacts: "
+            "expect the shear run to be slower)"
+        ),
+        time_chunks=time_chunks,
+    )
+
+
 def settled_positions(config: RingRunConfig, cell: Cell, show_progress: bool = True) -> np.ndarray:
     """The settled packing, from the cache or by `fill` (then cached atomically)."""
+    position = _cached_filling(config, cell)
+    return _fill_and_cache(config, cell, show_progress) if position is None else position
+
+
+def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> np.ndarray:
+    """`fill`, report the packing and cache it atomically."""
     path = filling_path(config)
-    if path.exists():
-        with np.load(path) as data:
-            position = data["position_m"]
-        if position.shape == cell.lattice_position_m.shape:
-            return position
     position, settling_time_s = fill(config, cell, show_progress)
     report = filling_report(config, position, cell)
     print(
@@ -271,7 +316,9 @@ def escaped_from_cell(position_m: np.ndarray, geometry: RingGeometry, tolerance_
 def build(config: RingRunConfig, show_progress: bool = True) -> Scenario:
     """The shear run of `config`, starting from the settled filling."""
     cell = make_cell(config)
-    position = settled_positions(config, cell, show_progress)
+    position, origin = _cached_filling(config, cell), "loaded from the cache"
+    if position is None:
+        position, origin = _fill_and_cache(config, cell, show_progress), "computed and cached in"
     top = float(np.max(position[:, 2])) + 2.0 * float(np.max(cell.radius_m))
     system = _system(config, cell, rotating=True, top_m=max(top, cell.geometry.wall_height_m))
     time_step, collision_time = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
@@ -289,6 +336,7 @@ def build(config: RingRunConfig, show_progress: bool = True) -> Scenario:
             escaped_from_cell(position_m, geometry, tolerance),
             f"the ring cell {geometry.inner_radius_m:g} m <= r <= {geometry.outer_radius_m:g} m, z >= 0",
         ),
+        notes=(f"filling: {origin} {filling_path(config)}",),
     )
 
 
