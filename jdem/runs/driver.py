@@ -43,7 +43,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
-import functools
 import json
 import signal
 import sys
@@ -63,6 +62,7 @@ from tqdm import tqdm
 
 import jdem
 from jdem.runs.checkpoint import Checkpoint, RunProgress, checkpoint_path, load_checkpoint, save_checkpoint
+from jdem.runs.restart import state_template
 from jdem.config import to_mapping
 from jdem.simulate.engine import (
     ChunkDiagnostics,
@@ -198,13 +198,6 @@ def _initial_state(scenario: Scenario) -> tuple[System, SimulationState]:
         return _initialize(system, scenario.law, scenario.particles, position, dtype=scenario.dtype)
 
     return grow_until_fits(scenario.system, initialized)
-
-
-def _state_template(scenario: Scenario) -> SimulationState:
-    """The structure and dtypes of the scenario's state, without computing it."""
-    position = jnp.asarray(scenario.initial_position_m, scenario.dtype)
-    build = functools.partial(initialize, scenario.system, dtype=scenario.dtype)
-    return jax.eval_shape(build, scenario.law, scenario.particles, position)
 
 
 def _snapshot(
@@ -639,7 +632,7 @@ def resume(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log:
         message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the run without --resume)"
         raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
     scenario = build_scenario(config)
-    checkpoint = load_checkpoint(paths.checkpoint, _state_template(scenario), scenario.particles)
+    checkpoint = load_checkpoint(paths.checkpoint, state_template(scenario), scenario.particles)
     differences = config_differences(checkpoint.config_toml, config, EXTENSIBLE_KEYS if extend else frozenset())
     if differences:
         only_duration = all(line.split(":", 1)[0] in EXTENSIBLE_KEYS for line in differences)

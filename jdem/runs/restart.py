@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import tomllib
 from pathlib import Path
 
 import jax
@@ -20,8 +19,8 @@ import jax.numpy as jnp
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
 from jdem.runs.checkpoint import load_checkpoint, read_checkpoint_file
-from jdem.runs.run_file import CorruptFileError
-from jdem.scenarios import RunnableConfig, Scenario, build_scenario, parse_config
+from jdem.runs.ring_run import recorded_config
+from jdem.scenarios import RunnableConfig, Scenario, build_scenario
 from jdem.simulate.engine import SimulationState, System, initialize
 from jdem.simulate.particles import Particles
 
@@ -58,10 +57,7 @@ def load_restart(checkpoint_file: str | Path) -> Restart:
     if not path.is_file():
         raise ConfigError("checkpoint", str(path), "an existing checkpoint file (run.checkpoint.h5 beside a run)")
     _, metadata = read_checkpoint_file(path)
-    try:
-        config = parse_config(tomllib.loads(metadata["config_toml"]))
-    except (tomllib.TOMLDecodeError, ConfigError) as error:
-        raise CorruptFileError(path, f"its recorded config is not one this jdem reads ({error})") from None
+    config = recorded_config(path, metadata["config_toml"])
     scenario = build_scenario(config)
     checkpoint = load_checkpoint(path, state_template(scenario), scenario.particles)
     system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
