@@ -45,7 +45,6 @@ from jdem.analysis.coarse_graining import (
     BinSums,
     CellBounds,
     Frame,
-    Grains,
     Kernel,
     ToroidalFields,
     ToroidalGrid,
@@ -152,21 +151,9 @@ class WindowResult:
     resting_boundary_torque_Nm: Array
 
 
-def grains_of(particles: Particles) -> Grains:
-    """The coarse-graining view of the engine's particles (radius, mass, free mask)."""
-    return Grains(radius_m=particles.radius_m, mass_kg=particles.mass_kg, free=~particles.fixed)
-
-
 def frame_of(state: SimulationState, network: ContactNetwork) -> Frame:
     """The frame of a state and the contact network of the step that produced it (as a run file's snapshot)."""
-    return Frame(
-        position_m=state.motion.position_m,
-        velocity_m_per_s=state.motion.velocity_m_per_s,
-        pairs=network.pairs,
-        overlap_m=network.overlap_m,
-        normal_force_N=network.normal_force_N,
-        tangential_force_N=network.tangential_force_N,
-    )
+    return Frame(state.motion.position_m, state.motion.velocity_m_per_s, network)
 
 
 @pytree_dataclass
@@ -192,8 +179,6 @@ def make_window_map(
     segments = spec.steps // spec.segment_steps
 
     def window(state: SimulationState, law: ContactLaw, particles: Particles) -> WindowResult:
-        grains = grains_of(particles)
-
         def advance_frame(carry: _Carry, _) -> tuple[_Carry, None]:
             def advance_step(inner, _):
                 state, nonfinite, moving, resting, _ = inner
@@ -214,7 +199,7 @@ def make_window_map(
             (state, nonfinite, moving, resting, network), _ = jax.lax.scan(
                 advance_step, inner, None, length=spec.steps_per_frame
             )
-            sums = combine(carry.sums, frame_sums(frame_of(state, network), grains, spec.grid, kernel, system.space))
+            sums = combine(carry.sums, frame_sums(frame_of(state, network), particles, spec.grid, kernel, system.space))
             return _Carry(state, sums, nonfinite, moving, resting), None
 
         @jax.checkpoint
@@ -223,7 +208,7 @@ def make_window_map(
 
         dtype = state.motion.position_m.dtype
         sums_shape = jax.eval_shape(
-            lambda s: frame_sums(frame_of(s, _network_like(s)), grains, spec.grid, kernel, system.space), state
+            lambda s: frame_sums(frame_of(s, _network_like(s)), particles, spec.grid, kernel, system.space), state
         )
         zero_sums = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), sums_shape)
         zero = jnp.zeros((), dtype)

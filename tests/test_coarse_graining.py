@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 import jdem  # noqa: F401  (float64)
+from jdem.contact.history import NormalBranch
 from jdem.analysis.coarse_graining import (
     CellBounds,
     Frame,
-    Grains,
     Kernel,
     ToroidalFields,
     ToroidalGrid,
@@ -32,6 +32,9 @@ from jdem.analysis.coarse_graining import (
     stack_frames,
     stress_invariants,
 )
+from jdem.pytree import replace
+from jdem.simulate.engine import ContactNetwork
+from jdem.simulate.particles import Particles, spheres_from_masses
 from jdem.simulate.space import PeriodicSector
 
 QUARTER = math.pi / 2
@@ -71,13 +74,44 @@ def motion_frame(position_m: np.ndarray, velocity_m_per_s: np.ndarray) -> Frame:
     return make_frame(position_m, velocity_m_per_s, *no_contacts, contact_capacity=1)
 
 
-def all_free(radius_m: np.ndarray, mass_kg: np.ndarray | None = None) -> Grains:
+def all_free(radius_m: np.ndarray, mass_kg: np.ndarray | None = None) -> Particles:
     mass = sphere_mass_kg(radius_m) if mass_kg is None else mass_kg
-    return Grains(jnp.asarray(radius_m), jnp.asarray(mass), jnp.ones(len(radius_m), bool))
+    return spheres_from_masses(radius_m, mass)
 
 
-def one_snapshot(frame: Frame, grains: Grains, grid: ToroidalGrid, kernel: Kernel, **options) -> ToroidalFields:
-    return fields_from_sums(frame_sums(frame, grains, grid, kernel, SPACE), grid, kernel, **options)
+def one_snapshot(frame: Frame, particles: Particles, grid: ToroidalGrid, kernel: Kernel, **options) -> ToroidalFields:
+    return fields_from_sums(frame_sums(frame, particles, grid, kernel, SPACE), grid, kernel, **options)
+
+
+# --- inputs -----------------------------------------------------------------------------------------
+
+
+def test_make_frame_builds_the_engines_contact_network_padded_with_empty_slots():
+    position = np.arange(9.0).reshape(3, 3)
+    pairs, overlap, force, tangential = np.array([[0, 2]]), np.array([1e-5]), np.array([2e-3]), np.ones((1, 3))
+    frame = make_frame(position, -position, pairs, overlap, force, tangential, 3, np.array([NormalBranch.LIMIT]), np.array([3e-5]))
+    contacts = frame.contacts
+    assert isinstance(contacts, ContactNetwork)
+    np.testing.assert_array_equal(contacts.pairs, [[0, 2], [3, 3], [3, 3]])
+    np.testing.assert_array_equal(contacts.overlap_m, [1e-5, 0.0, 0.0])
+    np.testing.assert_array_equal(contacts.normal_force_N, [2e-3, 0.0, 0.0])
+    np.testing.assert_array_equal(contacts.tangential_force_N, [[1.0] * 3, [0.0] * 3, [0.0] * 3])
+    np.testing.assert_array_equal(contacts.branch, [NormalBranch.LIMIT, NormalBranch.NO_CONTACT, NormalBranch.NO_CONTACT])
+    np.testing.assert_array_equal(contacts.max_overlap_m, [3e-5, 0.0, 0.0])
+    assert contacts.branch.dtype == jnp.int8 and contacts.pairs.dtype == jnp.int32
+    unknown = make_frame(position, -position, pairs, overlap, force, tangential).contacts
+    assert unknown.branch.tolist() == [NormalBranch.NO_CONTACT] and unknown.max_overlap_m.tolist() == [0.0]
+    stacked = stack_frames([frame, frame])
+    assert stacked.position_m.shape == (2, 3, 3) and stacked.contacts.pairs.shape == (2, 3, 2)
+
+
+def test_spheres_from_masses_are_solid_spheres_with_walls_at_rest():
+    radius, mass = np.array([1e-3, 2e-3]), np.array([3e-6, 5e-6])
+    particles = spheres_from_masses(radius, mass, np.array([False, True]))
+    np.testing.assert_array_equal(particles.mass_kg, mass)
+    np.testing.assert_allclose(particles.inertia_kg_m2, 0.4 * mass * radius**2, rtol=1e-15)
+    assert particles.fixed.tolist() == [False, True] and particles.wall_rotation_rad_per_s.tolist() == [0.0, 0.0]
+    assert spheres_from_masses(radius, mass).fixed.tolist() == [False, False]
 
 
 # --- kernel ---------------------------------------------------------------------------------------
@@ -104,9 +138,9 @@ def test_volume_integral_of_the_volume_fraction_is_the_free_particles_volume(ker
     position = random_positions(rng, count, (0.03, 0.05), (0.01, 0.02))
     radius = rng.uniform(0.7e-3, 1.4e-3, count)
     free = np.arange(count) % 5 != 0
-    grains = Grains(jnp.asarray(radius), jnp.asarray(sphere_mass_kg(radius)), jnp.asarray(free))
+    particles = spheres_from_masses(radius, sphere_mass_kg(radius), ~free)
     grid = ToroidalGrid(QUARTER, (0.02, 0.06), (0.0, 0.03), 40, 30)
-    fields = one_snapshot(motion_frame(position, np.zeros_like(position)), grains, grid, kernel)
+    fields = one_snapshot(motion_frame(position, np.zeros_like(position)), particles, grid, kernel)
     total = np.sum(np.asarray(fields.volume_fraction) * grid.volume_m3)
     np.testing.assert_allclose(total, np.sum(4.0 / 3.0 * math.pi * radius[free] ** 3), rtol=1e-10)
 
@@ -146,14 +180,14 @@ def test_stress_of_one_contact_is_minus_f_times_l_over_the_bin_volume_for_both_p
     radius = np.array([1.1e-3, 0.8e-3])
     overlap = 3e-5
     position, normal, normal_force, tangential = contact_pair(0.6, *radius, overlap)
-    grains = all_free(radius)
+    particles = all_free(radius)
     frame = pair_frame(position, overlap, normal_force, tangential)
     normal_moments = expected_contact_stress(position, normal, overlap, radius, normal_force * normal)
     tangential_moments = expected_contact_stress(position, normal, overlap, radius, tangential)
     radii = np.hypot(position[:, 0], position[:, 1])
     # both centres in one bin: the bin holds the sum of both halves
     one_bin = ToroidalGrid(QUARTER, (0.035, 0.045), (0.01, 0.02), 1, 1)
-    fields = one_snapshot(frame, grains, one_bin, Kernel.bin())
+    fields = one_snapshot(frame, particles, one_bin, Kernel.bin())
     volume = one_bin.volume_m3[0, 0]
     np.testing.assert_allclose(fields.stress_contact_normal_Pa[0, 0], sum(normal_moments) / volume, rtol=1e-12)
     np.testing.assert_allclose(fields.stress_contact_tangential_Pa[0, 0], sum(tangential_moments) / volume, rtol=1e-12)
@@ -166,12 +200,12 @@ def test_stress_of_one_contact_is_minus_f_times_l_over_the_bin_volume_for_both_p
     # a radial edge between the centres: each bin holds its own particle's half
     split = 0.5 * (radii[0] + radii[1])
     two_bins = ToroidalGrid(QUARTER, (split - 5e-3, split + 5e-3), (0.01, 0.02), 2, 1)
-    fields = one_snapshot(frame, grains, two_bins, Kernel.bin())
+    fields = one_snapshot(frame, particles, two_bins, Kernel.bin())
     inner, outer = (1, 0) if radii[1] < radii[0] else (0, 1)
     for bin_index, particle in ((0, inner), (1, outer)):
         expected = (normal_moments[particle] + tangential_moments[particle]) / two_bins.volume_m3[bin_index, 0]
         np.testing.assert_allclose(fields.stress_Pa[bin_index, 0], expected, rtol=1e-12)
-    without_tangential = one_snapshot(frame, grains, two_bins, Kernel.bin(), include_tangential=False)
+    without_tangential = one_snapshot(frame, particles, two_bins, Kernel.bin(), include_tangential=False)
     np.testing.assert_allclose(
         without_tangential.stress_Pa[0, 0], normal_moments[inner] / two_bins.volume_m3[0, 0], rtol=1e-12
     )
@@ -198,9 +232,9 @@ def test_contact_with_a_fixed_particle_counts_for_the_free_particle_only():
     radius = np.array([1.1e-3, 1.1e-3])
     overlap = 2e-5
     position, normal, normal_force, tangential = contact_pair(0.4, *radius, overlap)
-    grains = Grains(jnp.asarray(radius), jnp.asarray(sphere_mass_kg(radius)), jnp.array([True, False]))
+    particles = spheres_from_masses(radius, sphere_mass_kg(radius), np.array([False, True]))
     grid = ToroidalGrid(QUARTER, (0.035, 0.045), (0.01, 0.02), 1, 1)
-    fields = one_snapshot(pair_frame(position, overlap, normal_force, tangential), grains, grid, Kernel.bin())
+    fields = one_snapshot(pair_frame(position, overlap, normal_force, tangential), particles, grid, Kernel.bin())
     half = expected_contact_stress(position, normal, overlap, radius, normal_force * normal + tangential)[0]
     volume = grid.volume_m3[0, 0]
     np.testing.assert_allclose(fields.stress_Pa[0, 0], half / volume, rtol=1e-12)
@@ -254,9 +288,9 @@ def test_hydrostatic_packing_at_rest_has_lithostatic_pressure_and_no_shear_stres
     overlaps, tangential = np.full(contacts, overlap), np.zeros((contacts, 3))
     frame = make_frame(position, np.zeros_like(position), pairs, overlaps, normal_force, tangential)
     count = position.shape[0]
-    grains = Grains(jnp.full(count, radius), jnp.full(count, mass), jnp.asarray(free))
+    particles = spheres_from_masses(np.full(count, radius), np.full(count, mass), ~free)
     grid = ToroidalGrid(QUARTER, (inner, outer), (0.0, (layers + 2) * spacing), 16, 14)
-    fields = one_snapshot(frame, grains, grid, Kernel.gaussian(spacing))
+    fields = one_snapshot(frame, particles, grid, Kernel.gaussian(spacing))
     r, z = np.meshgrid(grid.radius_m, grid.height_m, indexing="ij")
     interior = (r > inner + 4 * spacing) & (r < outer - 4 * spacing) & (z > 4 * spacing) & (z < (layers - 4) * spacing)
     assert np.sum(interior) >= 8
@@ -308,7 +342,7 @@ def band_strain_rate_per_s(radius_m, height_m, rate_rad_per_s=0.2, centre_m=0.04
     return 0.5 * radius_m * rate_rad_per_s * np.exp(-u * u) / (math.sqrt(math.pi) * width_m) * math.sqrt(1.0 + slope**2)
 
 
-def band_frame(spacing_m: float = 0.25e-3, seed: int = 3) -> tuple[Frame, Grains]:
+def band_frame(spacing_m: float = 0.25e-3, seed: int = 3) -> tuple[Frame, Particles]:
     """Points on an (r, z) lattice at random φ with mass ∝ r (uniform density), moving with the band."""
     radius_1d = np.arange(0.02 + 0.5 * spacing_m, 0.06, spacing_m)
     height_1d = np.arange(0.5 * spacing_m, 0.02, spacing_m)
@@ -317,14 +351,14 @@ def band_frame(spacing_m: float = 0.25e-3, seed: int = 3) -> tuple[Frame, Grains
     position = at_polar(r, phi, z)
     omega = np.asarray(band_angular_velocity(r, z))
     velocity = omega[:, None] * np.stack([-position[:, 1], position[:, 0], np.zeros(r.size)], -1)
-    grains = all_free(np.full(r.size, 5e-4), sphere_mass_kg(5e-4) * r / 0.04)
-    return motion_frame(position, velocity), grains
+    particles = all_free(np.full(r.size, 5e-4), sphere_mass_kg(5e-4) * r / 0.04)
+    return motion_frame(position, velocity), particles
 
 
 def band_fields(bins_per_cm: int) -> ToroidalFields:
-    frame, grains = band_frame()
+    frame, particles = band_frame()
     grid = ToroidalGrid(QUARTER, (0.02, 0.06), (0.0, 0.02), 4 * bins_per_cm, 2 * bins_per_cm)
-    return one_snapshot(frame, grains, grid, Kernel.bin())
+    return one_snapshot(frame, particles, grid, Kernel.bin())
 
 
 def test_error_function_band_gives_the_strain_rate_of_eq4_and_the_error_shrinks_with_resolution():
@@ -366,7 +400,7 @@ def test_kinetic_stress_is_the_mass_weighted_fluctuation_about_the_mean_flow_at_
 # --- time averaging ---------------------------------------------------------------------------------
 
 
-def random_contact_frame(seed: int) -> tuple[Frame, Grains]:
+def random_contact_frame(seed: int) -> tuple[Frame, Particles]:
     rng = np.random.default_rng(seed)
     position, radius = scattered_particles(200, seed)
     velocity = rng.normal(0.0, 1e-3, position.shape)
@@ -379,19 +413,19 @@ def random_contact_frame(seed: int) -> tuple[Frame, Grains]:
 
 
 def test_identical_snapshots_give_the_fields_of_one_and_streamed_sums_match_the_series():
-    frame, grains = random_contact_frame(5)
+    frame, particles = random_contact_frame(5)
     other, _ = random_contact_frame(6)
     grid = ToroidalGrid(QUARTER, (0.02, 0.06), (0.0, 0.02), 8, 4)
     kernel = Kernel.gaussian(2e-3)
-    single = frame_sums(frame, grains, grid, kernel, SPACE)
+    single = frame_sums(frame, particles, grid, kernel, SPACE)
     one = fields_from_sums(single, grid, kernel)
-    many = coarse_grain(stack_frames([frame] * 3), grains, grid, kernel, SPACE)
+    many = coarse_grain(stack_frames([frame] * 3), particles, grid, kernel, SPACE)
     np.testing.assert_array_equal(many.snapshot_count, 3.0)
     for name in ToroidalFields.__dataclass_fields__:
         if name != "snapshot_count":
             np.testing.assert_allclose(getattr(many, name), getattr(one, name), rtol=1e-11, atol=1e-14, err_msg=name)
-    streamed = combine(combine(single, frame_sums(other, grains, grid, kernel, SPACE)), single)
-    series = series_sums(stack_frames([frame, other, frame]), grains, grid, kernel, SPACE)
+    streamed = combine(combine(single, frame_sums(other, particles, grid, kernel, SPACE)), single)
+    series = series_sums(stack_frames([frame, other, frame]), particles, grid, kernel, SPACE)
     for leaf_streamed, leaf_series in zip(jax.tree.leaves(streamed), jax.tree.leaves(series), strict=True):
         np.testing.assert_allclose(leaf_streamed, leaf_series, rtol=1e-12, atol=1e-30)
 
@@ -400,12 +434,12 @@ def test_kinetic_stress_of_a_window_includes_the_fluctuations_between_snapshots(
     position, radius = scattered_particles(50, seed=7)
     velocity = np.random.default_rng(7).normal(0.0, 1e-3, position.shape)
     grid = ToroidalGrid(QUARTER, (0.02, 0.06), (0.0, 0.02), 2, 1)
-    grains = all_free(radius)
+    particles = all_free(radius)
     frames = stack_frames([motion_frame(position, velocity), motion_frame(position, -velocity)])
-    fields = coarse_grain(frames, grains, grid, Kernel.bin(), SPACE)
+    fields = coarse_grain(frames, particles, grid, Kernel.bin(), SPACE)
     np.testing.assert_allclose(fields.velocity_m_per_s, 0.0, atol=1e-18)
     cylindrical = np.stack([cylindrical_basis(p) @ v for p, v in zip(position, velocity)])
-    mass = np.asarray(grains.mass_kg)
+    mass = np.asarray(particles.mass_kg)
     in_inner = np.hypot(position[:, 0], position[:, 1]) < 0.04
     inner_velocity = cylindrical[in_inner]
     expected = np.einsum("n,na,nb->ab", mass[in_inner], inner_velocity, inner_velocity) / grid.volume_m3[0, 0]
@@ -425,9 +459,9 @@ def test_wall_correction_keeps_a_uniform_material_uniform_up_to_the_walls_but_no
     expected = 4.0 / 3.0 * math.pi * (5e-5) ** 3 / (inner * spacing * spacing * QUARTER)
     grid = ToroidalGrid(QUARTER, (inner, outer), (0.0, surface), 10, 12)
     bounds = CellBounds(inner, outer, 0.0)
-    frame, grains = motion_frame(position, np.zeros_like(position)), all_free(radius)
-    corrected = one_snapshot(frame, grains, grid, Kernel.gaussian(width), bounds=bounds)
-    plain = one_snapshot(frame, grains, grid, Kernel.gaussian(width))
+    frame, particles = motion_frame(position, np.zeros_like(position)), all_free(radius)
+    corrected = one_snapshot(frame, particles, grid, Kernel.gaussian(width), bounds=bounds)
+    plain = one_snapshot(frame, particles, grid, Kernel.gaussian(width))
     below_surface = np.asarray(grid.height_m) < surface - 3 * width
     np.testing.assert_allclose(np.asarray(corrected.volume_fraction)[:, below_surface], expected, rtol=5e-3)
     assert np.all(np.asarray(plain.volume_fraction)[[0, -1], :][:, below_surface] < 0.75 * expected)
@@ -479,18 +513,16 @@ def test_stress_invariants_of_a_general_tensor_follow_their_definitions():
 
 
 def test_fields_are_differentiable_in_forces_positions_and_kernel_width():
-    frame, grains = random_contact_frame(10)
+    frame, particles = random_contact_frame(10)
     grid = ToroidalGrid(QUARTER, (0.02, 0.06), (0.0, 0.02), 8, 4)
 
     @jax.jit
     def mean_pressure(forces: jax.Array, position: jax.Array, width: jax.Array) -> jax.Array:
-        changed = Frame(
-            position, frame.velocity_m_per_s, frame.pairs, frame.overlap_m, forces, frame.tangential_force_N
-        )
+        changed = Frame(position, frame.velocity_m_per_s, replace(frame.contacts, normal_force_N=forces))
         kernel = Kernel.gaussian(width)
-        return jnp.mean(fields_from_sums(frame_sums(changed, grains, grid, kernel, SPACE), grid, kernel).pressure_Pa)
+        return jnp.mean(fields_from_sums(frame_sums(changed, particles, grid, kernel, SPACE), grid, kernel).pressure_Pa)
 
-    forces, position, width = frame.normal_force_N, frame.position_m, jnp.asarray(2e-3)
+    forces, position, width = frame.contacts.normal_force_N, frame.position_m, jnp.asarray(2e-3)
     by_force, by_position, by_width = jax.grad(mean_pressure, argnums=(0, 1, 2))(forces, position, width)
     assert np.all(np.isfinite(by_position)) and np.any(by_position != 0.0)
     # the contact pressure is linear in the normal forces (the kinetic part does not depend on them)

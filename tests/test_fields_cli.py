@@ -22,9 +22,10 @@ from contact_runs import contacts, cylindrical_point, write_run
 from ring_helpers import BOX_TABLE, INNER_RADIUS_M, OUTER_RADIUS_M, RING_TABLE, SECTOR_ANGLE_RAD
 
 from jdem.cli import EXIT_CONFIG_ERROR, main
-from jdem.analysis.coarse_graining import CellBounds, Grains, Kernel, ToroidalGrid, coarse_grain, make_frame, stack_frames
+from jdem.analysis.coarse_graining import CellBounds, Kernel, ToroidalGrid, coarse_grain, make_frame, stack_frames
 from jdem.runs.fields_file import FIELD_UNITS, read_fields
 from jdem.runs.run_file import open_run
+from jdem.simulate.particles import spheres_from_masses
 from jdem.simulate.space import PeriodicSector
 
 RADIUS_M = 1.1e-3
@@ -133,12 +134,12 @@ def test_default_grid_and_gaussian_kernel_match_the_library(ring_run: Path, tmp_
     grid = ToroidalGrid(SECTOR_ANGLE_RAD, (INNER_RADIUS_M, OUTER_RADIUS_M), (0.0, 6 * RADIUS_M), 15, 6)
     with open_run(ring_run) as run:
         snapshot = run.snapshot(1)
-        grains = Grains(run.radius_m, run.mass_kg, ~run.fixed)
+        run_particles = spheres_from_masses(run.radius_m, run.mass_kg, run.fixed)
     touching = snapshot.contacts
     frames = stack_frames([make_frame(snapshot.position_m, snapshot.velocity_m_per_s, touching.pairs, touching.overlap_m,
                                       touching.normal_force_N, touching.tangential_force_N)])
     space = PeriodicSector(SECTOR_ANGLE_RAD, 0.0, OUTER_RADIUS_M, -RADIUS_M, TOP_M)
-    expected = coarse_grain(frames, grains, grid, Kernel.gaussian(RADIUS_M), space, CellBounds(INNER_RADIUS_M, OUTER_RADIUS_M, 0.0))
+    expected = coarse_grain(frames, run_particles, grid, Kernel.gaussian(RADIUS_M), space, CellBounds(INNER_RADIUS_M, OUTER_RADIUS_M, 0.0))
     np.testing.assert_allclose(stored.setup.height_edges_m, grid.height_edges_m, rtol=1e-12)
     np.testing.assert_allclose(stored.setup.radial_edges_m, grid.radial_edges_m, rtol=1e-12)
     assert (stored.setup.kernel, stored.setup.kernel_radial_width_m, stored.setup.kernel_height_width_m) == ("gaussian", RADIUS_M, RADIUS_M)

@@ -89,8 +89,11 @@ import numpy as np
 from jax import Array
 from jax.scipy.special import ndtr
 
+from jdem.contact.history import NormalBranch
 from jdem.pytree import pytree_dataclass, static_field
 from jdem.safe_math import safe_divide, safe_norm
+from jdem.simulate.engine import ContactNetwork
+from jdem.simulate.particles import Particles
 from jdem.simulate.space import Space
 
 KernelShape = Literal["bin", "gaussian"]
@@ -221,39 +224,25 @@ class Kernel:
 
 
 @pytree_dataclass
-class Grains:
-    """The particles' constant properties, N particles.
-
-    Attributes:
-        radius_m: (N,) a (m).
-        mass_kg: (N,) m (kg).
-        free: (N,) bool, False for particles fixed to a wall.
-    """
-
-    radius_m: Array
-    mass_kg: Array
-    free: Array
-
-
-@pytree_dataclass
 class Frame:
     """One snapshot, padded to fixed shapes; N particles, C contact slots (leading axes allowed for series).
+
+    The contacts are the engine's `ContactNetwork` (one per step, all C pair slots) or one made
+    by `make_frame` from a run file's touching contacts; only `pairs`, `overlap_m`,
+    `normal_force_N` and `tangential_force_N` are used here.
 
     Attributes:
         position_m: (N, 3) centres (m), in the primary cell of the space.
         velocity_m_per_s: (N, 3) (m/s).
-        pairs: (C, 2) int32 particle ids; slots with an id ≥ N are empty.
-        overlap_m: (C,) δ (m); only slots with δ > 0 count.
-        normal_force_N: (C,) f_n (N), repulsive positive.
-        tangential_force_N: (C, 3) f_t on the first particle (N), in its frame.
+        contacts: the contact network, C slots: pairs (C, 2) int32 particle ids (slots with an
+            id ≥ N are empty), overlap_m (C,) δ (m; only slots with δ > 0 count), normal_force_N
+            (C,) f_n (N, repulsive positive), tangential_force_N (C, 3) f_t on the first particle
+            (N, in its frame), branch (C,) int8 `NormalBranch`, max_overlap_m (C,) δ_max (m).
     """
 
     position_m: Array
     velocity_m_per_s: Array
-    pairs: Array
-    overlap_m: Array
-    normal_force_N: Array
-    tangential_force_N: Array
+    contacts: ContactNetwork
 
 
 def make_frame(
@@ -264,10 +253,20 @@ def make_frame(
     normal_force_N: np.ndarray,
     tangential_force_N: np.ndarray,
     contact_capacity: int | None = None,
+    branch: np.ndarray | None = None,
+    max_overlap_m: np.ndarray | None = None,
 ) -> Frame:
-    """A `Frame` from host arrays (K contacts), the contacts padded to `contact_capacity` slots (default K).
+    """A `Frame` from host arrays, N particles and K contacts, padded to `contact_capacity` slots (default K).
 
-    A fixed capacity across the snapshots of a window keeps one compiled shape.
+    Args:
+        position_m, velocity_m_per_s: (N, 3) (m, m/s).
+        pairs: (K, 2) particle ids; overlap_m (K,) δ (m); normal_force_N (K,) f_n (N);
+            tangential_force_N (K, 3) f_t on the first particle (N), e.g. a run file's `Contacts`.
+        contact_capacity: C ≥ K slots; a fixed capacity across the snapshots of a window keeps
+            one compiled shape. Empty slots have the pair (N, N), δ = 0 and zero forces.
+        branch: (K,) `jdem.contact.history.NormalBranch` codes (default `NO_CONTACT`: not known;
+            the coarse graining does not use it). Empty slots are `NO_CONTACT`.
+        max_overlap_m: (K,) δ_max (m), default 0 (not used by the coarse graining). Empty slots 0.
     """
     count = position_m.shape[0]
     rows = pairs.shape[0]
@@ -279,18 +278,26 @@ def make_frame(
     def padded(values: np.ndarray, fill: float | int) -> np.ndarray:
         return np.concatenate([values, np.full((pad,) + values.shape[1:], fill, values.dtype)])
 
-    return Frame(
-        position_m=jnp.asarray(position_m, jnp.float64),
-        velocity_m_per_s=jnp.asarray(velocity_m_per_s, jnp.float64),
+    no_contact = int(NormalBranch.NO_CONTACT)
+    branch = np.full(rows, no_contact, np.int8) if branch is None else np.asarray(branch, np.int8)
+    max_overlap = np.zeros(rows) if max_overlap_m is None else np.asarray(max_overlap_m, np.float64)
+    contacts = ContactNetwork(
         pairs=jnp.asarray(padded(np.asarray(pairs, np.int32), count)),
         overlap_m=jnp.asarray(padded(np.asarray(overlap_m, np.float64), 0.0)),
         normal_force_N=jnp.asarray(padded(np.asarray(normal_force_N, np.float64), 0.0)),
         tangential_force_N=jnp.asarray(padded(np.asarray(tangential_force_N, np.float64), 0.0)),
+        branch=jnp.asarray(padded(branch, no_contact)),
+        max_overlap_m=jnp.asarray(padded(max_overlap, 0.0)),
+    )
+    return Frame(
+        position_m=jnp.asarray(position_m, jnp.float64),
+        velocity_m_per_s=jnp.asarray(velocity_m_per_s, jnp.float64),
+        contacts=contacts,
     )
 
 
 def stack_frames(frames: Sequence[Frame]) -> Frame:
-    """Frames of equal shapes stacked along a new leading (time) axis."""
+    """Frames of equal shapes stacked along a new leading (time) axis: T frames give (T, N, 3), (T, C, 2), ..."""
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *frames)
 
 
@@ -500,23 +507,24 @@ def _unpack(packed: Array, layout: Layout) -> dict[str, Array]:
     return quantities
 
 
-def _contact_quantities(space: Space, grains: Grains, frame: Frame) -> dict[str, Array]:
+def _contact_quantities(space: Space, particles: Particles, frame: Frame) -> dict[str, Array]:
     """Per-particle sums over its touching contacts: count, Σ δ, Σ f_n (N,), force moments (N, 3, 3).
 
     Rows of fixed particles are filled too; `frame_sums` drops them with the other quantities.
     """
-    count = grains.radius_m.shape[0]
-    first, second = frame.pairs[:, 0], frame.pairs[:, 1]
-    overlap = frame.overlap_m
+    count = particles.radius_m.shape[0]
+    contacts = frame.contacts
+    first, second = contacts.pairs[:, 0], contacts.pairs[:, 1]
+    overlap = contacts.overlap_m
     touching = (first < count) & (second < count) & (overlap > 0.0)
     i, j = jnp.minimum(first, count - 1), jnp.minimum(second, count - 1)
     position_i = frame.position_m[i]
     image_j, _ = space.image(position_i, frame.position_m[j])
     separation = position_i - image_j
     normal = safe_divide(separation, safe_norm(separation)[:, None])
-    branch_i = -(grains.radius_m[i] - 0.5 * overlap)[:, None] * normal
-    branch_j = (grains.radius_m[j] - 0.5 * overlap)[:, None] * normal
-    normal_force = frame.normal_force_N[:, None] * normal
+    branch_i = -(particles.radius_m[i] - 0.5 * overlap)[:, None] * normal
+    branch_j = (particles.radius_m[j] - 0.5 * overlap)[:, None] * normal
+    normal_force = contacts.normal_force_N[:, None] * normal
 
     def half(basis: Array, sign: float, branch: Array) -> dict[str, Array]:
         def moment(force: Array) -> Array:
@@ -525,9 +533,9 @@ def _contact_quantities(space: Space, grains: Grains, frame: Frame) -> dict[str,
         return {
             "contact_count": jnp.ones_like(overlap),
             "overlap_sum_m": overlap,
-            "normal_force_sum_N": frame.normal_force_N,
+            "normal_force_sum_N": contacts.normal_force_N,
             "contact_normal_moment_N_m": moment(sign * normal_force),
-            "contact_tangential_moment_N_m": moment(sign * frame.tangential_force_N),
+            "contact_tangential_moment_N_m": moment(sign * contacts.tangential_force_N),
         }
 
     packed_i, layout = _pack(half(_cylindrical_basis(position_i), 1.0, branch_i))
@@ -538,16 +546,16 @@ def _contact_quantities(space: Space, grains: Grains, frame: Frame) -> dict[str,
     return _unpack(total, layout)
 
 
-def _particle_quantities(grains: Grains, frame: Frame) -> dict[str, Array]:
+def _particle_quantities(particles: Particles, frame: Frame) -> dict[str, Array]:
     """Per-particle q of `BinSums` from the motion: (N,), (N, 3) or (N, 3, 3)."""
     position = frame.position_m
     radius = safe_norm(position[:, :2])
     velocity = _to_cylindrical(_cylindrical_basis(position), frame.velocity_m_per_s)
-    mass = grains.mass_kg
+    mass = particles.mass_kg
     return {
         "particle_count": jnp.ones_like(mass),
         "mass_kg": mass,
-        "solid_volume_m3": 4.0 / 3.0 * math.pi * grains.radius_m**3,
+        "solid_volume_m3": 4.0 / 3.0 * math.pi * particles.radius_m**3,
         "mass_radius_kg_m": mass * radius,
         "mass_radius_squared_kg_m2": mass * radius**2,
         "momentum_kg_m_per_s": mass[:, None] * velocity,
@@ -558,20 +566,21 @@ def _particle_quantities(grains: Grains, frame: Frame) -> dict[str, Array]:
 
 @functools.partial(jax.jit, static_argnames=("grid", "space", "chunk_size"))
 def frame_sums(
-    frame: Frame, grains: Grains, grid: ToroidalGrid, kernel: Kernel, space: Space, chunk_size: int = 4096
+    frame: Frame, particles: Particles, grid: ToroidalGrid, kernel: Kernel, space: Space, chunk_size: int = 4096
 ) -> BinSums:
     """`BinSums` of one snapshot.
 
     Args:
         frame: one snapshot (no leading axis).
-        grains: the particles' radii, masses and free mask.
+        particles: the N particles; only `radius_m`, `mass_kg` and `fixed` are used (fixed
+            particles are walls: `~particles.fixed` selects those that count).
         grid, kernel: the bins and the kernel.
         space: the run's `jdem.simulate.space` space; only `space.image` is used (seam contacts).
         chunk_size: particles per kernel-sum chunk (memory ~ chunk_size · Nz · 40 floats).
     """
-    packed, layout = _pack(_particle_quantities(grains, frame) | _contact_quantities(space, grains, frame))
+    packed, layout = _pack(_particle_quantities(particles, frame) | _contact_quantities(space, particles, frame))
     # the barrier keeps XLA from fusing the per-particle algebra into the kernel sum (halves the compile time)
-    packed = jax.lax.optimization_barrier(jnp.where(grains.free[:, None], packed, 0.0))
+    packed = jax.lax.optimization_barrier(jnp.where(~particles.fixed[:, None], packed, 0.0))
     radius = safe_norm(frame.position_m[:, :2])
     sums = _kernel_sums(grid, kernel, radius, frame.position_m[:, 2], packed, chunk_size)
     return BinSums(snapshot_count=jnp.asarray(1.0, sums.dtype), **_unpack(sums, layout))
@@ -579,12 +588,12 @@ def frame_sums(
 
 @functools.partial(jax.jit, static_argnames=("grid", "space", "chunk_size"))
 def series_sums(
-    frames: Frame, grains: Grains, grid: ToroidalGrid, kernel: Kernel, space: Space, chunk_size: int = 4096
+    frames: Frame, particles: Particles, grid: ToroidalGrid, kernel: Kernel, space: Space, chunk_size: int = 4096
 ) -> BinSums:
     """`BinSums` of T snapshots stacked along a leading axis of every `Frame` leaf (see `frame_sums`)."""
 
     def one(frame: Frame) -> BinSums:
-        return frame_sums(frame, grains, grid, kernel, space, chunk_size)
+        return frame_sums(frame, particles, grid, kernel, space, chunk_size)
 
     def add(total: BinSums, frame: Frame) -> tuple[BinSums, None]:
         return combine(total, one(frame)), None
@@ -751,7 +760,7 @@ def fields_from_sums(
 
 def coarse_grain(
     frames: Frame,
-    grains: Grains,
+    particles: Particles,
     grid: ToroidalGrid,
     kernel: Kernel,
     space: Space,
@@ -764,5 +773,5 @@ def coarse_grain(
 
     `series_sums` then `fields_from_sums`; see those for the arguments.
     """
-    sums = series_sums(frames, grains, grid, kernel, space, chunk_size)
+    sums = series_sums(frames, particles, grid, kernel, space, chunk_size)
     return fields_from_sums(sums, grid, kernel, bounds, include_tangential, occupied_volume_fraction)

@@ -6,8 +6,9 @@ snapshot), `material_top_m` the highest free-particle top z + a in them (the
 top of the averaging grid), and `window_sums` reads the snapshots one by one,
 turns each into a frame (`jdem.analysis.coarse_graining.make_frame`, contacts
 padded to the window's largest count) and adds up their `frame_sums` with
-`combine`, so memory does not grow with the window. `fields_from_sums` turns
-the result into fields. Importing this module imports JAX (the coarse graining).
+`combine`, so memory does not grow with the window; the particles are the file's
+radii, masses and fixed mask (`jdem.simulate.particles.spheres_from_masses`).
+`fields_from_sums` turns the result into fields. Importing this module imports JAX (the coarse graining).
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from jdem.analysis.coarse_graining import BinSums, Grains, Kernel, ToroidalGrid, combine, frame_sums, make_frame
+from jdem.analysis.coarse_graining import BinSums, Kernel, ToroidalGrid, combine, frame_sums, make_frame
 from jdem.errors import ConfigError
 from jdem.runs.ring_run import TIME_TOLERANCE_S, run_time_range
 from jdem.runs.run_file import RunFile
+from jdem.simulate.particles import spheres_from_masses
 from jdem.simulate.space import Space
 
 
@@ -58,7 +60,7 @@ def window_sums(
     run: RunFile, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, space: Space, show_progress: bool
 ) -> BinSums:
     """`BinSums` of the snapshots `indices`, read and added one at a time (contacts padded to the window's most)."""
-    grains = Grains(radius_m=run.radius_m, mass_kg=run.mass_kg, free=~run.fixed)
+    particles = spheres_from_masses(run.radius_m, run.mass_kg, run.fixed)
     capacity = max(1, int(np.max(np.diff(run.offsets)[indices])))  # at least one (empty) slot: `frame_sums` needs C > 0
 
     def snapshot_sums(index: int) -> BinSums:
@@ -66,9 +68,9 @@ def window_sums(
         contacts = snapshot.contacts
         frame = make_frame(
             snapshot.position_m, snapshot.velocity_m_per_s, contacts.pairs, contacts.overlap_m,
-            contacts.normal_force_N, contacts.tangential_force_N, capacity,
+            contacts.normal_force_N, contacts.tangential_force_N, capacity, contacts.branch, contacts.max_overlap_m,
         )
-        return frame_sums(frame, grains, grid, kernel, space)
+        return frame_sums(frame, particles, grid, kernel, space)
 
     progress = tqdm(indices, desc="averaging", unit="snapshot", disable=not show_progress, file=sys.stderr)
     return functools.reduce(combine, map(snapshot_sums, progress))

@@ -80,6 +80,26 @@ def make_particles(
     )
 
 
+def spheres_from_masses(
+    radius_m: np.ndarray, mass_kg: np.ndarray, fixed: np.ndarray | None = None, dtype: jnp.dtype = jnp.float64
+) -> Particles:
+    """Particles of given radii (m) and masses (kg), e.g. a run file's; by default all free.
+
+    The inertia is that of solid spheres, 2/5 m a² (kg m²). The wall rotation is not recorded in
+    a run file; analysis does not use it: it is zero (all fixed particles at rest).
+    """
+    radius = jnp.asarray(radius_m, dtype)
+    mass = jnp.asarray(mass_kg, dtype)
+    count = radius.shape[0]
+    return Particles(
+        radius_m=radius,
+        mass_kg=mass,
+        inertia_kg_m2=0.4 * mass * radius**2,
+        fixed=jnp.zeros(count, bool) if fixed is None else jnp.asarray(fixed, bool),
+        wall_rotation_rad_per_s=jnp.zeros(count, dtype),
+    )
+
+
 def sample_radii_m(count: int, mean_radius_m: float, min_over_max_radius: float, seed: int) -> np.ndarray:
     """Radii uniform in [a_min, a_max] with mean a0 and a_min/a_max given (spec section 1), reproducible from `seed`."""
     a_max = 2.0 * mean_radius_m / (1.0 + min_over_max_radius)
