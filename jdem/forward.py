@@ -23,7 +23,7 @@ particles and the start state), with no files and no host round trip:
 - Contact list: its capacities are those of `system.contact_list`, fixed before tracing. An
   overflow anywhere in the window is reported in `WindowResult.overflow` (with the needs); the
   result of such a window is wrong and must be redone with grown capacities: `run_window` does
-  that from the host. Nothing is dropped silently.
+  that from the host (`jdem.simulate.engine.grow_until_fits`, the engine's one growth rule). Nothing is dropped silently.
 - Reverse-mode memory: the window is a scan over segments of `steps_per_checkpoint` steps, each
   under `jax.checkpoint`, so the backward pass stores one state per segment and recomputes the
   steps of one segment at a time: memory ~ (W/S + S) states instead of W (S ≈ √W by default).
@@ -56,7 +56,15 @@ from jdem.analysis.locus import PAPER_PRESSURE_SCALE_PA, LocusBins, WeightedLocu
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError
 from jdem.pytree import pytree_dataclass
-from jdem.simulate.engine import ContactNetwork, SimulationState, System, make_step, with_capacity
+from jdem.simulate.engine import (
+    ContactNetwork,
+    SimulationState,
+    System,
+    grow_until_fits,
+    make_step,
+    overflowed,
+    with_capacity,
+)
 from jdem.simulate.particles import Particles
 
 
@@ -258,12 +266,16 @@ def run_window(
     Returns the (possibly grown) system and the result. The window function is jitted once per system
     (a growth recompiles). Raises `jdem.errors.SimulationError` if the window became non-finite.
     """
+    start = state
+
+    def rebuilt_at_start(grown: System) -> SimulationState:  # the history re-keyed from the intact start state
+        return with_capacity(grown, start, particles, grown.contact_list)[1]
+
     while True:
         result = jitted_window_map(system, spec, kernel)(state, law, particles)
-        if not bool(result.overflow):
+        if not overflowed(result):
             break
-        spec_grown = system.contact_list.grown(int(result.needed_pairs), int(result.needed_per_cell))
-        system, state = with_capacity(system, state, particles, spec_grown)
+        system, state = grow_until_fits(system, rebuilt_at_start, needs=result)
     if bool(result.nonfinite):
         raise SimulationError(
             f"a position or force became NaN/Inf in the window from t = {float(state.time_s):.6g} s "

@@ -277,3 +277,8 @@ def test_the_default_segment_is_near_the_square_root_of_the_window() -> None:
     assert WindowSpec(10000, 50, grid, None, 0.1).segment_steps == 100
     assert WindowSpec(400, 50, grid, None, 0.1).segment_steps == 50
     assert WindowSpec(60, 10, grid, None, 0.1, steps_per_checkpoint=30).segment_steps == 30
+
+
+def test_load_restart_refuses_a_missing_checkpoint(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="checkpoint"):
+        load_restart(tmp_path / "nothing.checkpoint.h5")
