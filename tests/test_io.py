@@ -15,7 +15,7 @@ import pytest
 
 from jdem.runs import checkpoint as ckpt
 from jdem.simulate.contact_list import ContactListSpec
-from jdem.runs.driver import _state_template
+from jdem.runs.restart import state_template
 from jdem.errors import ConfigError
 from jdem.runs.run_file import (
     SCHEMA_VERSION,
@@ -277,7 +277,7 @@ def scenario():
 
 def make_checkpoint(scenario, seed: int) -> ckpt.Checkpoint:
     return ckpt.Checkpoint(
-        state=random_tree(_state_template(scenario), seed),
+        state=random_tree(state_template(scenario), seed),
         particles=scenario.particles,
         contact_list=ContactListSpec(skin_m=2e-4, max_radius_m=1.5e-3, pair_capacity=17, cell_capacity=9),
         progress=ckpt.RunProgress(chunks_done=3, snapshot_count=2),
@@ -300,7 +300,7 @@ def test_checkpoint_round_trip_is_bitwise_and_keeps_every_leaf_by_name(tmp_path,
     path = tmp_path / "run.checkpoint.h5"
     written = make_checkpoint(scenario, 0)
     ckpt.save_checkpoint(path, written)
-    loaded = ckpt.load_checkpoint(path, _state_template(scenario), scenario.particles)
+    loaded = ckpt.load_checkpoint(path, state_template(scenario), scenario.particles)
     assert_trees_bitwise_equal(loaded.state, written.state)
     assert_trees_bitwise_equal(loaded.particles, written.particles)
     assert loaded.contact_list == written.contact_list and loaded.progress == written.progress
@@ -331,7 +331,7 @@ def test_a_damaged_checkpoint_is_detected(tmp_path, scenario, damage):
         path.write_bytes(data[: len(data) // 3])
         expected = "not a readable HDF5 file"
     with pytest.raises(CorruptFileError, match=expected):
-        ckpt.load_checkpoint(path, _state_template(scenario), scenario.particles)
+        ckpt.load_checkpoint(path, state_template(scenario), scenario.particles)
 
 
 def test_a_failed_checkpoint_write_leaves_the_previous_checkpoint_intact(tmp_path, scenario, monkeypatch):
@@ -351,17 +351,17 @@ def test_a_failed_checkpoint_write_leaves_the_previous_checkpoint_intact(tmp_pat
     with pytest.raises(OSError, match="disk full"):
         ckpt.save_checkpoint(path, make_checkpoint(scenario, 1))
     monkeypatch.undo()
-    loaded = ckpt.load_checkpoint(path, _state_template(scenario), scenario.particles)
+    loaded = ckpt.load_checkpoint(path, state_template(scenario), scenario.particles)
     assert_trees_bitwise_equal(loaded.state, first.state)
     ckpt.save_checkpoint(path, make_checkpoint(scenario, 1))  # a leftover temporary file does not block the next write
-    loaded = ckpt.load_checkpoint(path, _state_template(scenario), scenario.particles)
+    loaded = ckpt.load_checkpoint(path, state_template(scenario), scenario.particles)
     assert_trees_bitwise_equal(loaded.state, make_checkpoint(scenario, 1).state)
 
 
 def test_a_checkpoint_with_other_leaves_or_dtypes_is_refused(tmp_path, scenario):
     path = tmp_path / "run.checkpoint.h5"
     ckpt.save_checkpoint(path, make_checkpoint(scenario, 0))
-    template = _state_template(scenario)
+    template = state_template(scenario)
     with h5py.File(path, "r+") as handle:  # rewrite a leaf with another dtype and fix the checksum
         values = handle["state/step"][()]
         del handle["state/step"]

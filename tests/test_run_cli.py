@@ -16,7 +16,7 @@ import tomli_w
 from jdem.runs import driver
 from jdem.runs.checkpoint import read_checkpoint_file
 from jdem.cli import main
-from jdem.runs.driver import _state_template
+from jdem.runs.restart import state_template
 from jdem.runs.run_file import differing_datasets, open_run
 from jdem.pytree import replace
 from jdem.scenarios import build_scenario, parse_config
@@ -232,7 +232,7 @@ def test_an_overlap_above_the_limit_stops_the_run_as_an_explosion(tmp_path, caps
 
 def test_float32_precision_reaches_the_state_and_the_particles():
     scenario = build_scenario(parse_config(with_changes(BASE, {"run": {"precision": "float32"}})))
-    state = _state_template(scenario)
+    state = state_template(scenario)
     assert state.motion.position_m.dtype == np.float32 and state.contacts.history.max_overlap_m.dtype == np.float32
     assert scenario.particles.radius_m.dtype == np.float32 and state.time_s.dtype == np.float64
 
