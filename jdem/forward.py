@@ -26,7 +26,7 @@ particles and the start state), with no files and no host round trip:
   that from the host (`jdem.simulate.engine.grow_until_fits`, the engine's one growth rule). Nothing is dropped silently.
 - Reverse-mode memory: the window is a scan over segments of `steps_per_checkpoint` steps, each
   under `jax.checkpoint`, so the backward pass stores one state per segment and recomputes the
-  steps of one segment at a time: memory ~ (W/S + S) states instead of W (S ≈ √W by default).
+  steps of one segment at a time: memory ~ W/S states + S steps instead of W steps (S ≈ √W/4 by default).
 
 Shapes: N particles, C pair slots, Nr × Nz bins, B = Nr · Nz.
 """
@@ -68,6 +68,13 @@ from jdem.simulate.engine import (
 from jdem.simulate.particles import Particles
 
 
+# The reverse pass keeps W/S segment starts and recomputes one segment's S steps, each of which stores far
+# more than a state (the step's residuals: contact network, kinematics): the peak ~ (W/S) state + S step is
+# least at S well below √W. Measured on ring_tiny (N = 638, docs/performance.md): S = 50 needs 282 MiB at
+# W = 10,000 against 691 MiB at S = 100 (S ≈ 0.26 √W was best).
+SEGMENT_OVER_SQRT_WINDOW = 0.25
+
+
 @dataclasses.dataclass(frozen=True)
 class WindowSpec:
     """What a window runs and how it is averaged (static: a change recompiles).
@@ -81,7 +88,7 @@ class WindowSpec:
         min_strain_rate_per_s: γ̇_c of the locus selection (1/s).
         pressure_scale_Pa: p_f of Eq. 5 (Pa).
         steps_per_checkpoint: S, steps per `jax.checkpoint` segment (a multiple of k that divides W);
-            None: the divisor closest to √W.
+            None: the one closest to `SEGMENT_OVER_SQRT_WINDOW` · √W (at least k).
         include_tangential: whether the stress includes the tangential contact forces.
         occupied_volume_fraction: bins with ν at or below this are empty for the strain rate.
     """
@@ -123,7 +130,7 @@ class WindowSpec:
         if self.steps_per_checkpoint is not None:
             return self.steps_per_checkpoint
         frames = self.frame_count
-        target = math.sqrt(self.steps) / self.steps_per_frame
+        target = SEGMENT_OVER_SQRT_WINDOW * math.sqrt(self.steps) / self.steps_per_frame
         divisors = [d for d in range(1, frames + 1) if frames % d == 0]
         return self.steps_per_frame * min(divisors, key=lambda d: (abs(math.log(d / target)) if target > 0 else d))
 

@@ -272,9 +272,10 @@ def test_a_bad_window_spec_names_the_parameter(changes: dict, parameter: str) ->
         WindowSpec(**options)
 
 
-def test_the_default_segment_is_near_the_square_root_of_the_window() -> None:
+def test_the_default_segment_is_near_a_quarter_of_the_square_root_of_the_window() -> None:
     grid = ToroidalGrid(1.0, (0.01, 0.02), (0.0, 0.01), 2, 2)
-    assert WindowSpec(10000, 50, grid, None, 0.1).segment_steps == 100
+    assert WindowSpec(10000, 50, grid, None, 0.1).segment_steps == 50  # √W/4 = 25 -> one frame
+    assert WindowSpec(40000, 10, grid, None, 0.1).segment_steps == 50  # √W/4 = 50
     assert WindowSpec(400, 50, grid, None, 0.1).segment_steps == 50
     assert WindowSpec(60, 10, grid, None, 0.1, steps_per_checkpoint=30).segment_steps == 30
 
