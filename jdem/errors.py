@@ -20,3 +20,19 @@ class ConfigError(ValueError):
 
 class SimulationError(RuntimeError):
     """A run that cannot continue (NaN, explosion, escaped particle); says what, where and why."""
+
+
+class FileWriteError(SimulationError):
+    """A failed write (disk full, file removed, no permission): the command stops at the first one.
+
+    The command line turns it into a one-line message and exit code 3. `path` is the file, `problem` the OS
+    error on one line, `advice` what to do (e.g. free space, then --resume).
+    """
+
+    def __init__(self, path: Any, what: str, problem: str, advice: str = "") -> None:
+        self.path = path
+        self.what = what
+        self.problem = problem
+        self.advice = advice
+        text = f"writing {what} {path} failed: {problem}"
+        super().__init__(f"{text}; {advice}" if advice else text)

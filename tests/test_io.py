@@ -15,6 +15,7 @@ import pytest
 
 from jdem.runs import checkpoint as ckpt
 from jdem.simulate.contact_list import ContactListSpec
+from jdem.errors import FileWriteError
 from jdem.runs.restart import state_template
 from jdem.errors import ConfigError
 from jdem.runs.run_file import (
@@ -348,9 +349,10 @@ def test_a_failed_checkpoint_write_leaves_the_previous_checkpoint_intact(tmp_pat
         return original(self, name, *args, **kwargs)
 
     monkeypatch.setattr(h5py.Group, "create_dataset", failing_create_dataset)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(FileWriteError, match="disk full"):
         ckpt.save_checkpoint(path, make_checkpoint(scenario, 1))
     monkeypatch.undo()
+    assert not path.with_name(path.name + ".tmp").exists()  # the failed write's temporary is removed
     loaded = ckpt.load_checkpoint(path, state_template(scenario), scenario.particles)
     assert_trees_bitwise_equal(loaded.state, first.state)
     ckpt.save_checkpoint(path, make_checkpoint(scenario, 1))  # a leftover temporary file does not block the next write

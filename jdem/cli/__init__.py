@@ -3,7 +3,8 @@
 Each subcommand module defines `register(subparsers)` (adds its parser and
 sets `handler`) and a handler `(args) -> int`. `main` turns a `ConfigError`
 into a one-line message on stderr and exit code 2, and a `SimulationError`
-into a message and exit code 3. Code shared by several subcommands is library
+into a message and exit code 3; so is a failed write (`FileWriteError`, or
+any other `OSError`: a full disk, a removed folder), in one line. Code shared by several subcommands is library
 code in `jdem.runs` (reading runs back, output paths, CSV files) or, for pure
 command-line parsing, `jdem.cli.options`: a subcommand module never imports
 another.
@@ -15,7 +16,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from jdem.errors import ConfigError, SimulationError
+from jdem.errors import ConfigError, FileWriteError, SimulationError
 
 EXIT_CONFIG_ERROR = 2
 EXIT_SIMULATION_ERROR = 3
@@ -40,8 +41,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as error:
         print(f"jdem {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
+    except FileWriteError as error:
+        print(f"jdem {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_SIMULATION_ERROR
     except SimulationError as error:
         print(f"jdem {args.command}: simulation stopped: {error}", file=sys.stderr)
+        return EXIT_SIMULATION_ERROR
+    except OSError as error:  # a write outside the checked ones (a CSV or PNG file)
+        from jdem.runs.file_safety import describe
+
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"jdem {args.command}: error: {where}{describe(error)}", file=sys.stderr)
         return EXIT_SIMULATION_ERROR
 
 

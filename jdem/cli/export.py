@@ -1,7 +1,7 @@
 """`jdem export RUN.h5 [--xdmf PATH]`: (re)write the XDMF sidecar of a run file.
 
 `jdem run` writes `run.xdmf` beside `run.h5` with every checkpoint; this
-command rewrites it, e.g. for a run file copied without it or after a killed
+command rewrites it (holding the run's writer lock, so not while `jdem run` writes it), e.g. for a run file copied without it or after a killed
 run (the sidecar then lists all snapshots in the file). Open the .xdmf in
 ParaView with the "Xdmf3 Reader".
 """
@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from jdem.errors import ConfigError
+from jdem.runs.file_safety import writer_lock
 from jdem.runs.run_file import write_xdmf, xdmf_path
 
 
@@ -33,5 +34,10 @@ def handle(args: argparse.Namespace) -> int:
         raise ConfigError("--xdmf", str(target), "a file other than the run file")
     if target.exists() and not args.force:
         raise ConfigError("--xdmf", str(target), "a new file", f"{target} exists (use --force to overwrite)")
-    print(f"wrote {write_xdmf(args.run, target)}")
+    # the default sidecar is the run's own (a running `jdem run` rewrites it): its writer holds the run's lock
+    locked = args.run if target == xdmf_path(args.run) else target
+    with writer_lock(locked, "--xdmf"):
+        if target.exists() and not args.force:  # again, now that no other writer can create it
+            raise ConfigError("--xdmf", str(target), "a new file", f"{target} exists (use --force to overwrite)")
+        print(f"wrote {write_xdmf(args.run, target)}")
     return 0

@@ -44,6 +44,7 @@ from jdem.analysis.coarse_graining import (
 from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.errors import ConfigError
 from jdem.runs.fields_file import AveragingSetup, write_fields
+from jdem.runs.file_safety import writer_lock
 from jdem.runs.paths import check_output_path
 from jdem.runs.ring_run import RingRun, ring_run, run_time_range
 from jdem.runs.run_averaging import material_top_m, window_indices, window_sums
@@ -133,6 +134,12 @@ def _summary(fields: ToroidalFields) -> list[str]:
 
 
 def handle(args: argparse.Namespace) -> int:
+    check_output_path("--out", args.out, args.force, ".h5")
+    with writer_lock(args.out):  # one writer: a second `jdem fields --out` on this file refuses (exit 2)
+        return _handle(args)
+
+
+def _handle(args: argparse.Namespace) -> int:
     check_output_path("--out", args.out, args.force, ".h5")
     if args.out.exists() and args.run.exists() and args.out.samefile(args.run):
         raise ConfigError("--out", str(args.out), "a file other than the run file")

@@ -34,6 +34,7 @@ nothing is written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 from pathlib import Path
 
@@ -53,6 +54,7 @@ from jdem.analysis.locus import (
 )
 from jdem.errors import ConfigError
 from jdem.runs.csv_files import write_locus_csv
+from jdem.runs.file_safety import writer_lock
 from jdem.runs.fields_file import StoredFields, read_fields
 from jdem.runs.paths import check_output_path
 from jdem.runs.ring_run import recorded_config
@@ -167,10 +169,22 @@ def _cohesive_line(fit: CohesiveLocusFit) -> str:
     )
 
 
+def _outputs(args: argparse.Namespace) -> list[tuple[str, Path, str]]:
+    return [(flag, path, suffix) for flag, path, suffix in (("--out", args.out, ".csv"), ("--plot", args.plot, ".png")) if path is not None]
+
+
 def handle(args: argparse.Namespace) -> int:
-    for flag, path, suffix in (("--out", args.out, ".csv"), ("--plot", args.plot, ".png")):
-        if path is not None:
-            check_output_path(flag, path, args.force, suffix)
+    for flag, path, suffix in _outputs(args):
+        check_output_path(flag, path, args.force, suffix)
+    with contextlib.ExitStack() as locks:  # one writer per output file
+        for flag, path, _ in _outputs(args):
+            locks.enter_context(writer_lock(path, flag))
+        return _handle(args)
+
+
+def _handle(args: argparse.Namespace) -> int:
+    for flag, path, suffix in _outputs(args):
+        check_output_path(flag, path, args.force, suffix)
     pressure_scale = None if args.free_pressure_scale else PAPER_PRESSURE_SCALE_PA if args.pressure_scale is None else args.pressure_scale
     if pressure_scale is not None:
         _finite("--pressure-scale", pressure_scale, 0.0, low_open=True)

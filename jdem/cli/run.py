@@ -17,8 +17,9 @@ Options beyond the config file:
   exits without writing anything (`jdem.runs.driver.estimate`).
 
 Exit codes: 0 completed (or already complete, or estimated), 2 invalid config,
-options or files (nothing written), 3 a runtime fault stopped the run (the last
-checkpoint is kept), 130 interrupted by SIGINT/SIGTERM (a checkpoint was
+options or files (nothing written; also another process writing the same run,
+an unwritable folder, or a run too large for the memory), 3 a runtime fault or a
+failed write (a full disk) stopped the run (the last checkpoint is kept), 130 interrupted by SIGINT/SIGTERM (a checkpoint was
 written; continue with `--resume`).
 """
 

@@ -37,7 +37,8 @@ import numpy as np
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import SimulationState
 from jdem.errors import ConfigError
-from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all, replace_atomically, temporary_path
+from jdem.runs.file_safety import checked_writes, temporary_for
+from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all, replace_atomically
 from jdem.simulate.particles import Particles
 
 FORMAT = "jdem-checkpoint"
@@ -143,16 +144,19 @@ def _arrays(checkpoint: Checkpoint) -> dict[str, np.ndarray]:
 
 
 def save_checkpoint(path: Path, checkpoint: Checkpoint) -> None:
-    """Write `checkpoint` to `path` atomically (temporary file, fsync, rename)."""
+    """Write `checkpoint` to `path` atomically (temporary file, fsync, rename).
+
+    Raises `FileWriteError` if a write fails; the temporary is then removed and the previous checkpoint kept.
+    """
     arrays = _arrays(checkpoint)
     metadata = _metadata(checkpoint)
-    temporary = temporary_path(path)
-    with h5py.File(temporary, "w") as handle:
-        for name, value in arrays.items():
-            handle.create_dataset(name, data=value)
-        handle.attrs.update(metadata)
-        handle.attrs["sha256"] = digest(arrays, metadata)
-    replace_atomically(temporary, path)
+    with temporary_for(path) as temporary, checked_writes(path, "the checkpoint"):
+        with h5py.File(temporary, "w") as handle:
+            for name, value in arrays.items():
+                handle.create_dataset(name, data=value)
+            handle.attrs.update(metadata)
+            handle.attrs["sha256"] = digest(arrays, metadata)
+        replace_atomically(temporary, path)
 
 
 def _python(value: Any) -> Any:

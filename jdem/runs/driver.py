@@ -36,6 +36,14 @@ above `[run] max_overlap_over_min_radius` of the smallest radius (an
 explosion), and particles leaving the domain. Each stops the run with a
 `SimulationError` saying what, where (particle ids), when and the likely
 cause; the last good checkpoint is kept and `run.fault.json` records the same.
+
+One writer: `start` and `resume` hold the run's writer lock (`run.h5.lock`,
+`jdem.runs.file_safety.writer_lock`) for as long as they run, so a second
+writer on the same run refuses at once (`ConfigError`, nothing written).
+Failed writes: the first failed write of the run file, checkpoint or sidecar
+stops the run with a `FileWriteError` naming the file, the OS error and how to
+continue (free space, then `--resume`); no temporary file is left and the run
+file keeps its committed snapshots.
 """
 
 from __future__ import annotations
@@ -75,7 +83,8 @@ from jdem.simulate.engine import (
     pair_forces,
     run_chunk,
 )
-from jdem.errors import ConfigError, SimulationError
+from jdem.errors import ConfigError, FileWriteError, SimulationError
+from jdem.runs.file_safety import checked_writes, describe, temporary_for, writer_lock
 from jdem.runs.run_file import (
     LIBVER,
     Contacts,
@@ -91,6 +100,7 @@ from jdem.runs.run_file import (
     xdmf_path,
 )
 from jdem.simulate.particles import Particles
+from jdem.scenarios.memory import available_memory_bytes, estimate_memory, human_bytes
 from jdem.scenarios.run_config import RunSchedule, make_schedule, resolve_time_step
 from jdem.scenarios import Preparation, RunnableConfig, Scenario, build_scenario, pending_preparation
 
@@ -284,21 +294,34 @@ def _write_fault(run: _Run, error: SimulationError, state: SimulationState) -> N
         "chunk_start_step": int(state.step),
         "checkpoint": str(run.paths.checkpoint),
     }
-    temporary = temporary_path(run.paths.fault)
-    temporary.write_text(json.dumps(record, indent=2) + "\n")
-    replace_atomically(temporary, run.paths.fault)
+    with temporary_for(run.paths.fault) as temporary:
+        temporary.write_text(json.dumps(record, indent=2) + "\n")
+        replace_atomically(temporary, run.paths.fault)
+
+
+def _resume_advice(paths: OutputPaths, time_s: float) -> str:
+    kept = (
+        f"the last checkpoint {paths.checkpoint} is kept"
+        if paths.checkpoint.exists()
+        else "no checkpoint was written yet (start the run again)"
+    )
+    return (
+        f"the run stopped at t = {time_s:.6g} s; {kept}: free space (or fix the file), "
+        f"then continue with `jdem run CONFIG --out {paths.run} --resume`"
+    )
 
 
 @contextlib.contextmanager
-def _writing(run: _Run, state: SimulationState) -> Iterator[None]:
-    """Turn a failed write (disk full, file removed, ...) into a `SimulationError` that keeps the last checkpoint."""
+def _writing(paths: OutputPaths, time_s: float) -> Iterator[None]:
+    """Stop at the first failed write (disk full, file removed, ...) with a `FileWriteError` that says how to
+    continue; the run file keeps its committed snapshots and the last checkpoint is kept."""
     try:
         yield
-    except OSError as error:
-        raise SimulationError(
-            f"writing the run's files failed at t = {float(state.time_s):.6g} s: {error} "
-            f"(the last checkpoint {run.paths.checkpoint} is kept; free space or fix the files, then --resume)"
-        ) from error
+    except FileWriteError as error:
+        raise FileWriteError(error.path, error.what, error.problem, _resume_advice(paths, time_s)) from error
+    except OSError as error:  # fsync, rename, ...
+        path = error.filename or paths.run
+        raise FileWriteError(path, "the run's files", describe(error), _resume_advice(paths, time_s)) from error
 
 
 @contextlib.contextmanager
@@ -352,13 +375,16 @@ def _advance(
                 system, new_state, network, diagnostics = run_chunk(system, state, law, particles, steps)
                 _check_faults(run, new_state, network, diagnostics, float(state.time_s))
             except SimulationError as error:
-                _write_fault(run, error, state)
+                try:
+                    _write_fault(run, error, state)
+                except OSError as fault_error:
+                    raise SimulationError(f"{error} (and {run.paths.fault} could not be written: {describe(fault_error)})") from error
                 raise
             state = new_state
             chunks_done = progress.chunks_done + 1
             snapshot_count = progress.snapshot_count
             wall_clock_due = time.monotonic() - last_checkpoint >= schedule.checkpoint_interval_wall_s
-            with _writing(run, state):
+            with _writing(run.paths, float(state.time_s)):
                 if schedule.snapshot_after(chunks_done):
                     append_snapshot(run.paths.run, _snapshot(state, network, diagnostics.kinetic_energy_J, diagnostics))
                     snapshot_count += 1
@@ -414,6 +440,11 @@ def start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progress
 
     Raises `ConfigError` (nothing written) if outputs exist and `force` is False, or for an invalid config.
     """
+    with writer_lock(paths.run, create_folder=True):
+        return _start(config, paths, force, show_progress, log)
+
+
+def _start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progress: bool, log: Log) -> Outcome:
     existing = paths.existing()
     if existing and not force:
         listed = ", ".join(str(path) for path in existing)
@@ -422,9 +453,9 @@ def start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progress
     scenario = build_scenario(config)
     log(_describe(scenario, config, paths))
     system, state = _initial_state(scenario)
-    for path in existing:
-        path.unlink()
-    paths.run.parent.mkdir(parents=True, exist_ok=True)
+    with _writing(paths, 0.0):
+        for path in existing:
+            path.unlink()
     run = _context(scenario, config, paths, uuid.uuid4().hex)
     header = RunHeader(
         run_id=run.run_id,
@@ -437,9 +468,10 @@ def start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progress
         mass_kg=np.asarray(scenario.particles.mass_kg),
         fixed=np.asarray(scenario.particles.fixed),
     )
-    create_run_file(paths.run, header, _first_snapshot(scenario, state))
     progress = RunProgress(chunks_done=0, snapshot_count=1)
-    _commit(run, system, state, scenario.particles, progress)
+    with _writing(paths, 0.0):
+        create_run_file(paths.run, header, _first_snapshot(scenario, state))
+        _commit(run, system, state, scenario.particles, progress)
     return _advance(run, system, state, scenario.particles, progress, show_progress, log)
 
 
@@ -572,6 +604,10 @@ def estimate(config: RunnableConfig, log: Log, steps: int = ESTIMATE_STEPS) -> E
         f"  expected wall time: {prepared}{human_duration(result.wall_s)} in the time loop, after about "
         f"{human_duration(result.startup_s)} of start-up (snapshots and checkpoints add their I/O)"
     )
+    memory = estimate_memory(config)
+    available, source = available_memory_bytes()
+    shown = f"{human_bytes(available)} available ({source})" if available is not None else "available memory unknown"
+    log(f"  expected peak memory: {memory.describe()}; {shown}")
     return result
 
 
@@ -616,7 +652,7 @@ def _resume_progress(schedule: RunSchedule, checkpoint: Checkpoint, path: Path, 
 
 def _record_config(path: Path, config_toml: str) -> None:
     """Set the run file's `config_toml` attribute (the run was extended to a new duration)."""
-    with h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
+    with checked_writes(path, "the run file"), h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
         if handle.attrs["config_toml"] != config_toml:
             handle.attrs["config_toml"] = config_toml
 
@@ -628,9 +664,20 @@ def resume(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log:
     (in more than `EXTENSIBLE_KEYS` with `extend`), or if the checkpoint lies
     beyond the duration asked.
     """
+    if not paths.run.parent.is_dir():
+        _check_resumable(paths)
+    with writer_lock(paths.run):  # a run that another process writes is refused first
+        _check_resumable(paths)
+        return _resume(config, paths, show_progress, log, extend)
+
+
+def _check_resumable(paths: OutputPaths) -> None:
     if not paths.checkpoint.is_file():
         message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the run without --resume)"
         raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
+
+
+def _resume(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log: Log, extend: bool) -> Outcome:
     scenario = build_scenario(config)
     checkpoint = load_checkpoint(paths.checkpoint, state_template(scenario), scenario.particles)
     differences = config_differences(checkpoint.config_toml, config, EXTENSIBLE_KEYS if extend else frozenset())
@@ -649,12 +696,13 @@ def resume(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log:
     run = _context(scenario, config, paths, checkpoint.run_id)
     system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
     extended = extend and (progress != checkpoint.progress or run.config_toml != checkpoint.config_toml)
-    if extended:  # the new checkpoint first: it claims no snapshot that the truncation below removes
-        _commit(run, system, checkpoint.state, checkpoint.particles, progress)
-    truncate_run(paths.run, progress.snapshot_count, checkpoint.run_id)
-    if extended:
-        _record_config(paths.run, run.config_toml)
-    write_xdmf(paths.run, paths.xdmf)
+    with _writing(paths, float(checkpoint.state.time_s)):
+        if extended:  # the new checkpoint first: it claims no snapshot that the truncation below removes
+            _commit(run, system, checkpoint.state, checkpoint.particles, progress)
+        truncate_run(paths.run, progress.snapshot_count, checkpoint.run_id)
+        if extended:
+            _record_config(paths.run, run.config_toml)
+        write_xdmf(paths.run, paths.xdmf)
     if progress.chunks_done == schedule.chunk_count:
         log(f"{paths.run} is already complete (t = {float(checkpoint.state.time_s):.6g} s)")
         return Outcome.ALREADY_COMPLETE

@@ -55,12 +55,13 @@ import dataclasses
 import os
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import h5py
 import numpy as np
 
 from jdem.errors import ConfigError
+from jdem.runs.file_safety import checked_writes, temporary_for
 
 if TYPE_CHECKING:  # the reader needs h5py and numpy only, not JAX
     from jdem.simulate.engine import ContactNetwork
@@ -221,8 +222,9 @@ def _append_rows(dataset: h5py.Dataset, rows: np.ndarray) -> None:
         dataset[start:] = rows
 
 
-def _append(handle: h5py.File, snapshot: Snapshot, flush) -> None:
-    """Append one snapshot; `/time` last, after a flush, so that it marks the snapshot as complete."""
+def _append(handle: h5py.File, snapshot: Snapshot, flush: Callable[[], bool | None]) -> None:
+    """Append one snapshot; `/time` last, after a flush, so that it marks the snapshot as complete
+    (not if the flush returns False: a write failed)."""
     for name, attribute, *_ in CONTACT_FIELDS:
         _append_rows(handle[f"contacts/{name}"], getattr(snapshot.contacts, attribute))
     for name, attribute, _ in PARTICLE_SERIES:
@@ -235,7 +237,8 @@ def _append(handle: h5py.File, snapshot: Snapshot, flush) -> None:
     for name, attribute, _, dtype in SCALAR_SERIES:
         if name != COMMIT_MARKER and name in handle:  # a version 1 file has no torques
             _append_rows(handle[name], np.asarray([getattr(snapshot, attribute)], dtype))
-    flush()
+    if flush() is False:
+        return
     _append_rows(handle[COMMIT_MARKER], np.asarray([snapshot.time_s], np.float64))
     flush()
 
@@ -244,8 +247,7 @@ def create_run_file(path: Path, header: RunHeader, first: Snapshot) -> None:
     """Create the run file at `path` (atomically) with the header and snapshot 0."""
     count = header.radius_m.shape[0]
     float_type = header.radius_m.dtype
-    temporary = temporary_path(path)
-    with h5py.File(temporary, "w", libver=LIBVER) as handle:
+    with temporary_for(path) as temporary, checked_writes(path, "the run file"), h5py.File(temporary, "w", libver=LIBVER) as handle:
         handle.attrs.update(header.attributes)
         particles = handle.create_group("particles")
         constants = (("radius", header.radius_m, "m"), ("mass", header.mass_kg, "kg"), ("fixed", header.fixed, "1"))
@@ -263,14 +265,26 @@ def create_run_file(path: Path, header: RunHeader, first: Snapshot) -> None:
         for name, _, units, row_shape, dtype in CONTACT_FIELDS:
             _create_series(contacts, name, row_shape, float_type if dtype is None else dtype, units, CONTACT_CHUNK_ROWS)
         _append(handle, first, handle.flush)
-    replace_atomically(temporary, path)
+        handle.close()
+        replace_atomically(temporary, path)
 
 
 def append_snapshot(path: Path, snapshot: Snapshot) -> None:
-    """Append one snapshot to the run file at `path` (opened in SWMR mode for the append, then closed)."""
-    with h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
-        handle.swmr_mode = True
-        _append(handle, snapshot, handle.flush)
+    """Append one snapshot to the run file at `path` (opened in SWMR mode for the append, then closed).
+
+    Raises `FileWriteError` at the first failed write; the snapshot's data are then flushed (or failed)
+    before the commit marker is extended, so the file keeps its committed snapshots only.
+    """
+    with checked_writes(path, "a snapshot to the run file") as failures:
+        with h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
+            handle.swmr_mode = True
+
+            def flush() -> bool:
+                # no exception inside the open file: HDF5 may crash closing a SWMR file after a failed write
+                handle.flush()
+                return not failures.errors
+
+            _append(handle, snapshot, flush)
 
 
 def open_h5(path: Path) -> tuple[h5py.File, bool]:
@@ -451,7 +465,7 @@ def truncate_run(path: Path, snapshot_count: int, run_id: str) -> None:
         if not run.closed_cleanly:
             _rewrite(run, snapshot_count, contact_rows)
             return
-    with h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
+    with checked_writes(path, "the run file"), h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
         for name in _datasets(handle):
             rows = _target_rows(name, snapshot_count, contact_rows)
             if rows is not None:
@@ -460,7 +474,12 @@ def truncate_run(path: Path, snapshot_count: int, run_id: str) -> None:
 
 def _rewrite(run: RunFile, snapshot_count: int, contact_rows: int) -> None:
     """Copy the first `snapshot_count` snapshots of `run` into a fresh file that replaces it."""
-    temporary = temporary_path(run.path)
+    with temporary_for(run.path) as temporary, checked_writes(run.path, "the run file"):
+        _copy_snapshots(run, temporary, snapshot_count, contact_rows)
+        replace_atomically(temporary, run.path)
+
+
+def _copy_snapshots(run: RunFile, temporary: Path, snapshot_count: int, contact_rows: int) -> None:
     with h5py.File(temporary, "w", libver=LIBVER) as handle:
         handle.attrs.update(run.attributes)
         for name in run.dataset_names():
@@ -470,7 +489,6 @@ def _rewrite(run: RunFile, snapshot_count: int, contact_rows: int) -> None:
             maxshape = None if rows is None else (None,) + source.shape[1:]
             target = handle.create_dataset(name, data=data, maxshape=maxshape, chunks=source.chunks, fletcher32=True)
             target.attrs.update(dict(source.attrs))
-    replace_atomically(temporary, run.path)
 
 
 def xdmf_path(run_path: Path) -> Path:
@@ -542,7 +560,7 @@ def write_xdmf(run_path: str | Path, path: str | Path | None = None) -> Path:
                 dtype = run.dataset(f"particles/{name}").dtype
                 _snapshot_slab(attribute, f"{relative}:/particles/{name}", index, series_shape, dtype)
     ElementTree.indent(root)
-    temporary = temporary_path(path)
-    temporary.write_text('<?xml version="1.0" ?>\n' + ElementTree.tostring(root, encoding="unicode") + "\n")
-    replace_atomically(temporary, path)
+    with temporary_for(path) as temporary, checked_writes(path, "the XDMF sidecar"):
+        temporary.write_text('<?xml version="1.0" ?>\n' + ElementTree.tostring(root, encoding="unicode") + "\n")
+        replace_atomically(temporary, path)
     return path

@@ -23,6 +23,7 @@ from jdem.contact.law import ContactLaw
 from jdem.simulate.engine import System
 from jdem.errors import ConfigError
 from jdem.simulate.particles import Particles
+from jdem.scenarios.memory import check_memory
 from jdem.scenarios.run_config import ContactListConfig, RunConfig, RunSchedule
 
 
@@ -125,10 +126,15 @@ def parse_config(table: Mapping[str, Any]) -> RunnableConfig:
 
 
 def build_scenario(config: RunnableConfig) -> Scenario:
-    """Build the scenario of a validated config; raises `ConfigError` for what only building reveals."""
+    """Build the scenario of a validated config; raises `ConfigError` for what only building reveals, and
+    (before allocating anything) for a run whose estimated peak memory exceeds the memory available
+    (`jdem.scenarios.memory.check_memory`)."""
+    check_memory(config)
     return _registry()[config.scenario].build(config)
 
 
 def pending_preparation(config: RunnableConfig) -> Preparation | None:
-    """What building the scenario of `config` would compute first (not cached), or None; builds nothing."""
+    """What building the scenario of `config` would compute first (not cached), or None; builds nothing.
+    Raises `ConfigError` for a run that would not fit in memory (`jdem.scenarios.memory.check_memory`)."""
+    check_memory(config)
     return _registry()[config.scenario].pending_preparation(config)

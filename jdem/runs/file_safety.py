@@ -1,0 +1,215 @@
+"""Safe output files: one writer per output, and writes that stop at their first failure.
+
+One writer: `writer_lock(path)` holds an exclusive `fcntl.flock` on the lock
+file `path.lock` (e.g. `run.h5.lock`) beside the output for as long as the
+writing command runs. The lock file holds the writer's PID, host, command
+and start time, for the message a second writer gets: it refuses at once with
+`OutputLockedError` (a `ConfigError`: exit code 2) before writing anything.
+The kernel releases a flock when its process ends, however it ends, so a
+lock file left by a killed process (SIGKILL) blocks nothing: the next writer
+takes it over. The holder removes the lock file when it is done. Readers take
+no lock.
+
+Checked writes: `checked_writes(path)` turns every failure while writing an
+HDF5 file into one `FileWriteError` (exit code 3 from the command line) that
+names the file and the OS error, including the failures h5py cannot raise
+(HDF5 writes cached chunks when a dataset or file is closed, and h5py reports
+an error there only as an "Exception ignored" traceback on stderr).
+`temporary_for(path)` yields the temporary name under which `path` is
+written and removes that temporary if the write fails.
+
+This module imports no JAX.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import errno as errno_codes
+import fcntl
+import os
+import re
+import socket
+import sys
+from pathlib import Path
+from typing import Iterator
+
+from jdem.errors import ConfigError, FileWriteError, SimulationError
+
+LOCK_SUFFIX = ".lock"
+_ERRNO_IN_MESSAGE = re.compile(r"errno = (\d+)")
+
+
+def lock_path(path: Path) -> Path:
+    """`run.h5` -> `run.h5.lock`."""
+    return path.with_name(path.name + LOCK_SUFFIX)
+
+
+class OutputLockedError(ConfigError):
+    """Another process is writing this output (it holds the output's lock)."""
+
+    def __init__(self, flag: str, path: Path, holder: str) -> None:
+        message = (
+            f"{path} is being written by another process ({holder}; lock {lock_path(path)}): "
+            "wait for it to end or stop it (a stopped run continues with --resume)"
+        )
+        super().__init__(flag, str(path), "an output that no other process is writing", message)
+
+
+def _holder(descriptor: int) -> str:
+    try:
+        text = os.pread(descriptor, 4096, 0).decode(errors="replace").strip()
+    except OSError:
+        text = ""
+    return text or "PID unknown"
+
+
+def check_writable_folder(flag: str, path: Path) -> None:
+    """Raise `ConfigError` if the folder of `path` (or its nearest existing parent) cannot be written."""
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not os.access(folder, os.W_OK | os.X_OK):
+        message = f"cannot write {path}: the folder {folder} is not writable (choose another {flag} or fix its permissions)"
+        raise ConfigError(flag, str(path), "a file in a writable folder", message)
+
+
+@contextlib.contextmanager
+def writer_lock(path: Path, flag: str = "--out", create_folder: bool = False) -> Iterator[None]:
+    """Hold the exclusive writer's lock of the output `path` while the block runs.
+
+    Raises `OutputLockedError` if another process holds it, and `ConfigError` if
+    the folder cannot be written (or, without `create_folder`, does not exist).
+    With `create_folder`, missing folders are created, and removed again if the
+    block leaves them empty.
+    """
+    path = Path(path)
+    check_writable_folder(flag, path)
+    created: list[Path] = []
+    if create_folder:
+        missing = [parent for parent in (path.parent, *path.parent.parents) if not parent.exists()]
+        created = missing  # deepest first
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ConfigError(flag, str(path), "a file in a folder that can be created", f"cannot create {path.parent}: {describe(error)}") from error
+    lock = lock_path(path)
+    try:
+        descriptor = _acquire(lock, path, flag)
+    except BaseException:
+        _remove_empty(created)
+        raise
+    try:
+        holder = (
+            f"PID {os.getpid()} on {socket.gethostname()}, `{' '.join(sys.argv) or 'python'}`, since "
+            f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M:%S} UTC"
+        )
+        with contextlib.suppress(OSError):  # the holder's line is for messages only (it may not fit a full disk)
+            os.ftruncate(descriptor, 0)
+            os.pwrite(descriptor, (holder + "\n").encode(), 0)
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(lock)  # while still holding it: a waiting writer then sees another file and retries
+        os.close(descriptor)
+        _remove_empty(created)
+
+
+def _acquire(lock: Path, path: Path, flag: str) -> int:
+    while True:
+        try:
+            descriptor = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as error:
+            message = f"cannot write beside {path}: {describe(error)} (choose another {flag} or fix the folder)"
+            raise ConfigError(flag, str(path), "a file in a writable folder", message) from error
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(descriptor)
+            os.close(descriptor)
+            raise OutputLockedError(flag, path, holder) from None
+        try:  # the previous holder may have removed the file between our open and flock
+            current = os.stat(lock)
+        except FileNotFoundError:
+            current = None
+        if current is not None and os.path.samestat(os.fstat(descriptor), current):
+            return descriptor
+        os.close(descriptor)
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def describe(error: BaseException) -> str:
+    """An OS error on one line: "No space left on device (errno 28)", without HDF5's multi-line details."""
+    code = getattr(error, "errno", None)
+    if not isinstance(code, int):
+        found = _ERRNO_IN_MESSAGE.search(str(error))
+        code = int(found.group(1)) if found else None
+    if isinstance(code, int) and code in errno_codes.errorcode:
+        return f"{os.strerror(code)} (errno {code}, {errno_codes.errorcode[code]})"
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+class _Failures:
+    """Exceptions h5py reports only through `sys.unraisablehook` / `sys.excepthook` while writing."""
+
+    def __init__(self) -> None:
+        self.errors: list[BaseException] = []
+
+    def unraisable(self, report) -> None:  # noqa: ANN001
+        if report.exc_value is not None:
+            self.errors.append(report.exc_value)
+
+    def exception(self, kind, value, traceback) -> None:  # noqa: ANN001
+        self.errors.append(value)
+
+
+@contextlib.contextmanager
+def checked_writes(path: Path, what: str) -> Iterator[_Failures]:
+    """Raise `FileWriteError` naming `path` and the OS error for any failure while the block writes `path`.
+
+    A failure h5py cannot raise (while it closes a dataset or the file) is
+    collected instead of printed; `raise_collected(failures, ...)` turns it
+    into the error inside the block (e.g. before a commit marker is written),
+    and the end of the block does in any case.
+    """
+    failures = _Failures()
+    previous = sys.unraisablehook, sys.excepthook
+    sys.unraisablehook, sys.excepthook = failures.unraisable, failures.exception
+    try:
+        try:
+            yield failures
+        finally:
+            sys.unraisablehook, sys.excepthook = previous
+    except SimulationError:  # a `FileWriteError` already (or a fault of the caller's)
+        raise
+    except (OSError, RuntimeError) as error:  # h5py raises both for HDF5's failed writes
+        raise FileWriteError(path, what, describe(failures.errors[0] if failures.errors else error)) from error
+    except BaseException as error:
+        if failures.errors:
+            raise FileWriteError(path, what, describe(failures.errors[0])) from error
+        raise
+    if failures.errors:
+        raise FileWriteError(path, what, describe(failures.errors[0]))
+
+
+def raise_collected(failures: _Failures, path: Path, what: str) -> None:
+    """Raise `FileWriteError` if a write inside `checked_writes` has failed so far."""
+    if failures.errors:
+        raise FileWriteError(path, what, describe(failures.errors[0]))
+
+
+@contextlib.contextmanager
+def temporary_for(path: Path) -> Iterator[Path]:
+    """The temporary name of `path` (`path.tmp`); removed if the block fails."""
+    temporary = path.with_name(path.name + ".tmp")
+    try:
+        yield temporary
+    except BaseException:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise
