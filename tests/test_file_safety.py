@@ -17,6 +17,7 @@ import os
 import signal
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -26,6 +27,7 @@ from contact_runs import contacts, cylindrical_point, write_run
 from helpers import finish, start_run, wait_for_checkpoint_after
 from ring_helpers import INNER_RADIUS_M, RING_TABLE
 
+import jdem.runs.checkpoint as checkpoint
 import jdem.runs.run_file as run_file
 from jdem.cli import EXIT_CONFIG_ERROR, EXIT_SIMULATION_ERROR, main
 from jdem.runs import file_safety
@@ -178,21 +180,29 @@ def test_a_full_disk_at_a_snapshot_stops_there_and_resume_gives_the_undisturbed_
     assert_undisturbed(out, reference)
 
 
+def failing_image_writes(monkeypatch, suffix: str, failing_call: int) -> list[Path]:
+    """Make the `failing_call`-th whole-file write of a file named *`suffix` fail half-way with ENOSPC."""
+    original = run_file.write_image
+    calls: list[Path] = []
+
+    def write_image(path, data):
+        if path.name.endswith(suffix):
+            calls.append(path)
+            if len(calls) == failing_call:
+                original(path, data[: len(data) // 2])  # the temporary exists, then the disk is full
+                raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return original(path, data)
+
+    monkeypatch.setattr(run_file, "write_image", write_image)
+    monkeypatch.setattr(checkpoint, "write_image", write_image)
+    return calls
+
+
 def test_a_full_disk_at_a_checkpoint_keeps_the_last_one_and_resume_gives_the_undisturbed_run(
     config, reference, tmp_path, capsys, monkeypatch
 ):
     out = tmp_path / "run.h5"
-    original = h5py.Group.create_dataset
-    checkpoints = []
-
-    def failing_create_dataset(self, name, *args, **kwargs):
-        if self.file.filename.endswith(".checkpoint.h5.tmp") and name == "state/step":
-            checkpoints.append(name)
-            if len(checkpoints) == 3:  # the checkpoint after chunk 4 (the first is at t = 0)
-                raise OSError(errno.ENOSPC, "No space left on device")
-        return original(self, name, *args, **kwargs)
-
-    monkeypatch.setattr(h5py.Group, "create_dataset", failing_create_dataset)
+    failing_image_writes(monkeypatch, ".checkpoint.h5.tmp", 3)  # the checkpoint after chunk 4 (the first is at t = 0)
     assert run_cli("run", config, "--out", out, "--no-progress") == EXIT_SIMULATION_ERROR
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "Traceback" not in error, error
@@ -246,17 +256,7 @@ def test_a_full_disk_at_a_fields_file_leaves_nothing_and_a_rerun_gives_the_undis
     run = ring_run(tmp_path)
     options = ["--from", "0", "--kernel", "bin", "--bin-size", "8e-3", "--no-progress"]
     assert main(["fields", str(run), *options, "--out", str(tmp_path / "reference.h5")]) == 0
-    original = h5py.Group.create_dataset
-    written = []
-
-    def failing_create_dataset(self, name, *args, **kwargs):
-        if self.file.filename.endswith("fields.h5.tmp"):
-            written.append(name)
-            if len(written) == 5:
-                raise OSError(errno.ENOSPC, "No space left on device")
-        return original(self, name, *args, **kwargs)
-
-    monkeypatch.setattr(h5py.Group, "create_dataset", failing_create_dataset)
+    failing_image_writes(monkeypatch, "fields.h5.tmp", 1)
     out = tmp_path / "fields.h5"
     capsys.readouterr()
     assert main(["fields", str(run), *options, "--out", str(out)]) == EXIT_SIMULATION_ERROR
@@ -317,3 +317,35 @@ def test_the_estimate_prints_the_memory_beside_the_time(config, capsys):
     assert run_cli("run", config, "--estimate") == 0
     printed = capsys.readouterr().out
     assert "expected wall time: " in printed and "  expected peak memory: about " in printed and " available (" in printed
+
+
+def test_a_full_disk_at_the_run_file_s_creation_leaves_nothing(config, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "run.h5"
+    failing_image_writes(monkeypatch, "run.h5.tmp", 1)
+    assert run_cli("run", config, "--out", out, "--no-progress") == EXIT_SIMULATION_ERROR
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and f"writing the run file {out} failed: {ENOSPC_MESSAGE}" in error, error
+    assert "the run stopped at t = 0 s before its first checkpoint: free space, then start it again (with --force if files were left)" in error
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_too_little_free_space_stops_the_run_before_the_append_and_resume_gives_the_undisturbed_run(
+    config, reference, tmp_path, capsys, monkeypatch
+):
+    out = tmp_path / "run.h5"
+    checks = []
+
+    def statvfs(path):
+        checks.append(path)
+        return SimpleNamespace(f_bavail=0 if len(checks) == 3 else 2**40, f_frsize=1)  # full before snapshot 3
+
+    monkeypatch.setattr(file_safety.os, "statvfs", statvfs)
+    assert run_cli("run", config, "--out", out, "--no-progress") == EXIT_SIMULATION_ERROR
+    error = capsys.readouterr().err
+    assert f"writing a snapshot to the run file {out} failed: {ENOSPC_MESSAGE}: about " in error and " needed, 0 free" in error
+    assert error.count("\n") == 1 and temporaries(tmp_path) == []
+    with open_run(out) as run:
+        assert run.snapshot_count == 3 and run.closed_cleanly  # HDF5 never met the full disk
+    monkeypatch.undo()
+    assert run_cli("run", config, "--out", out, "--no-progress", "--resume") == 0
+    assert_undisturbed(out, reference)

@@ -13,6 +13,7 @@ another.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Sequence
 
@@ -36,6 +37,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    code = _handled(args)
+    if argv is None and code == EXIT_SIMULATION_ERROR:
+        from jdem.runs.file_safety import hdf5_write_failed
+
+        if hdf5_write_failed():  # HDF5 cannot close a file whose writes failed, and would crash at exit
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    return code
+
+
+def _handled(args: argparse.Namespace) -> int:
     try:
         return int(args.handler(args) or 0)
     except ConfigError as error:

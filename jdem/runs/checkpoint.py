@@ -17,8 +17,10 @@ A checkpoint (HDF5, `run.checkpoint.h5` beside `run.h5`) holds:
 The engine draws no random numbers during a run (the seed only places the
 particles at t = 0), so the seed is the whole RNG state.
 
-Writing goes to `run.checkpoint.h5.tmp`, which is flushed, fsynced and renamed
-over the previous checkpoint: a checkpoint on disk is always complete.
+Writing: the file is built in memory, written to `run.checkpoint.h5.tmp` with
+plain file writes, fsynced and renamed over the previous checkpoint: a
+checkpoint on disk is always complete, and a failed write (a full disk) raises
+`FileWriteError` and removes the temporary.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import SimulationState
 from jdem.errors import ConfigError
 from jdem.runs.file_safety import checked_writes, temporary_for
-from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all, replace_atomically
+from jdem.runs.run_file import CorruptFileError, check_schema, hdf5_image, open_h5, read_all, replace_atomically, write_image
 from jdem.simulate.particles import Particles
 
 FORMAT = "jdem-checkpoint"
@@ -150,12 +152,15 @@ def save_checkpoint(path: Path, checkpoint: Checkpoint) -> None:
     """
     arrays = _arrays(checkpoint)
     metadata = _metadata(checkpoint)
-    with temporary_for(path) as temporary, checked_writes(path, "the checkpoint"):
-        with h5py.File(temporary, "w") as handle:
-            for name, value in arrays.items():
-                handle.create_dataset(name, data=value)
-            handle.attrs.update(metadata)
-            handle.attrs["sha256"] = digest(arrays, metadata)
+
+    def fill(handle: h5py.File) -> None:
+        for name, value in arrays.items():
+            handle.create_dataset(name, data=value)
+        handle.attrs.update(metadata)
+        handle.attrs["sha256"] = digest(arrays, metadata)
+
+    with temporary_for(path) as temporary, checked_writes(path, "the checkpoint"):  # as `write_hdf5_atomically`
+        write_image(temporary, hdf5_image(fill))
         replace_atomically(temporary, path)
 
 

@@ -300,14 +300,14 @@ def _write_fault(run: _Run, error: SimulationError, state: SimulationState) -> N
 
 
 def _resume_advice(paths: OutputPaths, time_s: float) -> str:
-    kept = (
-        f"the last checkpoint {paths.checkpoint} is kept"
-        if paths.checkpoint.exists()
-        else "no checkpoint was written yet (start the run again)"
-    )
+    if not paths.checkpoint.exists():
+        return (
+            f"the run stopped at t = {time_s:.6g} s before its first checkpoint: free space, "
+            "then start it again (with --force if files were left)"
+        )
     return (
-        f"the run stopped at t = {time_s:.6g} s; {kept}: free space (or fix the file), "
-        f"then continue with `jdem run CONFIG --out {paths.run} --resume`"
+        f"the run stopped at t = {time_s:.6g} s; the last checkpoint {paths.checkpoint} is kept: free space "
+        f"(or fix the file), then continue with `jdem run CONFIG --out {paths.run} --resume`"
     )
 
 

@@ -37,8 +37,7 @@ import h5py
 import numpy as np
 
 from jdem import __version__
-from jdem.runs.file_safety import checked_writes, temporary_for
-from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, replace_atomically
+from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, write_hdf5_atomically
 
 if TYPE_CHECKING:
     from jdem.analysis.coarse_graining import ToroidalFields
@@ -164,14 +163,8 @@ def write_fields(path: str | Path, setup: AveragingSetup, fields: ToroidalFields
     missing_units = sorted(set(names) - set(FIELD_UNITS))
     if missing_units:
         raise ValueError(f"fields without units in FIELD_UNITS: {missing_units}")
-    with temporary_for(path) as temporary, checked_writes(path, "the fields file"):
-        _write(temporary, setup, fields, names)
-        replace_atomically(temporary, path)
-    return path
 
-
-def _write(temporary: Path, setup: AveragingSetup, fields: ToroidalFields, names: list[str]) -> None:
-    with h5py.File(temporary, "w") as handle:
+    def fill(handle: h5py.File) -> None:
         handle.attrs.update({"format": FORMAT, "schema_version": SCHEMA_VERSION, "jdem_version": __version__})
         handle.attrs.update({name: getattr(setup, name) for name in _SCALAR_ATTRIBUTES})
         for name, attribute, units in _SETUP_DATASETS:
@@ -179,6 +172,9 @@ def _write(temporary: Path, setup: AveragingSetup, fields: ToroidalFields, names
         _create(handle, "grid/volume_m3", setup.volume_m3, "m^3")
         for name in names:
             _create(handle, f"fields/{name}", np.asarray(getattr(fields, name)), FIELD_UNITS[name])
+
+    write_hdf5_atomically(path, "the fields file", fill)
+    return path
 
 
 def _attribute(value: object) -> object:

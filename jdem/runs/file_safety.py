@@ -16,7 +16,10 @@ names the file and the OS error, including the failures h5py cannot raise
 (HDF5 writes cached chunks when a dataset or file is closed, and h5py reports
 an error there only as an "Exception ignored" traceback on stderr).
 `temporary_for(path)` yields the temporary name under which `path` is
-written and removes that temporary if the write fails.
+written and removes that temporary if the write fails. `require_space`
+stops a write before HDF5 meets a full disk; HDF5 cannot close a file whose
+writes failed (and may crash at exit), so after such a failure the command
+line ends its process without exit handlers (`hdf5_write_failed`).
 
 This module imports no JAX.
 """
@@ -155,17 +158,19 @@ def describe(error: BaseException) -> str:
 
 
 class _Failures:
-    """Exceptions h5py reports only through `sys.unraisablehook` / `sys.excepthook` while writing."""
+    """What h5py reports only through `sys.unraisablehook` / `sys.excepthook` while writing: kept as one-line
+    texts (`describe`), never as the exceptions, whose tracebacks would keep alive the HDF5 object that is
+    being released (HDF5 then crashes)."""
 
     def __init__(self) -> None:
-        self.errors: list[BaseException] = []
+        self.errors: list[str] = []
 
     def unraisable(self, report) -> None:  # noqa: ANN001
         if report.exc_value is not None:
-            self.errors.append(report.exc_value)
+            self.errors.append(describe(report.exc_value))
 
     def exception(self, kind, value, traceback) -> None:  # noqa: ANN001
-        self.errors.append(value)
+        self.errors.append(describe(value))
 
 
 @contextlib.contextmanager
@@ -177,6 +182,7 @@ def checked_writes(path: Path, what: str) -> Iterator[_Failures]:
     into the error inside the block (e.g. before a commit marker is written),
     and the end of the block does in any case.
     """
+    global _hdf5_failed
     failures = _Failures()
     previous = sys.unraisablehook, sys.excepthook
     sys.unraisablehook, sys.excepthook = failures.unraisable, failures.exception
@@ -188,25 +194,49 @@ def checked_writes(path: Path, what: str) -> Iterator[_Failures]:
     except SimulationError:  # a `FileWriteError` already (or a fault of the caller's)
         raise
     except (OSError, RuntimeError) as error:  # h5py raises both for HDF5's failed writes
-        raise FileWriteError(path, what, describe(failures.errors[0] if failures.errors else error)) from error
+        _hdf5_failed = True  # (also for a plain write: the process then ends without exit handlers, harmlessly)
+        raise FileWriteError(path, what, failures.errors[0] if failures.errors else describe(error)) from error
     except BaseException as error:
         if failures.errors:
-            raise FileWriteError(path, what, describe(failures.errors[0])) from error
+            _hdf5_failed = True
+            raise FileWriteError(path, what, failures.errors[0]) from error
         raise
     if failures.errors:
-        raise FileWriteError(path, what, describe(failures.errors[0]))
+        _hdf5_failed = True
+        raise FileWriteError(path, what, failures.errors[0])
+
+
+_hdf5_failed = False
+
+
+def hdf5_write_failed() -> bool:
+    """Whether a write inside HDF5 failed in this process (HDF5 may then crash in its exit handler)."""
+    return _hdf5_failed
+
+
+def require_space(path: Path, what: str, needed_bytes: int) -> None:
+    """Raise `FileWriteError` (ENOSPC) if the file system of `path` has less than `needed_bytes` free, so that
+    a full disk stops a write before HDF5 meets it."""
+    try:
+        stats = os.statvfs(Path(path).parent)
+    except OSError:
+        return
+    free = stats.f_bavail * stats.f_frsize
+    if free < needed_bytes:
+        problem = f"{describe(OSError(errno_codes.ENOSPC, ''))}: about {needed_bytes} bytes needed, {free} free"
+        raise FileWriteError(path, what, problem)
 
 
 def raise_collected(failures: _Failures, path: Path, what: str) -> None:
     """Raise `FileWriteError` if a write inside `checked_writes` has failed so far."""
     if failures.errors:
-        raise FileWriteError(path, what, describe(failures.errors[0]))
+        raise FileWriteError(path, what, failures.errors[0])
 
 
 @contextlib.contextmanager
 def temporary_for(path: Path) -> Iterator[Path]:
     """The temporary name of `path` (`path.tmp`); removed if the block fails."""
-    temporary = path.with_name(path.name + ".tmp")
+    temporary = Path(path).with_name(Path(path).name + ".tmp")
     try:
         yield temporary
     except BaseException:

@@ -30,8 +30,8 @@ F = the run's float type (float64 or float32, `[run] precision`).
 Only touching particle–particle pairs (δ > 0) are stored; wall contacts are
 not. Every dataset has a `units` attribute and the Fletcher-32 checksum filter.
 
-Writing: the file is created complete with snapshot 0 under a temporary name
-and renamed into place. Each further snapshot is appended by opening the file,
+Writing: the file is created complete with snapshot 0 (built in memory,
+`write_hdf5_atomically`) under a temporary name and renamed into place. Each further snapshot is appended by opening the file,
 resizing the datasets, flushing, then extending `/time` (the commit marker:
 `/time` gives T, longer datasets are the remains of an interrupted append) and
 flushing again, and closing. Appends run in HDF5's SWMR mode, so a process
@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import os
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
@@ -61,7 +62,7 @@ import h5py
 import numpy as np
 
 from jdem.errors import ConfigError
-from jdem.runs.file_safety import checked_writes, temporary_for
+from jdem.runs.file_safety import checked_writes, require_space, temporary_for
 
 if TYPE_CHECKING:  # the reader needs h5py and numpy only, not JAX
     from jdem.simulate.engine import ContactNetwork
@@ -243,11 +244,55 @@ def _append(handle: h5py.File, snapshot: Snapshot, flush: Callable[[], bool | No
     flush()
 
 
+def write_hdf5_atomically(path: Path, what: str, fill: Callable[[h5py.File], None], **options: object) -> None:
+    """Write the HDF5 file `path` that `fill(handle)` builds, atomically; raises `FileWriteError` (naming `what`).
+
+    The file is built in memory, then written to `path.tmp` with plain file writes, fsynced and renamed:
+    a full disk is then an ordinary `OSError` (HDF5 itself can crash flushing or closing a file after a
+    failed write), and the temporary is removed on failure.
+    """
+    path = Path(path)
+    with temporary_for(path) as temporary, checked_writes(path, what):
+        write_image(temporary, hdf5_image(fill, **options))
+        replace_atomically(temporary, path)
+
+
+def hdf5_image(fill: Callable[[h5py.File], None], **options: object) -> memoryview:
+    """The bytes of the HDF5 file that `fill(handle)` builds, built in memory (`h5py.File` `options`)."""
+    image = io.BytesIO()
+    with h5py.File(image, "w", **options) as handle:
+        fill(handle)
+    return image.getbuffer()
+
+
+def write_image(path: Path, data: memoryview) -> None:
+    """Write the bytes `data` to the file `path` (a new file); raises `OSError` on a failed write."""
+    with path.open("wb") as stream:
+        stream.write(data)
+
+
+def _checked_flush(handle: h5py.File, failures) -> Callable[[], bool]:  # noqa: ANN001
+    """A flush for `_append` that says whether every write so far succeeded (`checked_writes`' failures).
+
+    After a failed write it neither flushes nor lets `_append` go on (it returns False): HDF5 can crash
+    flushing a file after a failed write, and an exception raised inside an open SWMR file can crash its close.
+    """
+
+    def flush() -> bool:
+        if failures.errors:
+            return False
+        handle.flush()
+        return not failures.errors
+
+    return flush
+
+
 def create_run_file(path: Path, header: RunHeader, first: Snapshot) -> None:
     """Create the run file at `path` (atomically) with the header and snapshot 0."""
     count = header.radius_m.shape[0]
     float_type = header.radius_m.dtype
-    with temporary_for(path) as temporary, checked_writes(path, "the run file"), h5py.File(temporary, "w", libver=LIBVER) as handle:
+
+    def fill(handle: h5py.File) -> None:
         handle.attrs.update(header.attributes)
         particles = handle.create_group("particles")
         constants = (("radius", header.radius_m, "m"), ("mass", header.mass_kg, "kg"), ("fixed", header.fixed, "1"))
@@ -265,8 +310,15 @@ def create_run_file(path: Path, header: RunHeader, first: Snapshot) -> None:
         for name, _, units, row_shape, dtype in CONTACT_FIELDS:
             _create_series(contacts, name, row_shape, float_type if dtype is None else dtype, units, CONTACT_CHUNK_ROWS)
         _append(handle, first, handle.flush)
-        handle.close()
-        replace_atomically(temporary, path)
+
+    write_hdf5_atomically(path, "the run file", fill, libver=LIBVER)
+
+
+def _snapshot_bytes(snapshot: Snapshot) -> int:
+    """Room an append needs on disk (bytes): the snapshot's arrays twice (chunks, checksums, metadata) + 64 KiB."""
+    arrays = [snapshot.position_m, snapshot.velocity_m_per_s, snapshot.angular_velocity_rad_per_s]
+    arrays += [getattr(snapshot.contacts, attribute) for _, attribute, *_ in CONTACT_FIELDS]
+    return 2 * sum(np.asarray(array).nbytes for array in arrays) + 65536
 
 
 def append_snapshot(path: Path, snapshot: Snapshot) -> None:
@@ -275,16 +327,12 @@ def append_snapshot(path: Path, snapshot: Snapshot) -> None:
     Raises `FileWriteError` at the first failed write; the snapshot's data are then flushed (or failed)
     before the commit marker is extended, so the file keeps its committed snapshots only.
     """
+    require_space(path, "a snapshot to the run file", _snapshot_bytes(snapshot))
     with checked_writes(path, "a snapshot to the run file") as failures:
         with h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
             handle.swmr_mode = True
 
-            def flush() -> bool:
-                # no exception inside the open file: HDF5 may crash closing a SWMR file after a failed write
-                handle.flush()
-                return not failures.errors
-
-            _append(handle, snapshot, flush)
+            _append(handle, snapshot, _checked_flush(handle, failures))
 
 
 def open_h5(path: Path) -> tuple[h5py.File, bool]:
