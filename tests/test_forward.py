@@ -241,7 +241,8 @@ def test_an_overflowing_window_is_reported_then_grown_and_redone(pipeline: Pipel
     roomy_system, roomy = run_window(restart.system, spec, pipeline.kernel, restart.state, restart.law, restart.particles)
     assert roomy_system.contact_list == restart.system.contact_list  # the roomy one did not need to grow
     tight = dataclasses.replace(restart.system, contact_list=dataclasses.replace(restart.system.contact_list, cell_capacity=1))
-    reported = jax.jit(make_window_map(tight, spec, pipeline.kernel))(restart.state, restart.law, restart.particles)
+    # the cached map that run_window below uses too (one compilation for the tight system)
+    reported = jitted_window_map(tight, spec, pipeline.kernel)(restart.state, restart.law, restart.particles)
     assert bool(reported.overflow) and int(reported.needed_per_cell) > 1
     grown_system, grown = run_window(tight, spec, pipeline.kernel, restart.state, restart.law, restart.particles)
     assert not bool(grown.overflow)
