@@ -53,7 +53,6 @@ import argparse
 import dataclasses
 import json
 import math
-import resource
 import statistics
 import sys
 import time
@@ -69,7 +68,7 @@ from jdem.simulate.batch import BatchChunk, batch_chunk, initialize_batch, run_b
 from jdem.simulate.engine import SimulationState, System, compiled_chunk, run_chunk
 from jdem.simulate.particles import Particles
 
-from benchmarks.prepared import PAPER_RATIOS, load_average, settled
+from benchmarks.prepared import PAPER_RATIOS, load_average, memory_MiB, peak_rss_MiB, settled
 
 
 def naive_batch_chunk(
@@ -125,18 +124,6 @@ def summarize_comparison(comparisons: list[dict]) -> dict:
     summary["members_same_touched_pairs"] = sum(bool(c["history_same_pairs"]) for c in comparisons)
     summary["members"] = len(comparisons)
     return summary
-
-
-def memory_MiB(compiled) -> float:
-    stats = compiled.memory_analysis()
-    if stats is None:
-        return math.nan
-    total = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
-    return total / 2**20
-
-
-def peak_rss_MiB() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 # --------------------------------------------------------------------------- the benchmark

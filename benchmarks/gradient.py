@@ -3,7 +3,7 @@
 From a pre-sheared ring-cell state (`--checkpoint`, a run's ``*.checkpoint.h5``, loaded with
 `jdem.runs.restart.load_restart`), for each window length W (`--windows`) the window map
 `make_window_map(system, WindowSpec(W, ...), kernel)` is run with the contact law's adhesive
-stiffness kc and sliding friction μ replaced by parameters p = (kc, μ) (`jdem.pytree.replace`), and
+stiffness kc and sliding friction μ replaced by parameters p = (kc, μ) (`ContactLaw.with_adhesion_and_friction`), and
 the scalar differentiated is the window's Eq. 5 friction μ*(p) (`result.fit.friction`, the
 closed-form weighted fit at p_f over the bins with γ̇ ≥ γ̇_c; the selection of bins is held fixed
 inside a window, as in `jdem.analysis.locus.locus_bins`).
@@ -65,7 +65,6 @@ import concurrent.futures
 import json
 import math
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -81,12 +80,11 @@ import jax.numpy as jnp
 from jdem.analysis.coarse_graining import CellBounds, Kernel, ToroidalGrid
 from jdem.analysis.locus import LocusBins, fit_parabolic_locus_weighted, scaled_min_strain_rate_per_s
 from jdem.forward import WindowSpec, make_window_map
-from jdem.pytree import replace
 from jdem.runs.restart import Restart, load_restart
 from jdem.scenarios.ring_cell import geometry_of
 from jdem.simulate.engine import with_capacity
 
-from benchmarks.prepared import load_average
+from benchmarks.prepared import load_average, memory_MiB, peak_rss_MiB
 
 PARAMETERS = ("kc", "mu")
 
@@ -114,31 +112,9 @@ def averaging_setup(restart: Restart) -> tuple[ToroidalGrid, Kernel, CellBounds,
     return grid, Kernel.gaussian(size), CellBounds(inner, outer, 0.0), description
 
 
-def law_of(restart: Restart, p):
-    """The restart's law with kc = p[0] (N/m) and μ = p[1]."""
-    law = restart.law
-    return replace(
-        law,
-        adhesion=replace(law.adhesion, adhesive_stiffness_N_per_m=p[0]),
-        tangential=replace(law.tangential, friction_coefficient=p[1]),
-    )
-
-
 def start_parameters(restart: Restart) -> np.ndarray:
     law = restart.law
     return np.array([float(law.adhesion.adhesive_stiffness_N_per_m), float(law.tangential.friction_coefficient)])
-
-
-def memory_MiB(compiled) -> float:
-    stats = compiled.memory_analysis()
-    if stats is None:
-        return math.nan
-    total = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
-    return total / 2**20
-
-
-def peak_rss_MiB() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def timed(function, *arguments):
@@ -171,7 +147,7 @@ def worker(args: argparse.Namespace, steps: int, single_segment: bool, run_it: b
         window = make_window_map(system, spec, kernel)
 
         def outputs(p):
-            result = window(state, law_of(restart, p), particles)
+            result = window(state, restart.law.with_adhesion_and_friction(p[0], p[1]), particles)
             flags = jnp.stack([result.overflow, result.nonfinite])
             return result.fit.friction, (result.locus, flags, result.needed_pairs, result.needed_per_cell)
 

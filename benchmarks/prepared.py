@@ -15,7 +15,9 @@ Also: the load average (`stack`/`unstack` for batches of pytrees are `jdem.simul
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
+import resource
 import sys
 
 import numpy as np
@@ -86,3 +88,16 @@ def load_average() -> str:
     one, five, fifteen = os.getloadavg()
     return f"{one:.2f} {five:.2f} {fifteen:.2f}"
 
+
+def memory_MiB(compiled) -> float:
+    """XLA's buffers of a compiled function (arguments + outputs + temporaries − aliased), MiB; NaN if unknown."""
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return math.nan
+    total = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
+    return total / 2**20
+
+
+def peak_rss_MiB() -> float:
+    """The process's peak resident set size so far (MiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

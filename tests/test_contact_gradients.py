@@ -126,3 +126,15 @@ def test_gradient_of_the_force_inside_a_contact_matches_finite_differences() -> 
         offset[axis] = step
         finite_difference = (float(response(separation + offset)) - float(response(separation - offset))) / (2.0 * step)
         assert gradient[axis] == pytest.approx(finite_difference, rel=1e-5, abs=1e-9 * np.max(np.abs(gradient)))
+
+
+def test_with_adhesion_and_friction_replaces_only_kc_and_mu():
+    from jdem.contact.law import luding_law
+
+    law = luding_law(adhesive_over_elastic=0.2, friction_coefficient=0.01)
+    changed = law.with_adhesion_and_friction(123.0, 0.4)
+    assert float(changed.adhesion.adhesive_stiffness_N_per_m) == 123.0
+    assert float(changed.tangential.friction_coefficient) == 0.4
+    assert changed.spring == law.spring and changed.dashpot == law.dashpot
+    assert changed.tangential.stiffness_N_per_m == law.tangential.stiffness_N_per_m
+    assert changed.coulomb_reference == law.coulomb_reference

@@ -104,12 +104,7 @@ def _spec(pipeline: Pipeline, steps: int, steps_per_frame: int, **options) -> Wi
 
 def _law(restart: Restart, parameters: jax.Array):
     """The restart's law with kc (N/m) and μ from `parameters` = (kc, μ)."""
-    law = restart.law
-    return replace(
-        law,
-        adhesion=replace(law.adhesion, adhesive_stiffness_N_per_m=parameters[0]),
-        tangential=replace(law.tangential, friction_coefficient=parameters[1]),
-    )
+    return restart.law.with_adhesion_and_friction(parameters[0], parameters[1])
 
 
 def _parameters(restart: Restart) -> jax.Array:

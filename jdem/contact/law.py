@@ -22,7 +22,7 @@ from jdem.contact.adhesion import LinearAdhesion
 from jdem.contact.history import ContactHistory, ContactKinematics, NormalBranch
 from jdem.contact.normal import HystereticSpring, LinearSpring, NormalDashpot
 from jdem.contact.tangential import TangentialSpring
-from jdem.pytree import pytree_dataclass, static_field
+from jdem.pytree import pytree_dataclass, replace, static_field
 
 CoulombReference = Literal["repulsive_part", "absolute_normal"]
 COULOMB_REFERENCES: tuple[str, ...] = ("repulsive_part", "absolute_normal")
@@ -75,6 +75,16 @@ class ContactLaw:
                 f"coulomb_reference = {self.coulomb_reference!r} is not allowed; "
                 f"allowed values: {', '.join(COULOMB_REFERENCES)}"
             )
+
+    def with_adhesion_and_friction(
+        self, adhesive_stiffness_N_per_m: Array | float, friction_coefficient: Array | float
+    ) -> "ContactLaw":
+        """This law with kc (N/m) and the contact friction μ replaced, e.g. by traced values (gradients, sweeps)."""
+        return replace(
+            self,
+            adhesion=replace(self.adhesion, adhesive_stiffness_N_per_m=adhesive_stiffness_N_per_m),
+            tangential=replace(self.tangential, friction_coefficient=friction_coefficient),
+        )
 
     def evaluate(
         self, kinematics: ContactKinematics, history: ContactHistory, time_step_s: Array | float
