@@ -194,6 +194,9 @@ def make_window_map(
     segments = spec.steps // spec.segment_steps
 
     def window(state: SimulationState, law: ContactLaw, particles: Particles) -> WindowResult:
+        # the network a step gives (its shapes), zero: the inner scan's initial carry and the sums' template
+        empty_network = _zeros_like(jax.eval_shape(step, state, law, particles)[1][0])
+
         def advance_frame(carry: _Carry, _) -> tuple[_Carry, None]:
             def advance_step(inner, _):
                 state, nonfinite, moving, resting, _ = inner
@@ -208,8 +211,6 @@ def make_window_map(
                 )
                 return inner, None
 
-            network_shape = jax.eval_shape(step, carry.state, law, particles)[1][0]
-            empty_network = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), network_shape)
             inner = (carry.state, carry.nonfinite, carry.moving_torque_sum_Nm, carry.resting_torque_sum_Nm, empty_network)
             (state, nonfinite, moving, resting, network), _ = jax.lax.scan(
                 advance_step, inner, None, length=spec.steps_per_frame
@@ -222,10 +223,9 @@ def make_window_map(
             return jax.lax.scan(advance_frame, carry, None, length=frames_per_segment)
 
         dtype = state.motion.position_m.dtype
-        sums_shape = jax.eval_shape(
-            lambda s: frame_sums(frame_of(s, _network_like(s)), particles, spec.grid, kernel, system.space), state
+        zero_sums = _zeros_like(
+            jax.eval_shape(lambda s: frame_sums(frame_of(s, empty_network), particles, spec.grid, kernel, system.space), state)
         )
-        zero_sums = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), sums_shape)
         zero = jnp.zeros((), dtype)
         carry = _Carry(state, zero_sums, jnp.zeros((), bool), zero, zero)
         carry, _ = jax.lax.scan(advance_segment, carry, None, length=segments)
@@ -251,18 +251,9 @@ def make_window_map(
     return window
 
 
-def _network_like(state: SimulationState) -> ContactNetwork:
-    """A network of the shapes the state's contact list gives (for shape evaluation only)."""
-    capacity = state.contacts.pairs.shape[0]
-    dtype = state.motion.position_m.dtype
-    return ContactNetwork(
-        pairs=state.contacts.pairs,
-        overlap_m=jnp.zeros((capacity,), dtype),
-        normal_force_N=jnp.zeros((capacity,), dtype),
-        tangential_force_N=jnp.zeros((capacity, 3), dtype),
-        branch=jnp.zeros((capacity,), jnp.int8),
-        max_overlap_m=jnp.zeros((capacity,), dtype),
-    )
+def _zeros_like(shapes):
+    """Zero arrays of the shapes and dtypes of a pytree of `jax.ShapeDtypeStruct`s."""
+    return jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), shapes)
 
 
 def run_window(
