@@ -77,9 +77,9 @@ import jdem  # noqa: F401  (enables float64)
 import jax
 import jax.numpy as jnp
 
-from jdem.analysis.coarse_graining import CellBounds, Kernel, ToroidalGrid
-from jdem.analysis.locus import LocusBins, fit_parabolic_locus_weighted, scaled_min_strain_rate_per_s
-from jdem.forward import WindowSpec, make_window_map
+from jdem.analysis.coarse_graining import Kernel
+from jdem.analysis.locus import LocusBins, fit_parabolic_locus_weighted
+from jdem.forward import WindowSpec, make_window_map, ring_window_spec
 from jdem.runs.restart import Restart, load_restart
 from jdem.scenarios.ring_cell import geometry_of
 from jdem.simulate.engine import with_capacity
@@ -92,24 +92,18 @@ PARAMETERS = ("kc", "mu")
 # --------------------------------------------------------------------------- setup
 
 
-def averaging_setup(restart: Restart) -> tuple[ToroidalGrid, Kernel, CellBounds, dict]:
-    """`jdem fields`' default grid, kernel and walls for the start state (module doc), and a description."""
+def averaging_setup(restart: Restart, steps: int, steps_per_frame: int, **window: object) -> tuple[WindowSpec, Kernel, dict]:
+    """`jdem fields`' default window of the start state (`jdem.forward.ring_window_spec`), and a description."""
     config = restart.config
-    geometry = geometry_of(config.ring, wall_height_m=0.0)
-    size = config.particles.mean_radius_m
-    inner, outer = geometry.inner_radius_m, geometry.outer_radius_m
-    free = ~np.asarray(restart.particles.fixed)
-    position = np.asarray(restart.state.motion.position_m)
-    top = float(np.max(position[free, 2] + np.asarray(restart.particles.radius_m)[free]))
-    height_bins = math.ceil(top / size)
-    radial_bins = max(1, round((outer - inner) / size))
-    grid = ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size), radial_bins, height_bins)
+    spec, kernel = ring_window_spec(config, restart.state, restart.particles, steps, steps_per_frame, **window)
+    grid, geometry = spec.grid, geometry_of(config.ring, wall_height_m=0.0)
     description = {
-        "bin_size_m": size, "radial_bins": radial_bins, "height_bins": height_bins, "top_m": top,
-        "inner_radius_m": inner, "split_radius_m": geometry.split_radius_m, "outer_radius_m": outer,
+        "bin_size_m": config.particles.mean_radius_m, "radial_bins": grid.radial_bins, "height_bins": grid.height_bins,
+        "grid_top_m": grid.height_range_m[1], "inner_radius_m": geometry.inner_radius_m,
+        "split_radius_m": geometry.split_radius_m, "outer_radius_m": geometry.outer_radius_m,
         "rotation_frequency_per_s": config.ring.rotation_frequency_per_s,
     }
-    return grid, Kernel.gaussian(size), CellBounds(inner, outer, 0.0), description
+    return spec, kernel, description
 
 
 def start_parameters(restart: Restart) -> np.ndarray:
@@ -129,15 +123,11 @@ def timed(function, *arguments):
 def worker(args: argparse.Namespace, steps: int, single_segment: bool, run_it: bool) -> dict:
     """One W in this process: the checkpointed forward, gradient and FD, or the single-segment gradient."""
     restart = load_restart(args.checkpoint)
-    grid, kernel, bounds, _ = averaging_setup(restart)
-    rate = args.min_strain_rate
-    if rate is None:
-        geometry = geometry_of(restart.config.ring, wall_height_m=0.0)
-        rate = scaled_min_strain_rate_per_s(restart.config.ring.rotation_frequency_per_s, geometry.split_radius_m)
-    spec = WindowSpec(
-        steps=steps, steps_per_frame=args.steps_per_frame, grid=grid, bounds=bounds, min_strain_rate_per_s=rate,
+    spec, kernel, _ = averaging_setup(
+        restart, steps, args.steps_per_frame, min_strain_rate_per_s=args.min_strain_rate,
         steps_per_checkpoint=steps if single_segment else args.steps_per_checkpoint,
     )
+    rate = spec.min_strain_rate_per_s
     p0 = jnp.asarray(start_parameters(restart))
     system, state, particles = restart.system, restart.state, restart.particles
     row: dict = {"steps": steps, "single_segment": single_segment, "segment_steps": spec.segment_steps,
@@ -350,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     restart = load_restart(args.checkpoint)
-    grid, _, _, description = averaging_setup(restart)
+    _, _, description = averaging_setup(restart, args.steps_per_frame, args.steps_per_frame)
     free = int(np.sum(~np.asarray(restart.particles.fixed)))
     cell = {
         "checkpoint": str(args.checkpoint), "time_s": float(restart.state.time_s),

@@ -282,3 +282,24 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS) -> Targe
         shear_column=shear_column,
         sd_column=sd_column,
     )
+
+
+def binned(target: Target, bin_count: int) -> Target:
+    """The target averaged in `bin_count` pressure bins of (nearly) equal point counts, sorted by pressure.
+
+    A target of many scattered points (the CSV of `jdem locus`, one row per coarse-graining bin)
+    gives a jagged interpolant whose slope is noise; its bin means are a smooth locus. Each bin's
+    pressure and |τ| are the means of its points; a standard deviation, where the target has them,
+    becomes that of the bin's mean (√Σ sd² / n). The step is recorded in `Target.scalings`.
+    """
+    if not (isinstance(bin_count, int) and 1 <= bin_count <= target.count):
+        raise ConfigError("target bins", bin_count, f"an integer from 1 to the target's {target.count} points")
+    order = np.argsort(target.pressure_Pa, kind="stable")
+    groups = np.array_split(order, bin_count)
+    pressure = np.array([target.pressure_Pa[group].mean() for group in groups])
+    shear = np.array([np.abs(target.shear_stress_Pa[group]).mean() for group in groups])
+    sd = None
+    if target.shear_stress_sd_Pa is not None:
+        sd = np.array([np.sqrt(np.sum(target.shear_stress_sd_Pa[group] ** 2)) / group.size for group in groups])
+    step = f"averaged {target.count} points into {bin_count} pressure bins of equal counts (means of p and |τ|)"
+    return dataclasses.replace(target, pressure_Pa=pressure, shear_stress_Pa=shear, shear_stress_sd_Pa=sd, scalings=(*target.scalings, step))

@@ -35,10 +35,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from typing import Callable, TypeVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from jdem.analysis.coarse_graining import (
@@ -52,10 +53,18 @@ from jdem.analysis.coarse_graining import (
     fields_from_sums,
     frame_sums,
 )
-from jdem.analysis.locus import PAPER_PRESSURE_SCALE_PA, LocusBins, WeightedLocusFit, fit_parabolic_locus_weighted, locus_bins
+from jdem.analysis.locus import (
+    PAPER_PRESSURE_SCALE_PA,
+    LocusBins,
+    WeightedLocusFit,
+    fit_parabolic_locus_weighted,
+    locus_bins,
+    scaled_min_strain_rate_per_s,
+)
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError
 from jdem.pytree import pytree_dataclass
+from jdem.scenarios.ring_cell import RingRunConfig, geometry_of
 from jdem.simulate.engine import (
     ContactNetwork,
     SimulationState,
@@ -264,22 +273,46 @@ def run_window(
     Returns the (possibly grown) system and the result. The window function is jitted once per system
     (a growth recompiles). Raises `jdem.errors.SimulationError` if the window became non-finite.
     """
+    return redo_until_fits(
+        system, state, particles, lambda grown, start: jitted_window_map(grown, spec, kernel)(start, law, particles),
+        lambda result: result, spec.steps,
+    )
+
+
+Evaluation = TypeVar("Evaluation")
+
+
+def redo_until_fits(
+    system: System,
+    state: SimulationState,
+    particles: Particles,
+    evaluate: Callable[[System, SimulationState], Evaluation],
+    window_of: Callable[[Evaluation], WindowResult],
+    steps: int,
+) -> tuple[System, Evaluation]:
+    """`evaluate(system, state)` (a window, or a window with derivatives), redone with grown capacities until
+    its window (`window_of(evaluation)`) did not overflow: the engine's one growth rule
+    (`jdem.simulate.engine.grow_until_fits`), the history re-keyed from the intact start state.
+
+    Returns the (possibly grown) system and the evaluation. Raises `jdem.errors.SimulationError` if the
+    window became non-finite (`steps`: its length, for the message).
+    """
     start = state
 
     def rebuilt_at_start(grown: System) -> SimulationState:  # the history re-keyed from the intact start state
         return with_capacity(grown, start, particles, grown.contact_list)[1]
 
     while True:
-        result = jitted_window_map(system, spec, kernel)(state, law, particles)
+        evaluation = evaluate(system, state)
+        result = window_of(evaluation)
         if not overflowed(result):
             break
         system, state = grow_until_fits(system, rebuilt_at_start, needs=result)
     if bool(result.nonfinite):
         raise SimulationError(
-            f"a position or force became NaN/Inf in the window from t = {float(state.time_s):.6g} s "
-            f"({spec.steps} steps)"
+            f"a position or force became NaN/Inf in the window from t = {float(state.time_s):.6g} s ({steps} steps)"
         )
-    return system, result
+    return system, evaluation
 
 
 _WINDOW_CACHE: dict = {}
@@ -292,3 +325,36 @@ def jitted_window_map(system: System, spec: WindowSpec, kernel: Kernel) -> Calla
     if key not in _WINDOW_CACHE:
         _WINDOW_CACHE[key] = jax.jit(make_window_map(system, spec, kernel))
     return _WINDOW_CACHE[key]
+
+
+def ring_window_spec(
+    config: RingRunConfig,
+    state: SimulationState,
+    particles: Particles,
+    steps: int,
+    steps_per_frame: int,
+    min_strain_rate_per_s: float | None = None,
+    steps_per_checkpoint: int | None = None,
+) -> tuple[WindowSpec, Kernel]:
+    """The window of a ring cell averaged as `jdem fields` does by default, and its kernel.
+
+    Bins of the mean radius a0 in r over Ri..Ro (round((Ro − Ri)/a0) of them) and in z from 0 up to
+    the highest free-particle top of `state` (rounded up to whole bins); a Gaussian kernel of width
+    a0; the analytic walls (Ri, Ro, floor) for the wall correction; γ̇_c scaled from the paper's
+    0.08 1/s by the wall speed at the split (`scaled_min_strain_rate_per_s`) unless given (1/s).
+    """
+    geometry = geometry_of(config.ring, wall_height_m=0.0)
+    size = config.particles.mean_radius_m
+    inner, outer = geometry.inner_radius_m, geometry.outer_radius_m
+    free = ~np.asarray(particles.fixed)
+    top = float(np.max(np.asarray(state.motion.position_m)[free, 2] + np.asarray(particles.radius_m)[free]))
+    height_bins = math.ceil(top / size)
+    radial_bins = max(1, round((outer - inner) / size))
+    grid = ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size), radial_bins, height_bins)
+    if min_strain_rate_per_s is None:
+        min_strain_rate_per_s = scaled_min_strain_rate_per_s(config.ring.rotation_frequency_per_s, geometry.split_radius_m)
+    spec = WindowSpec(
+        steps=steps, steps_per_frame=steps_per_frame, grid=grid, bounds=CellBounds(inner, outer, 0.0),
+        min_strain_rate_per_s=min_strain_rate_per_s, steps_per_checkpoint=steps_per_checkpoint,
+    )
+    return spec, Kernel.gaussian(size)

@@ -1,0 +1,468 @@
+"""The calibration loop: damped Gauss–Newton steps in (log kc/k2, logit μ) through windows of the forward map.
+
+One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
+
+1. `relaxation_windows` windows of W steps run forward only (`jdem.forward`), so that the packing,
+   which carries the previous parameters' structure, relaxes towards the current ones (each
+   window continues the state of the last: the simulation never restarts);
+2. `measured_windows` windows of W steps, each giving the per-bin residual vector
+   r (B,) of its locus against the target (`calibration.objective.residuals`) and its Jacobian
+   J = ∂r/∂z (B, P) for the P free parameters, by **forward-mode** differentiation
+   (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
+   no checkpointing is needed and memory is that of a forward window; measured 2.3× the cost of a
+   forward window for P = 2 on the calibration cell, against 6–9× for the reverse-mode gradient
+   of one scalar, docs/calibration.md);
+3. the windows' normal equations are summed, A = Σ JᵀJ and g = Σ Jᵀr (one least-squares problem
+   over all their bins), and the optax transformation `gauss_newton(damping)` turns g into the
+   Levenberg–Marquardt step δ = −(A + λ diag A)⁻¹ g, chained with `optax.clip_by_global_norm`
+   (`max_step`, in z) and `optax.scale(learning_rate)`; z ← z + δ.
+
+**Why Gauss–Newton and not a gradient step.** The misfit is a sum of squares over bins whose
+Jacobian the forward-mode pass gives whole: A is the curvature of the misfit without any
+second derivative, so each step is scaled per parameter and the kc–μ coupling (a steeper locus
+with less cohesion fits almost as well) is undone by A⁻¹ instead of zig-zagging along the
+valley. A is also what the uncertainty needs. The short window's Jacobian is the instantaneous
+response of the stresses (the contact forces at the current packing); the steady-state response
+also carries the packing's slower change, so the step is a preconditioned fixed-point iteration,
+not Newton's method: its fixed point, where the relaxed state's locus matches the target, is
+the answer regardless of that difference, and the damping and clipping keep it stable.
+
+**Stopping rule.** Each iteration has a standard error se_k of z from its own windows
+(σ² A⁻¹, σ² = Σr² / (bins − P) where the target has no standard deviations, else 1). An
+iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parameter: the step is
+inside the noise. The loop stops after `patience` quiet iterations in a row, or at
+`max_iterations` (then the result is flagged not converged).
+
+**Estimate and uncertainty.** Each iteration's undamped-to-the-optimum estimate is
+ẑ_k = z_k + δ_k (before clipping). The result is the mean of ẑ over the last `patience`
+iterations; its standard error per parameter is the larger of (a) the Gauss–Newton error of the
+pooled windows, σ² (Σ A)⁻¹, which treats bins as independent (they are not: the kernel spreads a
+particle over neighbouring bins and frames within a window are correlated, so it is a lower
+bound), and (b) the spread of the ẑ_k, sd/√K. Both are mapped to kc/k2 and μ by the delta method
+(dkc = kc dz₀, dμ = μ(1 − μ) dz₁); the kc–μ correlation is that of (a).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import Array
+
+from jdem.analysis.coarse_graining import Kernel
+from jdem.contact.law import ContactLaw
+from jdem.errors import ConfigError
+from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits
+from jdem.simulate.engine import SimulationState, System
+from jdem.simulate.particles import Particles
+
+from calibration.objective import from_unconstrained, locus_misfit, residuals, to_unconstrained
+from calibration.settings import PARAMETERS, CalibrationSettings
+from calibration.targets import Target
+
+# --------------------------------------------------------------------------- the optax step
+
+
+class GaussNewtonState(NamedTuple):
+    """`gauss_newton` keeps nothing between steps."""
+
+
+def gauss_newton(damping: float) -> optax.GradientTransformationExtraArgs:
+    """The Levenberg–Marquardt step as an optax transformation: the gradient g = Jᵀr becomes
+    δ = −(A + λ diag A + ε I)⁻¹ g, with the Gauss–Newton matrix A = JᵀJ passed as the extra
+    argument `curvature` (P, P) of `update` (ε = 1e-12 tr A keeps a singular A solvable)."""
+
+    def init(params: Array) -> GaussNewtonState:
+        del params
+        return GaussNewtonState()
+
+    def update(gradient: Array, state: GaussNewtonState, params: Array | None = None, *, curvature: Array, **extra: object):
+        del params, extra
+        diagonal = jnp.diag(jnp.diag(curvature))
+        regular = 1e-12 * jnp.trace(curvature) * jnp.eye(curvature.shape[0])
+        return -jnp.linalg.solve(curvature + damping * diagonal + regular, gradient), state
+
+    return optax.GradientTransformationExtraArgs(init, update)
+
+
+def make_optimizer(settings: CalibrationSettings) -> optax.GradientTransformationExtraArgs:
+    """gauss_newton(λ), then clip to `max_step`, then scale by `learning_rate`."""
+    return optax.chain(
+        gauss_newton(settings.damping),
+        optax.clip_by_global_norm(settings.max_step),
+        optax.scale(settings.learning_rate),
+    )
+
+
+# --------------------------------------------------------------------------- the compiled windows
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What a calibration holds fixed: the cell, the averaging, the target and the law's other constants.
+
+    Attributes:
+        spec, kernel: the window and its kernel (`jdem.forward.ring_window_spec`).
+        target: the target in the model's units (Pa).
+        scale_Pa: σ_b for a target without standard deviations (Pa).
+        law: the contact law whose kc and μ are replaced (its k2 converts kc/k2 to kc).
+        particles: the cell's particles (N,).
+        settings: the loop's settings.
+    """
+
+    spec: WindowSpec
+    kernel: Kernel
+    target: Target
+    scale_Pa: float | None
+    law: ContactLaw
+    particles: Particles
+    settings: CalibrationSettings
+
+    @property
+    def elastic_stiffness_N_per_m(self) -> float:
+        """k2 (N/m)."""
+        return float(self.law.spring.elastic_stiffness_N_per_m)
+
+    def law_at(self, z: Array) -> ContactLaw:
+        """The contact law at z (2,): kc = k2 exp z₀, μ = sigmoid z₁."""
+        kc_over_k2, mu = from_unconstrained(z)
+        return self.law.with_adhesion_and_friction(kc_over_k2 * self.elastic_stiffness_N_per_m, mu)
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class Measured:
+    """A measured window: residuals r (B,), their Jacobian J (B, P) in the free z, the usable bins () and the result."""
+
+    jacobian: Array
+    residuals: Array
+    bins: Array
+    result: WindowResult
+
+    def tree_flatten(self):
+        return (self.jacobian, self.residuals, self.bins, self.result), None
+
+    @classmethod
+    def tree_unflatten(cls, _, children):
+        return cls(*children)
+
+
+@dataclasses.dataclass(frozen=True)
+class CompiledWindows:
+    """The two window functions for one system, compiled ahead of time (`compile_s`: their compile time, s)."""
+
+    forward: Callable[[SimulationState, Array, Particles], WindowResult]
+    measured: Callable[[SimulationState, Array, Particles], Measured]
+    compile_s: float
+
+
+def compile_windows(problem: Problem, system: System, state: SimulationState, z: Array) -> CompiledWindows:
+    """`forward(state, z, particles)` and `measured(state, z, particles)` (module doc) for `system`'s capacities."""
+    window = make_window_map(system, problem.spec, problem.kernel)
+    free = jnp.asarray(problem.settings.free_index)
+
+    def forward(state: SimulationState, z: Array, particles: Particles) -> WindowResult:
+        return window(state, problem.law_at(z), particles)
+
+    def measured(state: SimulationState, z: Array, particles: Particles) -> Measured:
+        def residual_of(z_free: Array):
+            result = window(state, problem.law_at(z.at[free].set(z_free)), particles)
+            vector = residuals(result.locus, problem.target, problem.scale_Pa)
+            return vector, (vector, result)
+
+        jacobian, (vector, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
+        _, bins = locus_misfit(result.locus, problem.target, problem.scale_Pa)
+        return Measured(jacobian, vector, bins, result)
+
+    started = time.perf_counter()
+    arguments = (state, jnp.asarray(z), problem.particles)
+    compiled_forward = jax.jit(forward).lower(*arguments).compile()
+    compiled_measured = jax.jit(measured).lower(*arguments).compile()
+    return CompiledWindows(compiled_forward, compiled_measured, time.perf_counter() - started)
+
+
+# --------------------------------------------------------------------------- one iteration
+
+
+@dataclasses.dataclass(frozen=True)
+class IterationRecord:
+    """One iteration (a row of history.csv).
+
+    Attributes:
+        iteration: 1, 2, ...
+        kc_over_k2, mu: the parameters the iteration ran at.
+        loss: Σ r² / bins over its measured windows (the misfit of `calibration.objective.locus_misfit`).
+        chi_squared: Σ r² over its measured windows.
+        bins: usable bins summed over its measured windows.
+        curvature_z: A = Σ JᵀJ of its measured windows, (P, P) flattened row by row.
+        estimate_kc_over_k2, estimate_mu: the parameters at ẑ = z + δ (module doc).
+        step_z, standard_error_z: δ and se of the free parameters in z (lists, in `free_parameters` order).
+        quiet: whether |δ| <= tolerance × se for every free parameter.
+        friction, cohesion_Pa: μ* and c2 of Eq. 5 at p_f, means over the measured windows' fits.
+        time_s: the simulated time at the iteration's end (s).
+        particle_steps: particle-steps it ran (all windows).
+        forward_equivalent_steps: its cost in forward steps (measured windows weighted by their measured
+            cost against a forward window).
+        wall_s: its wall time (s), compilation excluded.
+    """
+
+    iteration: int
+    kc_over_k2: float
+    mu: float
+    loss: float
+    chi_squared: float
+    bins: float
+    curvature_z: tuple[float, ...]
+    estimate_kc_over_k2: float
+    estimate_mu: float
+    step_z: tuple[float, ...]
+    standard_error_z: tuple[float, ...]
+    quiet: bool
+    friction: float
+    cohesion_Pa: float
+    time_s: float
+    particle_steps: int
+    forward_equivalent_steps: float
+    wall_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Progress:
+    """Where a calibration stands between iterations (what its checkpoint holds).
+
+    Attributes:
+        z: (2,) the current parameters in z (numpy float64).
+        system: the cell's system (its contact-list capacities may have grown).
+        state: the simulation state to continue from.
+        optimizer_state: the optax state.
+        history: the iterations so far.
+        last_locus: (pressure_Pa, shear_stress_Pa), the locus bins (weight 1) of the last iteration's
+            measured windows, all windows' bins together (Pa; empty before the first iteration).
+    """
+
+    z: np.ndarray
+    system: System
+    state: SimulationState
+    optimizer_state: optax.OptState
+    history: tuple[IterationRecord, ...]
+    last_locus: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+
+    @property
+    def iteration(self) -> int:
+        return len(self.history)
+
+    @property
+    def quiet_run(self) -> int:
+        """Quiet iterations in a row at the end of the history."""
+        count = 0
+        for record in reversed(self.history):
+            if not record.quiet:
+                break
+            count += 1
+        return count
+
+
+@dataclasses.dataclass
+class _Sums:
+    curvature: np.ndarray
+    gradient: np.ndarray
+    chi_squared: float = 0.0
+    bins: float = 0.0
+    friction: list = dataclasses.field(default_factory=list)
+    cohesion: list = dataclasses.field(default_factory=list)
+    pressure: list = dataclasses.field(default_factory=list)
+    shear: list = dataclasses.field(default_factory=list)
+
+    def add(self, measured: Measured) -> None:
+        jacobian = np.asarray(measured.jacobian, dtype=np.float64)
+        vector = np.asarray(measured.residuals, dtype=np.float64)
+        self.curvature += jacobian.T @ jacobian
+        self.gradient += jacobian.T @ vector
+        self.chi_squared += float(vector @ vector)
+        self.bins += float(measured.bins)
+        self.friction.append(float(measured.result.fit.friction))
+        self.cohesion.append(float(measured.result.fit.cohesion_Pa))
+        locus = measured.result.locus
+        on_locus = np.asarray(locus.weight) > 0.0
+        self.pressure.append(np.asarray(locus.pressure_Pa)[on_locus])
+        self.shear.append(np.asarray(locus.shear_stress_Pa)[on_locus])
+
+
+def residual_variance(chi_squared: float, bins: float, parameters: int, has_sd: bool) -> float:
+    """σ² of the Gauss–Newton covariance σ² A⁻¹: 1 with measured standard deviations, else Σ r² / (bins − P)."""
+    return 1.0 if has_sd else chi_squared / max(bins - parameters, 1.0)
+
+
+def covariance_z(curvature: np.ndarray, variance: float) -> np.ndarray:
+    """σ² A⁻¹ (P, P) (pseudo-inverse where A is singular: a parameter the bins do not see gets inf)."""
+    try:
+        return variance * np.linalg.inv(curvature)
+    except np.linalg.LinAlgError:
+        return np.full_like(curvature, np.inf)
+
+
+class Windows:
+    """The compiled windows of a calibration, recompiled when the capacities grow (`compile_s` summed)."""
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self.compile_s = 0.0
+        self._compiled: dict[System, CompiledWindows] = {}
+
+    def for_system(self, system: System, state: SimulationState, z: Array) -> CompiledWindows:
+        if system not in self._compiled:
+            self._compiled[system] = compile_windows(self.problem, system, state, z)
+            self.compile_s += self._compiled[system].compile_s
+        return self._compiled[system]
+
+
+def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: optax.GradientTransformationExtraArgs) -> Progress:
+    """One iteration (module doc) from `progress`; returns the progress after it."""
+    settings = problem.settings
+    particles = problem.particles
+    steps = settings.window_steps
+    z = jnp.asarray(progress.z)
+    system, state = progress.system, progress.state
+    free = list(settings.free_index)
+    started = time.perf_counter()
+
+    def evaluated(kind: str):
+        def evaluate(grown: System, start: SimulationState):
+            function = getattr(windows.for_system(grown, start, z), kind)
+            begun = time.perf_counter()
+            output = jax.block_until_ready(function(start, z, particles))
+            timings[kind] += time.perf_counter() - begun
+            return output
+        return evaluate
+
+    timings = {"forward": 0.0, "measured": 0.0}
+    compile_before = windows.compile_s
+    for _ in range(settings.relaxation_windows):
+        system, result = redo_until_fits(system, state, particles, evaluated("forward"), lambda r: r, steps)
+        state = result.state
+    sums = _Sums(np.zeros((len(free), len(free))), np.zeros(len(free)))
+    for _ in range(settings.measured_windows):
+        system, measured = redo_until_fits(system, state, particles, evaluated("measured"), lambda m: m.result, steps)
+        state = measured.result.state
+        sums.add(measured)
+
+    has_sd = problem.target.shear_stress_sd_Pa is not None
+    variance = residual_variance(sums.chi_squared, sums.bins, len(free), has_sd)
+    standard_error = np.sqrt(np.abs(np.diag(covariance_z(sums.curvature, variance))))
+    z_free = jnp.asarray(progress.z[free])
+    direction, _ = gauss_newton(settings.damping).update(
+        jnp.asarray(sums.gradient), GaussNewtonState(), z_free, curvature=jnp.asarray(sums.curvature)
+    )
+    updates, optimizer_state = optimizer.update(
+        jnp.asarray(sums.gradient), progress.optimizer_state, z_free, curvature=jnp.asarray(sums.curvature)
+    )
+    direction = np.asarray(direction)
+    estimate = progress.z.copy()
+    estimate[free] += direction
+    new_z = progress.z.copy()
+    new_z[free] = np.asarray(optax.apply_updates(z_free, updates))
+    quiet = bool(np.all(np.abs(direction) <= settings.tolerance * standard_error))
+    kc_over_k2, mu = (float(value) for value in from_unconstrained(jnp.asarray(progress.z)))
+    estimate_kc, estimate_mu = (float(value) for value in from_unconstrained(jnp.asarray(estimate)))
+    forward_per_window = timings["forward"] / settings.relaxation_windows
+    measured_cost = timings["measured"] / settings.measured_windows / forward_per_window if forward_per_window > 0 else math.nan
+    particle_count = int(particles.radius_m.shape[0])
+    record = IterationRecord(
+        iteration=progress.iteration + 1,
+        kc_over_k2=kc_over_k2,
+        mu=mu,
+        loss=sums.chi_squared / sums.bins if sums.bins > 0 else math.nan,
+        chi_squared=sums.chi_squared,
+        bins=sums.bins,
+        curvature_z=tuple(float(value) for value in sums.curvature.ravel()),
+        estimate_kc_over_k2=estimate_kc,
+        estimate_mu=estimate_mu,
+        step_z=tuple(float(value) for value in direction),
+        standard_error_z=tuple(float(value) for value in standard_error),
+        quiet=quiet,
+        friction=float(np.nanmean(sums.friction)),
+        cohesion_Pa=float(np.nanmean(sums.cohesion)),
+        time_s=float(state.time_s),
+        particle_steps=particle_count * steps * (settings.relaxation_windows + settings.measured_windows),
+        forward_equivalent_steps=steps * (settings.relaxation_windows + settings.measured_windows * measured_cost),
+        wall_s=time.perf_counter() - started - (windows.compile_s - compile_before),
+    )
+    last_locus = (np.concatenate(sums.pressure), np.abs(np.concatenate(sums.shear)))
+    return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus)
+
+
+def finished(settings: CalibrationSettings, progress: Progress) -> bool:
+    """Whether the loop stops: `patience` quiet iterations in a row, or `max_iterations` done."""
+    return progress.quiet_run >= settings.patience or progress.iteration >= settings.max_iterations
+
+
+# --------------------------------------------------------------------------- the result
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterEstimate:
+    """One fitted parameter: value, standard error and its two parts (module doc)."""
+
+    value: float
+    standard_error: float
+    gauss_newton_error: float
+    spread_error: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationEstimate:
+    """The result of a calibration (module doc: the mean of the last `patience` estimates ẑ).
+
+    Attributes:
+        parameters: {"kc": kc/k2, "mu": μ} for every parameter (a fixed one has zero errors).
+        correlation: the kc–μ correlation of the pooled Gauss–Newton covariance (NaN with one free parameter).
+        iterations_averaged: K.
+        converged: whether the stopping rule was met (else `max_iterations` ended the loop).
+    """
+
+    parameters: dict[str, ParameterEstimate]
+    correlation: float
+    iterations_averaged: int
+    converged: bool
+
+
+def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...], has_sd: bool) -> CalibrationEstimate:
+    """The estimate from the last `patience` iterations of `history` (at least one)."""
+    if not history:
+        raise ConfigError("history", "empty", "at least one iteration")
+    last = history[-settings.patience:]
+    free = list(settings.free_index)
+    size = len(free)
+    z_hat = np.array([np.asarray(to_z(record.estimate_kc_over_k2, record.estimate_mu)) for record in last])
+    mean = z_hat.mean(axis=0)
+    curvature = sum(np.reshape(record.curvature_z, (size, size)) for record in last)
+    chi_squared = sum(record.chi_squared for record in last)
+    bins = sum(record.bins for record in last)
+    covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd))
+    gauss_newton_z = np.zeros(2)
+    gauss_newton_z[free] = np.sqrt(np.abs(np.diag(covariance)))
+    spread_z = z_hat.std(axis=0, ddof=1) / math.sqrt(len(last)) if len(last) > 1 else np.zeros(2)
+    kc_over_k2, mu = (float(value) for value in from_unconstrained(jnp.asarray(mean)))
+    jacobian = np.array([kc_over_k2, mu * (1.0 - mu)])  # d(kc/k2, μ)/dz
+    parameters = {
+        name: ParameterEstimate(
+            value=value,
+            standard_error=float(jacobian[i] * max(gauss_newton_z[i], spread_z[i])),
+            gauss_newton_error=float(jacobian[i] * gauss_newton_z[i]),
+            spread_error=float(jacobian[i] * spread_z[i]),
+        )
+        for i, (name, value) in enumerate(zip(PARAMETERS, (kc_over_k2, mu)))
+    }
+    correlation = float(covariance[0, 1] / math.sqrt(covariance[0, 0] * covariance[1, 1])) if size == 2 else math.nan
+    return CalibrationEstimate(parameters, correlation, len(last), history[-1].quiet and len(last) >= settings.patience and all(r.quiet for r in last))
+
+
+def to_z(kc_over_k2: float, mu: float) -> np.ndarray:
+    """`to_unconstrained` on the host, as a numpy (2,) float64 array."""
+    return np.asarray(to_unconstrained(kc_over_k2, mu), dtype=np.float64)

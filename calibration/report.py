@@ -1,0 +1,169 @@
+"""What a calibration writes: `result.json`, `history.csv` and `calibration.png` (docs/calibration.md).
+
+- `result.json`: `adhesive_over_elastic` and `friction_coefficient`, each `{"value",
+  "standard_error", "gauss_newton_error", "spread_error", "fitted"}`; `correlation` (kc–μ);
+  `converged`, `iterations`, `iterations_averaged`, `loss` (the last iteration's misfit),
+  `particle_steps`, `forward_run_equivalents` (the cost in runs of the calibration cell's config,
+  `forward_run_steps` steps each: forward windows count their steps, differentiated windows
+  their steps times their measured cost against a forward window), `wall_s`, `compile_s`, the
+  target's description and scalings, the settings, the start and the cell.
+- `history.csv`: one row per iteration, the columns of `calibration.optimizer.IterationRecord`
+  (tuples as `;`-separated values).
+- `calibration.png`: the target and the simulated locus of the last iteration (its bins and the
+  Eq. 5 curve of its windows' fits), the parameters' paths with the result's ± 1 standard error,
+  and the loss.
+
+All three are written to a temporary and renamed (`jdem.runs.run_file.replace_atomically`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from jdem.analysis.locus import parabolic_locus_Pa
+from jdem.runs.file_safety import checked_writes, temporary_for
+from jdem.runs.run_file import replace_atomically, write_image
+
+from calibration.optimizer import CalibrationEstimate, IterationRecord, Progress
+from calibration.settings import PARAMETER_KEYS, PARAMETERS, CalibrationSettings
+from calibration.targets import Target
+
+RESULT_FILE = "result.json"
+HISTORY_FILE = "history.csv"
+PLOT_FILE = "calibration.png"
+CHECKPOINT_FILE = "calibration.checkpoint.h5"
+
+
+def write_atomically(path: Path, data: bytes, what: str) -> None:
+    """`data` to `path` through a temporary and a rename (`FileWriteError` on a failed write)."""
+    with temporary_for(path) as temporary, checked_writes(path, what):
+        write_image(temporary, memoryview(data))
+        replace_atomically(temporary, path)
+
+
+def history_csv(history: tuple[IterationRecord, ...]) -> bytes:
+    """The rows of history.csv."""
+    names = [field.name for field in dataclasses.fields(IterationRecord)]
+    stream = io.StringIO()
+    writer = csv.writer(stream, lineterminator="\n")
+    writer.writerow(names)
+    for record in history:
+        row = []
+        for name in names:
+            value = getattr(record, name)
+            row.append(";".join(f"{item:.9g}" for item in value) if isinstance(value, tuple) else (f"{value:.9g}" if isinstance(value, float) else value))
+        writer.writerow(row)
+    return stream.getvalue().encode()
+
+
+def cost(history: tuple[IterationRecord, ...], forward_run_steps: int) -> dict[str, float]:
+    """particle_steps, forward_equivalent_steps, forward_run_equivalents and wall_s summed over `history`."""
+    forward = float(sum(record.forward_equivalent_steps for record in history))
+    return {
+        "particle_steps": int(sum(record.particle_steps for record in history)),
+        "forward_equivalent_steps": forward,
+        "forward_run_steps": int(forward_run_steps),
+        "forward_run_equivalents": forward / forward_run_steps,
+        "wall_s": float(sum(record.wall_s for record in history)),
+    }
+
+
+def result_document(
+    result: CalibrationEstimate,
+    settings: CalibrationSettings,
+    progress: Progress,
+    forward_run_steps: int,
+    compile_s: float,
+    context: dict[str, Any],
+) -> dict[str, Any]:
+    """The content of result.json (module doc); `context`: target, start, cell and units, recorded as given."""
+    document: dict[str, Any] = {}
+    for name in PARAMETERS:
+        estimate = result.parameters[name]
+        document[PARAMETER_KEYS[name]] = {
+            "value": estimate.value,
+            "standard_error": estimate.standard_error,
+            "gauss_newton_error": estimate.gauss_newton_error,
+            "spread_error": estimate.spread_error,
+            "fitted": name in settings.free_parameters,
+        }
+    document["correlation"] = None if np.isnan(result.correlation) else result.correlation
+    document["converged"] = result.converged
+    document["iterations"] = progress.iteration
+    document["iterations_averaged"] = result.iterations_averaged
+    document["loss"] = progress.history[-1].loss
+    document |= cost(progress.history, forward_run_steps)
+    document["compile_s"] = compile_s
+    document["settings"] = dataclasses.asdict(settings)
+    return document | context
+
+
+def write_result(path: Path, document: dict[str, Any]) -> None:
+    """result.json, indented."""
+    write_atomically(path, (json.dumps(document, indent=2, default=_json) + "\n").encode(), "the calibration result")
+
+
+def _json(value: Any) -> Any:
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, (tuple, np.ndarray)):
+        return list(value)
+    raise TypeError(f"not JSON: {value!r}")
+
+
+def calibration_png(
+    target: Target, progress: Progress, result: CalibrationEstimate, settings: CalibrationSettings
+) -> bytes:
+    """The three panels of calibration.png (module doc), as PNG bytes."""
+    figure = Figure(figsize=(12.0, 4.0), layout="constrained")
+    FigureCanvasAgg(figure)
+    locus, parameters, loss = figure.subplots(1, 3)
+    last = progress.history[-1]
+    pressure, shear = progress.last_locus
+    locus.scatter(pressure, shear, s=8, color="tab:blue", alpha=0.4, edgecolors="none", label="simulated bins (last iteration)")
+    if target.shear_stress_sd_Pa is not None:
+        locus.errorbar(target.pressure_Pa, np.abs(target.shear_stress_Pa), yerr=target.shear_stress_sd_Pa, fmt="o", color="k", label="target")
+    else:
+        locus.plot(target.pressure_Pa, np.abs(target.shear_stress_Pa), "o", color="k", label="target")
+    highest = float(max(np.max(target.pressure_Pa), np.max(pressure) if pressure.size else 0.0))
+    curve = np.linspace(0.0, highest, 200)
+    if np.isfinite(last.friction) and np.isfinite(last.cohesion_Pa):
+        locus.plot(curve, np.asarray(parabolic_locus_Pa(curve, last.friction, last.cohesion_Pa, settings.pressure_scale_Pa)), "-",
+                   color="tab:red", label=rf"Eq. 5: $\mu^*$ = {last.friction:.3g}, $c_2$ = {last.cohesion_Pa:.3g} N/m²")
+    locus.set_xlabel(r"pressure $p$ (N/m²)")
+    locus.set_ylabel(r"shear stress $|\tau|$ (N/m²)")
+    locus.set_xlim(0.0, 1.05 * highest)
+    locus.set_ylim(0.0, None)
+    locus.legend(fontsize="x-small", loc="upper left")
+    locus.grid(True, linewidth=0.3)
+    iterations = [record.iteration for record in progress.history]
+    for name, colour, values in (
+        ("kc", "tab:purple", [record.kc_over_k2 for record in progress.history]),
+        ("mu", "tab:green", [record.mu for record in progress.history]),
+    ):
+        estimate = result.parameters[name]
+        label = r"$k_c/k_2$" if name == "kc" else r"$\mu$"
+        parameters.plot(iterations, values, "o-", color=colour, markersize=3, label=f"{label} = {estimate.value:.3g} ± {estimate.standard_error:.2g}")
+        parameters.axhspan(estimate.value - estimate.standard_error, estimate.value + estimate.standard_error, color=colour, alpha=0.15)
+    parameters.set_xlabel("iteration")
+    parameters.set_ylabel("parameter")
+    parameters.legend(fontsize="x-small")
+    parameters.grid(True, linewidth=0.3)
+    loss.semilogy(iterations, [record.loss for record in progress.history], "o-", color="k", markersize=3)
+    loss.set_xlabel("iteration")
+    loss.set_ylabel(r"misfit $\sum r^2$ / bins")
+    loss.grid(True, linewidth=0.3)
+    status = "converged" if result.converged else "not converged"
+    figure.suptitle(f"calibration: {progress.iteration} iterations, {status}", fontsize="small")
+    image = io.BytesIO()
+    figure.savefig(image, dpi=120, format="png")
+    return image.getvalue()

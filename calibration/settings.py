@@ -1,0 +1,77 @@
+"""The calibration's settings: which parameters, how long a window, how many per iteration, when to stop.
+
+This module imports no JAX (the command line builds its options from it). The loop they drive
+is `calibration.optimizer`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from jdem.errors import ConfigError
+
+PARAMETERS = ("kc", "mu")  # z₀ = log kc/k2, z₁ = logit μ
+PARAMETER_KEYS = {"kc": "adhesive_over_elastic", "mu": "friction_coefficient"}  # the config's and result.json's names
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationSettings:
+    """How the calibration runs (module doc); validated on construction.
+
+    Attributes:
+        free_parameters: which of `PARAMETERS` are fitted ("kc": kc/k2, "mu": μ); the others stay at the start.
+        window_steps: W, steps per window.
+        steps_per_frame: k, steps between the frames averaged in a window (divides W).
+        relaxation_windows: forward-only windows at the start of each iteration (>= 1: they also time
+            the forward map for the cost accounting).
+        measured_windows: windows with residuals and Jacobian per iteration (>= 1).
+        max_iterations: the most iterations.
+        damping: λ of the Levenberg–Marquardt step, relative to diag A (>= 0).
+        max_step: the largest step, global norm in z (> 0).
+        learning_rate: the factor on the (clipped) step (0 < · <= 1).
+        tolerance: an iteration is quiet when every |δ_i| <= tolerance × se_i (> 0).
+        patience: quiet iterations in a row that stop the loop, and iterations averaged (>= 1).
+        pressure_scale_Pa: p_f of Eq. 5 for the windows' fits (reported, not fitted).
+    """
+
+    free_parameters: tuple[str, ...] = PARAMETERS
+    window_steps: int = 1000
+    steps_per_frame: int = 50
+    relaxation_windows: int = 2
+    measured_windows: int = 4
+    max_iterations: int = 15
+    damping: float = 0.01
+    max_step: float = 1.0
+    learning_rate: float = 1.0
+    tolerance: float = 1.0
+    patience: int = 3
+    pressure_scale_Pa: float = 200.0
+
+    def __post_init__(self) -> None:
+        free = self.free_parameters
+        if not free or len(set(free)) != len(free) or any(name not in PARAMETERS for name in free):
+            raise ConfigError("params", ",".join(free), f"one or both of {', '.join(PARAMETERS)}, each once")
+        integers = (
+            ("window_steps", self.window_steps, 1), ("steps_per_frame", self.steps_per_frame, 1),
+            ("relaxation_windows", self.relaxation_windows, 1), ("measured_windows", self.measured_windows, 1),
+            ("max_iterations", self.max_iterations, 1), ("patience", self.patience, 1),
+        )
+        for name, value, least in integers:
+            if not (isinstance(value, int) and value >= least):
+                raise ConfigError(name, value, f"an integer >= {least}")
+        if self.window_steps % self.steps_per_frame:
+            raise ConfigError("steps_per_frame", self.steps_per_frame, f"a divisor of window_steps = {self.window_steps}")
+        positive = (("max_step", self.max_step), ("tolerance", self.tolerance), ("pressure_scale_Pa", self.pressure_scale_Pa))
+        for name, value in positive:
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(name, value, "a finite number > 0")
+        if not (math.isfinite(self.damping) and self.damping >= 0.0):
+            raise ConfigError("damping", self.damping, "a finite number >= 0")
+        if not (math.isfinite(self.learning_rate) and 0.0 < self.learning_rate <= 1.0):
+            raise ConfigError("learning_rate", self.learning_rate, "a number in (0, 1]")
+
+    @property
+    def free_index(self) -> tuple[int, ...]:
+        """The positions in z of the free parameters."""
+        return tuple(PARAMETERS.index(name) for name in self.free_parameters)
