@@ -13,6 +13,8 @@ Each format is a column tuple and a writer; the header row is the column names.
   row of a height). Described in docs/ring_cell.md.
 - `LOCUS_CSV_COLUMNS`, `write_locus_csv` (`jdem locus --out`): one row per bin
   on the locus (`LocusPoints`), SI. Described in docs/averaging.md.
+- `SWEEP_CSV_COLUMNS`, `write_sweep_csv` (`jdem sweep`, `summary.csv`): one row
+  per member (`SweepRow`). Described in docs/output_schema.md.
 
 This module imports no JAX (writing the collision record imports
 `jdem.scenarios.collision` for the branch names).
@@ -21,6 +23,7 @@ This module imports no JAX (writing the collision record imports
 from __future__ import annotations
 
 import csv
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -127,3 +130,45 @@ def write_locus_csv(path: Path, points: LocusPoints) -> None:
         writer = csv.writer(stream)
         writer.writerow([name for name, _ in LOCUS_CSV_COLUMNS])
         writer.writerows([f"{value:.9g}" for value in row] for row in zip(*columns))
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRow:
+    """One member of a sweep in `summary.csv`.
+
+    Attributes:
+        member: its label (the run file's stem).
+        run_file: its run file's name, in the sweep's folder.
+        adhesive_over_elastic: its kc/k2.
+        friction_coefficient: its μ.
+        parameters: the swept keys and its values, "key=value" joined by ";".
+        status: "completed", "faulted" (stopped by a fault) or "running" (the sweep was interrupted).
+        end_time_s: the time of its state (s): the end, or the start of the chunk in which it faulted.
+        snapshots: the snapshots in its run file.
+        fault: the fault's message ("" if none).
+    """
+
+    member: str
+    run_file: str
+    adhesive_over_elastic: float
+    friction_coefficient: float
+    parameters: str
+    status: str
+    end_time_s: float
+    snapshots: int
+    fault: str
+
+
+SWEEP_CSV_COLUMNS = tuple(field.name for field in dataclasses.fields(SweepRow))
+
+
+def write_sweep_csv(path: Path, rows: list[SweepRow]) -> None:
+    """The members of a sweep, one row each, columns `SWEEP_CSV_COLUMNS` (floats to 9 significant digits)."""
+
+    def shown(value: object) -> str:
+        return f"{value:.9g}" if isinstance(value, float) else str(value)
+
+    with path.open("w", newline="") as stream:
+        writer = csv.writer(stream)
+        writer.writerow(SWEEP_CSV_COLUMNS)
+        writer.writerows([shown(getattr(row, name)) for name in SWEEP_CSV_COLUMNS] for row in rows)

@@ -72,6 +72,7 @@ import jdem
 from jdem.runs.checkpoint import Checkpoint, RunProgress, checkpoint_path, load_checkpoint, save_checkpoint
 from jdem.runs.restart import state_template
 from jdem.config import to_mapping
+from jdem.contact.law import ContactLaw
 from jdem.simulate.engine import (
     ChunkDiagnostics,
     ContactNetwork,
@@ -183,8 +184,14 @@ EXTENSIBLE_KEYS = frozenset({"run.duration_s"})  # what an extension (`resume(..
 def config_differences(stored_toml: str, config: RunnableConfig, ignored: frozenset[str] = frozenset()) -> list[str]:
     """One line per key (dotted, e.g. "run.seed"), other than those `ignored`, whose value differs between the
     run's config and `config`."""
+    return toml_differences(stored_toml, canonical_config_toml(config), ignored)
+
+
+def toml_differences(stored_toml: str, given_toml: str, ignored: frozenset[str] = frozenset()) -> list[str]:
+    """One line per key (dotted), other than those `ignored`, whose value differs between two TOML documents:
+    the stored one (the run's) and the given one (the config's)."""
     stored = _flatten(tomllib.loads(stored_toml))
-    given = _flatten(tomllib.loads(canonical_config_toml(config)))
+    given = _flatten(tomllib.loads(given_toml))
 
     def shown(value: Any) -> str:
         return "(not set)" if value is _ABSENT else repr(value)
@@ -196,7 +203,7 @@ def config_differences(stored_toml: str, config: RunnableConfig, ignored: frozen
     ]
 
 
-_initialize = jax.jit(initialize, static_argnums=(0,), static_argnames=("dtype",))
+jitted_initialize = jax.jit(initialize, static_argnums=(0,), static_argnames=("dtype",))  # the system static
 _pair_forces = jax.jit(pair_forces, static_argnums=(0,))
 
 
@@ -205,12 +212,12 @@ def _initial_state(scenario: Scenario) -> tuple[System, SimulationState]:
     position = jnp.asarray(scenario.initial_position_m, scenario.dtype)
 
     def initialized(system: System) -> SimulationState:
-        return _initialize(system, scenario.law, scenario.particles, position, dtype=scenario.dtype)
+        return jitted_initialize(system, scenario.law, scenario.particles, position, dtype=scenario.dtype)
 
     return grow_until_fits(scenario.system, initialized)
 
 
-def _snapshot(
+def snapshot_of(
     state: SimulationState, network: ContactNetwork, kinetic_energy: jax.Array, diagnostics: ChunkDiagnostics | None = None
 ) -> Snapshot:
     """The snapshot of `state`; the boundary torques are the chunk means of `diagnostics` (NaN without)."""
@@ -235,11 +242,10 @@ def _snapshot(
     )
 
 
-def _first_snapshot(scenario: Scenario, state: SimulationState) -> Snapshot:
-    """Snapshot 0: the network of the initial state (a force evaluation with dt = 0)."""
-    space, law, particles = scenario.system.space, scenario.law, scenario.particles
-    *_, network = _pair_forces(space, law, particles, state.motion, state.contacts, 0.0)
-    return _snapshot(state, network, kinetic_energy_J(scenario.particles, state.motion))
+def first_snapshot(system: System, law: ContactLaw, particles: Particles, state: SimulationState) -> Snapshot:
+    """Snapshot 0 of a run with `law`: the network of the initial state (a force evaluation with dt = 0)."""
+    *_, network = _pair_forces(system.space, law, particles, state.motion, state.contacts, 0.0)
+    return snapshot_of(state, network, kinetic_energy_J(particles, state.motion))
 
 
 def _commit(run: _Run, system: System, state: SimulationState, particles: Particles, progress: RunProgress) -> None:
@@ -258,25 +264,40 @@ def _commit(run: _Run, system: System, state: SimulationState, particles: Partic
     write_xdmf(run.paths.run, run.paths.xdmf)
 
 
-def _check_faults(
-    run: _Run, state: SimulationState, network: ContactNetwork, diagnostics: ChunkDiagnostics, start_time_s: float
+@dataclasses.dataclass(frozen=True)
+class FaultLimits:
+    """What counts as a runtime fault besides NaN/Inf.
+
+    Attributes:
+        max_overlap_over_min_radius: an overlap above this many smallest radii is an explosion
+            (`[run] max_overlap_over_min_radius`).
+        escaped: positions (N, 3) (m) -> (ids of particles outside the domain, the domain in words)
+            (`Scenario.escaped`).
+    """
+
+    max_overlap_over_min_radius: float
+    escaped: Callable[[np.ndarray], tuple[np.ndarray, str]]
+
+
+def check_faults(
+    limits: FaultLimits, state: SimulationState, network: ContactNetwork, diagnostics: ChunkDiagnostics, start_time_s: float
 ) -> None:
     """Raise `RunFault` for an explosion or escaped particles in the chunk that ended at `state`."""
     window = f"between t = {start_time_s:.6g} s and t = {float(state.time_s):.6g} s"
     largest = float(diagnostics.max_overlap_over_min_radius)
-    if largest > run.max_overlap_over_min_radius:
+    if largest > limits.max_overlap_over_min_radius:
         overlap = np.asarray(network.overlap_m)
         worst = int(np.argmax(overlap))
         pair = tuple(int(i) for i in np.asarray(network.pairs)[worst])
         raise RunFault(
             f"explosion: an overlap reached {largest:.3g} times the smallest radius (limit "
-            f"[run] max_overlap_over_min_radius = {run.max_overlap_over_min_radius:g}) {window}; "
+            f"[run] max_overlap_over_min_radius = {limits.max_overlap_over_min_radius:g}) {window}; "
             f"the largest overlap at the end of the chunk is between particles {pair[0]} and {pair[1]} "
             f"(δ = {overlap[worst]:.3g} m) "
             "(likely cause: time step too large for the stiffness, or too fast an impact)",
             pair,
         )
-    ids, domain = run.scenario.escaped(np.asarray(state.motion.position_m))
+    ids, domain = limits.escaped(np.asarray(state.motion.position_m))
     if ids.size:
         shown = ", ".join(str(i) for i in ids[:10]) + (" ..." if ids.size > 10 else "")
         raise RunFault(
@@ -286,17 +307,20 @@ def _check_faults(
         )
 
 
-def _write_fault(run: _Run, error: SimulationError, state: SimulationState) -> None:
+def write_fault(path: Path, error: SimulationError, state: SimulationState, checkpoint: Path, **details: Any) -> None:
+    """Write the fault record `path` (JSON, atomically): the error, its particles, the start of the chunk in which
+    it happened (`state`), the checkpoint kept, and `details` (JSON values)."""
     record = {
         "error": str(error),
         "particle_ids": list(getattr(error, "particle_ids", ())),
         "chunk_start_time_s": float(state.time_s),
         "chunk_start_step": int(state.step),
-        "checkpoint": str(run.paths.checkpoint),
+        "checkpoint": str(checkpoint),
+        **details,
     }
-    with temporary_for(run.paths.fault) as temporary:
+    with temporary_for(path) as temporary:
         temporary.write_text(json.dumps(record, indent=2) + "\n")
-        replace_atomically(temporary, run.paths.fault)
+        replace_atomically(temporary, path)
 
 
 def _resume_advice(paths: OutputPaths, time_s: float) -> str:
@@ -311,21 +335,27 @@ def _resume_advice(paths: OutputPaths, time_s: float) -> str:
     )
 
 
+def _writing(paths: OutputPaths, time_s: float) -> contextlib.AbstractContextManager[None]:
+    """`writes_advising` how to continue this run from t = `time_s` (s)."""
+    return writes_advising(_resume_advice(paths, time_s), paths.run)
+
+
 @contextlib.contextmanager
-def _writing(paths: OutputPaths, time_s: float) -> Iterator[None]:
-    """Stop at the first failed write (disk full, file removed, ...) with a `FileWriteError` that says how to
-    continue; the run file keeps its committed snapshots and the last checkpoint is kept."""
+def writes_advising(advice: str, files: Path) -> Iterator[None]:
+    """Stop at the first failed write (disk full, file removed, ...) with a `FileWriteError` that gives `advice`
+    (how to continue); the run files keep their committed snapshots and the last checkpoint is kept. `files`
+    names the files in the message when the OS error names none."""
     try:
         yield
     except FileWriteError as error:
-        raise FileWriteError(error.path, error.what, error.problem, _resume_advice(paths, time_s)) from error
+        raise FileWriteError(error.path, error.what, error.problem, advice) from error
     except OSError as error:  # fsync, rename, ...
-        path = error.filename or paths.run
-        raise FileWriteError(path, "the run's files", describe(error), _resume_advice(paths, time_s)) from error
+        path = error.filename or files
+        raise FileWriteError(path, "the run's files", describe(error), advice) from error
 
 
 @contextlib.contextmanager
-def _interrupt_requests() -> Iterator[threading.Event]:
+def interrupt_requests() -> Iterator[threading.Event]:
     """While active, SIGINT and SIGTERM set the event (the run checkpoints and stops after the chunk);
     a second SIGINT raises `KeyboardInterrupt` at once."""
     requested = threading.Event()
@@ -343,6 +373,26 @@ def _interrupt_requests() -> Iterator[threading.Event]:
             signal.signal(number, handler)
 
 
+def progress_bar(total_steps: int, start_step: int, show: bool) -> tqdm:
+    """The progress bar of a run's time loop on stderr: steps, steps/s, the ETA (`show_time` adds the time)."""
+    return tqdm(
+        total=total_steps,
+        initial=start_step,
+        unit="step",
+        unit_scale=True,
+        dynamic_ncols=True,
+        mininterval=0.5,
+        disable=not show,
+        file=sys.stderr,
+    )
+
+
+def show_time(bar: tqdm, steps: int, time_s: float, duration_s: float) -> None:
+    """Advance `bar` by the `steps` of a chunk that ended at `time_s` of `duration_s` (s)."""
+    bar.update(steps)
+    bar.set_postfix_str(f"t = {time_s:.4g}/{duration_s:.4g} s", refresh=False)
+
+
 def _advance(
     run: _Run,
     system: System,
@@ -358,25 +408,17 @@ def _advance(
     started = time.monotonic()
     start_step = int(state.step)
     last_checkpoint = started
-    bar = tqdm(
-        total=schedule.total_steps,
-        initial=start_step,
-        unit="step",
-        unit_scale=True,
-        dynamic_ncols=True,
-        mininterval=0.5,
-        disable=not show_progress,
-        file=sys.stderr,
-    )
-    with bar, _interrupt_requests() as interrupted:
+    bar = progress_bar(schedule.total_steps, start_step, show_progress)
+    limits = FaultLimits(run.max_overlap_over_min_radius, run.scenario.escaped)
+    with bar, interrupt_requests() as interrupted:
         while progress.chunks_done < schedule.chunk_count:
-            steps = _chunk_end_step(schedule, progress.chunks_done) - int(state.step)  # less after an extension
+            steps = chunk_end_step(schedule, progress.chunks_done) - int(state.step)  # less after an extension
             try:
                 system, new_state, network, diagnostics = run_chunk(system, state, law, particles, steps)
-                _check_faults(run, new_state, network, diagnostics, float(state.time_s))
+                check_faults(limits, new_state, network, diagnostics, float(state.time_s))
             except SimulationError as error:
                 try:
-                    _write_fault(run, error, state)
+                    write_fault(run.paths.fault, error, state, run.paths.checkpoint)
                 except OSError as fault_error:
                     raise SimulationError(f"{error} (and {run.paths.fault} could not be written: {describe(fault_error)})") from error
                 raise
@@ -386,14 +428,13 @@ def _advance(
             wall_clock_due = time.monotonic() - last_checkpoint >= schedule.checkpoint_interval_wall_s
             with _writing(run.paths, float(state.time_s)):
                 if schedule.snapshot_after(chunks_done):
-                    append_snapshot(run.paths.run, _snapshot(state, network, diagnostics.kinetic_energy_J, diagnostics))
+                    append_snapshot(run.paths.run, snapshot_of(state, network, diagnostics.kinetic_energy_J, diagnostics))
                     snapshot_count += 1
                 progress = RunProgress(chunks_done=chunks_done, snapshot_count=snapshot_count)
                 if schedule.checkpoint_after(chunks_done) or wall_clock_due or interrupted.is_set():
                     _commit(run, system, state, particles, progress)
                     last_checkpoint = time.monotonic()
-            bar.update(steps)
-            bar.set_postfix_str(f"t = {float(state.time_s):.4g}/{run.duration_s:.4g} s", refresh=False)
+            show_time(bar, steps, float(state.time_s), run.duration_s)
             if interrupted.is_set() and chunks_done < schedule.chunk_count:
                 log(
                     f"interrupted at t = {float(state.time_s):.6g} s (step {int(state.step)}); checkpoint written to "
@@ -435,6 +476,21 @@ def _context(scenario: Scenario, config: RunnableConfig, paths: OutputPaths, run
     )
 
 
+def run_header(scenario: Scenario, name: str, config_toml: str, run_id: str, collision_time_s: float) -> RunHeader:
+    """The header of a run file of `scenario` (registered as `name`) recording `config_toml`."""
+    return RunHeader(
+        run_id=run_id,
+        scenario=name,
+        config_toml=config_toml,
+        jdem_version=jdem.__version__,
+        time_step_s=scenario.schedule.time_step_s,
+        collision_time_s=collision_time_s,
+        radius_m=np.asarray(scenario.particles.radius_m),
+        mass_kg=np.asarray(scenario.particles.mass_kg),
+        fixed=np.asarray(scenario.particles.fixed),
+    )
+
+
 def start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progress: bool, log: Log) -> Outcome:
     """Start a new run (creating the output directory if needed).
 
@@ -457,20 +513,10 @@ def _start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progres
         for path in existing:
             path.unlink()
     run = _context(scenario, config, paths, uuid.uuid4().hex)
-    header = RunHeader(
-        run_id=run.run_id,
-        scenario=config.scenario,
-        config_toml=run.config_toml,
-        jdem_version=jdem.__version__,
-        time_step_s=scenario.schedule.time_step_s,
-        collision_time_s=scenario.collision_time_s,
-        radius_m=np.asarray(scenario.particles.radius_m),
-        mass_kg=np.asarray(scenario.particles.mass_kg),
-        fixed=np.asarray(scenario.particles.fixed),
-    )
+    header = run_header(scenario, config.scenario, run.config_toml, run.run_id, scenario.collision_time_s)
     progress = RunProgress(chunks_done=0, snapshot_count=1)
     with _writing(paths, 0.0):
-        create_run_file(paths.run, header, _first_snapshot(scenario, state))
+        create_run_file(paths.run, header, first_snapshot(system, scenario.law, scenario.particles, state))
         _commit(run, system, state, scenario.particles, progress)
     return _advance(run, system, state, scenario.particles, progress, show_progress, log)
 
@@ -611,12 +657,12 @@ def estimate(config: RunnableConfig, log: Log, steps: int = ESTIMATE_STEPS) -> E
     return result
 
 
-def _chunk_end_step(schedule: RunSchedule, index: int) -> int:
+def chunk_end_step(schedule: RunSchedule, index: int) -> int:
     """The step at which chunk `index` (counted from 0) of `schedule` ends."""
     return min((index + 1) * schedule.steps_per_chunk, schedule.total_steps)
 
 
-def _snapshot_count(schedule: RunSchedule, chunks_done: int) -> int:
+def snapshot_count_after(schedule: RunSchedule, chunks_done: int) -> int:
     """The snapshots a run on `schedule` holds after `chunks_done` chunks (snapshot 0 included)."""
     return 1 + sum(1 for done in range(1, chunks_done + 1) if schedule.snapshot_after(done))
 
@@ -641,10 +687,10 @@ def _resume_progress(schedule: RunSchedule, checkpoint: Checkpoint, path: Path, 
         raise ConfigError("run.duration_s", end_s, f">= {time_s:.6g} s", message)
     completed = schedule.chunk_count if step == schedule.total_steps else step // schedule.steps_per_chunk
     if extend:
-        return RunProgress(chunks_done=completed, snapshot_count=_snapshot_count(schedule, completed))
+        return RunProgress(chunks_done=completed, snapshot_count=snapshot_count_after(schedule, completed))
     progress = checkpoint.progress
     if progress.chunks_done != completed:
-        expected = _chunk_end_step(schedule, progress.chunks_done - 1) if progress.chunks_done else 0
+        expected = chunk_end_step(schedule, progress.chunks_done - 1) if progress.chunks_done else 0
         message = f"{path}: step {step} is not the end of chunk {progress.chunks_done} (step {expected})"
         raise ConfigError("--resume", str(path), "a checkpoint at a chunk boundary", message)
     return progress

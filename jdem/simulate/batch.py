@@ -28,6 +28,19 @@ overflows, and the chunk is redone (compiled anew for the new capacities).
 `initialize_batch` grows the initial lists the same way. A member's capacities
 may thus end larger than its single run's; that changes only empty slots.
 
+Inactive members (`advance_batch`): a member that must not move on (a sweep's
+faulted member, kept frozen, or padding up to a multiple of the device count)
+is given the state and law of the first active member as a stand-in for the
+chunk, so that the program keeps its shape and computes only healthy members
+(a stand-in asks for the same rebuilds and capacities as the member it copies);
+its state comes back unchanged (rebuilt for grown capacities, if the list grew).
+
+Sharding (`MemberSharding`): the member axis can be split over the devices of a
+1-D `jax.sharding.Mesh` (axis `MEMBER_AXIS`): the chunk is jitted with
+`in_shardings` (state and laws split along the members, particles replicated)
+and `out_shardings` (split along the members); XLA inserts the all-reduce of the
+shared rebuild predicate. B must be a multiple of the device count.
+
 Shapes (B members, N particles, C pair slots, W walls): a batched
 `SimulationState` holds motion arrays (B, N, 3), contact pairs (B, C, 2), keys
 and δ_max (B, C), springs (B, C, 3), wall histories (B, N) and (B, N, 3), time
@@ -39,12 +52,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Sequence, TypeVar
+from typing import Callable, Sequence, TypeVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jdem.contact.law import ContactLaw
 from jdem.errors import SimulationError
@@ -86,6 +100,41 @@ def unstack(tree: Tree, size: int | None = None) -> list[Tree]:
 
 
 @dataclasses.dataclass(frozen=True)
+class MemberSharding:
+    """The member axis of a batch split over the devices of a 1-D mesh (axis `MEMBER_AXIS`).
+
+    Attributes:
+        mesh: the mesh; B must be a multiple of its size.
+    """
+
+    mesh: Mesh
+
+    @property
+    def device_count(self) -> int:
+        return int(self.mesh.size)
+
+    @property
+    def members(self) -> NamedSharding:
+        """Split along the leading (member) axis: batched states, laws and outputs."""
+        return NamedSharding(self.mesh, PartitionSpec(MEMBER_AXIS))
+
+    @property
+    def replicated(self) -> NamedSharding:
+        """A copy on every device: the shared particles."""
+        return NamedSharding(self.mesh, PartitionSpec())
+
+
+def member_sharding(device_count: int) -> MemberSharding:
+    """The first `device_count` devices of the default backend as a `MemberSharding`; raises `ValueError` if
+    there are fewer."""
+    devices = jax.devices()
+    if device_count > len(devices):
+        raise ValueError(f"{device_count} devices asked, {len(devices)} available")
+    return MemberSharding(Mesh(np.array(devices[:device_count]), (MEMBER_AXIS,)))
+
+
+
+@dataclasses.dataclass(frozen=True)
 class BatchChunk:
     """A compiled batched chunk.
 
@@ -111,20 +160,31 @@ def _signature(*trees: object) -> tuple:
 
 
 def batch_chunk(
-    system: System, num_steps: int, state: SimulationState, laws: ContactLaw, particles: Particles
+    system: System,
+    num_steps: int,
+    state: SimulationState,
+    laws: ContactLaw,
+    particles: Particles,
+    sharding: MemberSharding | None = None,
 ) -> BatchChunk:
     """The shared-rebuild chunk of `num_steps` steps for a batch shaped like (`state`, `laws`, `particles`).
 
     `jax.vmap(compiled_chunk(system, num_steps, MEMBER_AXIS), in_axes=(0, 0, None), axis_name=MEMBER_AXIS)`,
-    jitted and compiled for these shapes; cached per (system, num_steps, shapes and dtypes), the
-    `_CACHE_SIZE` most recent.
+    jitted (with the in and out shardings of `sharding`, if given: call it with inputs placed so,
+    `place_batch`) and compiled for these shapes; cached per (system, num_steps, shapes and dtypes, sharding),
+    the `_CACHE_SIZE` most recent.
     """
-    key = (system, num_steps, _signature(state, laws, particles))
+    key = (system, num_steps, _signature(state, laws, particles), sharding)
     if key in _compiled:
         return BatchChunk(_compiled[key], 0.0)
     start = time.perf_counter()
     chunk = compiled_chunk(system, num_steps, MEMBER_AXIS)
-    function = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS))
+    batched = jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS)
+    if sharding is None:
+        function = jax.jit(batched)
+    else:
+        members = sharding.members
+        function = jax.jit(batched, in_shardings=(members, members, sharding.replicated), out_shardings=members)
     compiled = function.lower(state, laws, particles).compile()
     compile_s = time.perf_counter() - start
     if len(_compiled) >= _CACHE_SIZE:
@@ -163,20 +223,57 @@ def initialize_batch(
     position_m: Array | np.ndarray,
     velocity_m_per_s: Array | np.ndarray | None = None,
     dtype: jnp.dtype = jnp.float64,
+    initializer: Callable[..., SimulationState] = initialize,
 ) -> BatchStart:
     """`jdem.simulate.engine.initialize` for each of the B `laws` at the same positions (N, 3) (m) and
     velocities (N, 3) (m/s, zero by default), stacked; the capacities grown (for all) until every initial
-    list fits. Each member's state is bitwise the single `initialize` of its law at the returned system.
+    list fits. Each member's state is bitwise the single `initializer` (`initialize` or a jitted one, which
+    compiles once for all laws) of its law at the returned system.
     """
     growths = -1  # `rebuild` is called once at the given capacities, then once per growth
 
     def initialized(system: System) -> SimulationState:
         nonlocal growths
         growths += 1
-        return stack([initialize(system, law, particles, position_m, velocity_m_per_s, dtype=dtype) for law in laws])
+        return stack([initializer(system, law, particles, position_m, velocity_m_per_s, dtype=dtype) for law in laws])
 
     system, state = grow_until_fits(system, initialized)
     return BatchStart(system, state, growths)
+
+
+def place_batch(
+    sharding: MemberSharding | None, state: SimulationState, laws: ContactLaw, particles: Particles
+) -> tuple[SimulationState, ContactLaw, Particles]:
+    """The inputs of a chunk placed as `sharding` splits them (unchanged without one)."""
+    if sharding is None:
+        return state, laws, particles
+    members = sharding.members
+    return jax.device_put(state, members), jax.device_put(laws, members), jax.device_put(particles, sharding.replicated)
+
+
+@jax.jit
+def _taken(tree: Tree, members: Array) -> Tree:
+    """The members `members` (indices, (B,)) of a stacked pytree, stacked."""
+    return jax.tree_util.tree_map(lambda leaf: jnp.take(leaf, members, axis=0), tree)
+
+
+@jax.jit
+def select_members(mask: Array, chosen: Tree, other: Tree) -> Tree:
+    """Member b of `chosen` where `mask[b]` (B,) bool, else of `other` (stacked pytrees of equal shapes)."""
+
+    def selected(first: Array, second: Array) -> Array:
+        return jnp.where(mask.reshape((-1,) + (1,) * (first.ndim - 1)), first, second)
+
+    return jax.tree_util.tree_map(selected, chosen, other)
+
+
+def stand_in_sources(active: np.ndarray) -> np.ndarray:
+    """For each member, the member whose state and law it computes: itself if `active` (B,) bool, else the
+    first active member. Raises `ValueError` if none is active."""
+    active = np.asarray(active, bool)
+    if not active.any():
+        raise ValueError("no active member in the batch")
+    return np.where(active, np.arange(active.size), int(np.argmax(active)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,7 +282,8 @@ class BatchChunkResult:
 
     Attributes:
         system: the system, with capacities grown if a member overflowed.
-        state: the members' states after the chunk.
+        state: the members' states after the chunk (an inactive member's: its start state).
+        start_state: the members' states at the chunk's start, for the system's (grown) capacities.
         network: the members' contact networks at the chunk's last step.
         diagnostics: the members' chunk diagnostics.
         growths: how often the capacities grew during this chunk (0 if none overflowed).
@@ -194,10 +292,51 @@ class BatchChunkResult:
 
     system: System
     state: SimulationState
+    start_state: SimulationState
     network: ContactNetwork
     diagnostics: ChunkDiagnostics
     growths: int
     compile_s: float
+
+
+def advance_batch(
+    system: System,
+    state: SimulationState,
+    laws: ContactLaw,
+    particles: Particles,
+    num_steps: int,
+    active: np.ndarray | None = None,
+    sharding: MemberSharding | None = None,
+) -> BatchChunkResult:
+    """`num_steps` steps of the `active` (B,) bool members (all by default) with the shared rebuild, the
+    overflow growth of `run_batch_chunk`, and the inactive ones given stand-ins (module doc); split over
+    `sharding`'s devices if given. A NaN/Inf is only reported (`diagnostics.nonfinite`, (B,)); the network and
+    diagnostics of an inactive member are its stand-in's. Raises `SimulationError` if a member's list
+    overflowed before the chunk (start from `initialize_batch`)."""
+    if overflowed(state.contacts):
+        raise SimulationError("a member's contact list overflowed before the chunk started (use initialize_batch)")
+    sources = None if active is None or np.all(active) else stand_in_sources(active)
+    member_laws = laws if sources is None else _taken(laws, sources)
+    growths, compile_s = 0, 0.0
+    while True:
+        inputs = state if sources is None else _taken(state, sources)
+        inputs, member_laws, placed_particles = place_batch(sharding, inputs, member_laws, particles)
+        chunk = batch_chunk(system, num_steps, inputs, member_laws, placed_particles, sharding)
+        compile_s += chunk.compile_s
+        new_state, network, diagnostics = chunk.compiled(inputs, member_laws, placed_particles)
+        if not overflowed(diagnostics):
+            break
+        start = state
+
+        def rebuilt_at_start(system: System, start: SimulationState = start) -> SimulationState:
+            nonlocal growths
+            growths += 1
+            return _rebuilt_members(system, start, particles)
+
+        system, state = grow_until_fits(system, rebuilt_at_start, needs=diagnostics)
+    if sources is not None:
+        new_state = select_members(np.asarray(active, bool), new_state, state)
+    return BatchChunkResult(system, new_state, state, network, diagnostics, growths, compile_s)
 
 
 def run_batch_chunk(
@@ -210,28 +349,13 @@ def run_batch_chunk(
     state (until all fit) and the chunk is redone. Raises `SimulationError` if a member's list overflowed
     before the chunk (start from `initialize_batch`), or if a position or force became NaN/Inf.
     """
-    if overflowed(state.contacts):
-        raise SimulationError("a member's contact list overflowed before the chunk started (use initialize_batch)")
-    growths, compile_s = 0, 0.0
-    while True:
-        chunk = batch_chunk(system, num_steps, state, laws, particles)
-        compile_s += chunk.compile_s
-        new_state, network, diagnostics = chunk.compiled(state, laws, particles)
-        if not overflowed(diagnostics):
-            break
-        start = state
-
-        def rebuilt_at_start(system: System, start: SimulationState = start) -> SimulationState:
-            nonlocal growths
-            growths += 1
-            return _rebuilt_members(system, start, particles)
-
-        system, state = grow_until_fits(system, rebuilt_at_start, needs=diagnostics)
-    nonfinite = np.asarray(diagnostics.nonfinite)
+    result = advance_batch(system, state, laws, particles, num_steps)
+    nonfinite = np.asarray(result.diagnostics.nonfinite)
     if nonfinite.any():
         members = np.flatnonzero(nonfinite).tolist()
+        start_s, end_s = float(np.min(np.asarray(result.start_state.time_s))), float(np.max(np.asarray(result.state.time_s)))
         raise SimulationError(
-            f"a position or force became NaN/Inf in batch members {members} between t = "
-            f"{float(np.min(np.asarray(state.time_s))):.6g} s and t = {float(np.max(np.asarray(new_state.time_s))):.6g} s"
+            f"a position or force became NaN/Inf in batch members {members} between t = {start_s:.6g} s and "
+            f"t = {end_s:.6g} s"
         )
-    return BatchChunkResult(system, new_state, network, diagnostics, growths, compile_s)
+    return result

@@ -1,0 +1,134 @@
+"""`jdem sweep CONFIG --values KEY=V1,V2,... --out sweep/`: a batch of runs as one vmapped program.
+
+The members are the cartesian product of the `--values` lists (repeatable;
+keys of `[contact]`, e.g. `--values contact.adhesive_over_elastic=0,0.1,0.2,0.4,0.6,1
+--values contact.friction_coefficient=0.01,0.1` makes 12 members, the first key
+varying slowest); each member's config is CONFIG with the `--set` overrides and
+its values, validated like `jdem run`'s (`jdem.runs.sweep` for what the sweep
+writes and how faults and resume work).
+
+- `--devices N` splits the members over N devices (`jax.sharding`); the batch is
+  padded to a multiple of N. On CPU, N host devices are made available when JAX
+  has not started yet (`jax_num_cpu_devices`; the same as setting
+  `XLA_FLAGS=--xla_force_host_platform_device_count=N` before JAX starts).
+- `--resume` continues an interrupted sweep bitwise (same CONFIG, `--set`,
+  `--values` and `--devices`); `--force` overwrites an existing one.
+
+Exit codes: 0 all members completed, 2 invalid config, values or options
+(nothing written), 3 a member faulted (the others completed; each fault is
+named) or a write failed, 130 interrupted (a checkpoint was written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+
+from jdem.cli import EXIT_INTERRUPTED, EXIT_SIMULATION_ERROR
+from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
+from jdem.config import load_toml
+from jdem.errors import ConfigError
+from jdem.runs.driver import Outcome
+from jdem.runs.sweep import Assignment, SweepAxis, SweepPlan, plan_sweep, resume_sweep, start_sweep
+from jdem.scenarios import RunnableConfig, parse_config
+
+VALUES_EXAMPLE = "KEY=V1,V2,... with a [contact] key, e.g. contact.adhesive_over_elastic=0,0.1,0.2,0.4,0.6,1"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "sweep",
+        help="run a batch of contact parameters from one packing as one vmapped program (one run file per member)",
+        description=(
+            "Run the members of a sweep (the cartesian product of the --values lists) as one vmapped program "
+            "from the same initial packing; one run file per member, a summary CSV, one batched checkpoint. "
+            "Ctrl-C writes a checkpoint and stops; --resume continues bitwise identically."
+        ),
+    )
+    parser.add_argument("config", type=Path, help="the TOML config (see experiments/)")
+    parser.add_argument(
+        "--values", action="append", default=[], metavar="KEY=V1,V2,...", help=f"a swept key ({VALUES_EXAMPLE}); repeatable"
+    )
+    parser.add_argument("--out", type=Path, required=True, help="the sweep's folder (member run files, checkpoint, summary)")
+    parser.add_argument("--devices", type=int, default=1, help="split the members over this many devices (default 1)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue from the sweep's checkpoint (same options required)")
+    mode.add_argument("--force", action="store_true", help="overwrite an existing sweep")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help=f"override a config key for all members ({SET_EXAMPLE})"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=handle)
+
+
+def parse_values(text: str) -> SweepAxis:
+    """`--values KEY=V1,V2,...` -> its axis (each value read as TOML, as `--set` reads one); raises `ConfigError`."""
+    key, equals, listed = text.partition("=")
+    if not equals or not listed.strip() or not key.strip():
+        raise ConfigError("--values", text, VALUES_EXAMPLE)
+    values = []
+    for item in listed.split(","):
+        path, value = parse_assignment(f"{key.strip()}={item.strip()}")
+        if not item.strip():
+            raise ConfigError("--values", text, f"{VALUES_EXAMPLE} (an empty value in the list)")
+        values.append(value)
+    return SweepAxis(".".join(path), tuple(values))
+
+
+def build_plan(args: argparse.Namespace) -> SweepPlan:
+    """The validated plan of CONFIG with `--set` and `--values`; raises `ConfigError`."""
+    table = load_toml(args.config)
+    overrides = [(text, *parse_assignment(text)) for text in args.set]
+
+    def configure(assignment: Assignment) -> RunnableConfig:
+        member = [(f"--values {key}={value}", key.split("."), value) for key, value in assignment]
+        return parse_config(with_overrides(table, overrides + member))
+
+    return plan_sweep([parse_values(text) for text in args.values], configure)
+
+
+def require_devices(count: int) -> None:
+    """Make `count` devices available, or raise `ConfigError` naming `--devices`.
+
+    On CPU, asks JAX for `count` host devices if its backend has not started (`jax_num_cpu_devices`).
+    """
+    if count < 1:
+        raise ConfigError("--devices", count, ">= 1")
+    if count > 1:
+        try:
+            jax.config.update("jax_num_cpu_devices", count)
+        except RuntimeError:  # the backend has started: its device count is fixed
+            pass
+    available = len(jax.devices())
+    if count > available:
+        message = (
+            f"invalid --devices = {count}: allowed 1 to {available} (the {jax.default_backend()} devices of this "
+            f"process; on CPU, set XLA_FLAGS=--xla_force_host_platform_device_count={count} before JAX starts)"
+        )
+        raise ConfigError("--devices", count, f"1 to {available}", message)
+
+
+def _log(message: str) -> None:
+    print(message, flush=True)
+
+
+def handle(args: argparse.Namespace) -> int:
+    plan = build_plan(args)
+    require_devices(args.devices)
+    show_progress = not args.no_progress
+    try:
+        if args.resume:
+            result = resume_sweep(plan, args.out, args.devices, show_progress, _log)
+        else:
+            result = start_sweep(plan, args.out, args.force, args.devices, show_progress, _log)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the time loop started
+        print("jdem sweep: stopped at once; the last checkpoint (if any) is kept", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    for label, fault in result.faults.items():
+        print(f"jdem sweep: member {label} stopped: {fault}", file=sys.stderr)
+    if result.outcome is Outcome.INTERRUPTED:
+        return EXIT_INTERRUPTED
+    return EXIT_SIMULATION_ERROR if result.faults else 0

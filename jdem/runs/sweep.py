@@ -1,0 +1,515 @@
+"""Sweeps behind `jdem sweep`: a batch of runs that differ in their contact law, as one vmapped program.
+
+A sweep is a `SweepPlan`: the base config (CONFIG with its `--set` overrides)
+and axes of values for `[contact]` keys (`SweepAxis`); its members are the
+cartesian product of the axes (the first axis varies slowest), each a full
+config validated like `jdem run`'s. The scenario is built once from the base
+config (the same initial packing for all: for a ring cell the base config's
+filling), the members' laws are stacked, and the batch advances chunk by chunk
+with `jdem.simulate.batch.advance_batch` (shared rebuild, overflow growth for
+all members, one compiled chunk). Members may differ only in `[contact]`, with
+the same model and time step (`plan_sweep` checks it).
+
+Outputs in the sweep's folder (`SweepPaths`):
+
+- `<label>.h5` per member (label e.g. `member_001_kc0.1_mu0.01`): a run file in the
+  normal schema (`jdem.runs.run_file`) whose `config_toml` is that member's full
+  config, with its XDMF sidecar `<label>.xdmf`; the same schedule of snapshots
+  as `jdem run` of that config;
+- `sweep.checkpoint.h5`: one checkpoint of the whole batch (`jdem.runs.checkpoint`,
+  every leaf with a leading member axis B; its `config_toml` is the sweep's TOML,
+  `SweepPlan.toml`: the axes and the base config), written atomically on the
+  driver's schedule (after `checkpoint_every_chunks` chunks, after
+  `checkpoint_interval_wall_s`, on SIGINT/SIGTERM, at the end);
+- `<label>.fault.json` for a member that faulted;
+- `summary.csv`: one row per member (`jdem.runs.csv_files.SWEEP_CSV_COLUMNS`).
+
+Faults: after every chunk each active member is checked as `jdem run` checks a
+run (NaN/Inf, an overlap above `[run] max_overlap_over_min_radius`, particles
+leaving the domain). A member that faulted is stopped: its state stays at the
+chunk's start (it is inactive from then on: stand-ins keep the program's shape,
+see `jdem.simulate.batch`), its fault file is written and the others go on; its
+run file keeps every snapshot taken before the faulty chunk. A member's progress
+is its state's step, so the checkpoint needs no other record of the faults.
+
+Resume (`resume_sweep`): the member run files are truncated to what the
+checkpoint holds, stale fault files of members still active there removed, and
+the batch continues with the same compiled chunks on the same inputs: bitwise
+the same member files as an uninterrupted sweep (with the same device count).
+
+Devices (`devices` > 1): the member axis is split over that many devices
+(`jdem.simulate.batch.MemberSharding`); the batch is padded with inactive
+stand-ins to a multiple of the device count (the padding is never written).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import json
+import math
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tomli_w
+
+from jdem.config import to_mapping
+from jdem.contact.law import ContactLaw
+from jdem.errors import ConfigError, SimulationError
+from jdem.runs.checkpoint import Checkpoint, RunProgress, load_checkpoint, save_checkpoint
+from jdem.runs.csv_files import SweepRow, write_sweep_csv
+from jdem.runs.driver import (
+    FaultLimits,
+    Log,
+    OutputPaths,
+    Outcome,
+    RunFault,
+    canonical_config_toml,
+    check_faults,
+    chunk_end_step,
+    first_snapshot,
+    interrupt_requests,
+    jitted_initialize,
+    progress_bar,
+    run_header,
+    show_time,
+    snapshot_count_after,
+    snapshot_of,
+    toml_differences,
+    write_fault,
+    writes_advising,
+)
+from jdem.runs.file_safety import writer_lock
+from jdem.runs.restart import state_template
+from jdem.runs.run_file import append_snapshot, create_run_file, fsync_path, truncate_run, write_xdmf
+from jdem.scenarios import RunnableConfig, Scenario, build_scenario
+from jdem.scenarios.run_config import resolve_time_step
+from jdem.simulate.batch import (
+    MemberSharding,
+    advance_batch,
+    initialize_batch,
+    member_sharding,
+    select_members,
+    stack,
+)
+from jdem.simulate.engine import SimulationState, System
+
+SHORT_NAMES = {"contact.adhesive_over_elastic": "kc", "contact.friction_coefficient": "mu"}  # in member labels
+SWEPT_SECTION = "contact"  # members may differ in this section only
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepAxis:
+    """One `--values KEY=V1,V2,...`: a dotted config key ("contact.adhesive_over_elastic") and its values."""
+
+    key: str
+    values: tuple[Any, ...]
+
+
+Assignment = tuple[tuple[str, Any], ...]  # (dotted key, value) per axis: what makes a member
+
+
+def _shown(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class Member:
+    """One member of a sweep.
+
+    Attributes:
+        index: its place in the batch (0 …  B − 1).
+        assignment: the values of the sweep's keys for it.
+        config: its full config (the base config with `assignment`), validated.
+        collision_time_s: t_c of its lightest pair (s), recorded in its run file.
+    """
+
+    index: int
+    assignment: Assignment
+    config: RunnableConfig
+    collision_time_s: float
+
+    @property
+    def label(self) -> str:
+        """Its file name stem, e.g. "member_001_kc0.1_mu0.01"."""
+        parts = [f"{SHORT_NAMES.get(key, key.rpartition('.')[2])}{_shown(value)}" for key, value in self.assignment]
+        return "_".join([f"member_{self.index:03d}", *parts])
+
+    def describe(self) -> str:
+        """Its label and parameters, e.g. "member_001_kc0.1 (contact.adhesive_over_elastic = 0.1)"."""
+        return f"{self.label} (" + ", ".join(f"{key} = {_shown(value)}" for key, value in self.assignment) + ")"
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPlan:
+    """A sweep: the base config, its axes and its members (the cartesian product of the axes)."""
+
+    config: RunnableConfig
+    axes: tuple[SweepAxis, ...]
+    members: tuple[Member, ...]
+
+    def toml(self) -> str:
+        """What the sweep's checkpoint records and a resume must match: the axes and the full base config."""
+        sweep = {"keys": [axis.key for axis in self.axes], "values": {axis.key: list(axis.values) for axis in self.axes}}
+        return tomli_w.dumps({"sweep": sweep, "config": to_mapping(self.config)})
+
+
+def plan_sweep(axes: Sequence[SweepAxis], configure: Callable[[Assignment], RunnableConfig]) -> SweepPlan:
+    """The plan of a sweep over `axes`; `configure(assignment)` is the validated config with the assignment's
+    overrides (the base config for an empty one), raising `ConfigError` for a bad value.
+
+    Raises `ConfigError` (naming `--values`) for a key outside `[contact]`, a key given twice, an empty axis, or
+    members that differ in the contact model or the time step (the batch shares them).
+    """
+    keys = [axis.key for axis in axes]
+    for axis in axes:
+        if axis.key.partition(".")[0] != SWEPT_SECTION:
+            message = (
+                f"invalid --values {axis.key}: allowed a key of [{SWEPT_SECTION}] (the members share the packing, "
+                "the domain and the schedule; give other keys with --set, for all members)"
+            )
+            raise ConfigError("--values", axis.key, f"a key of [{SWEPT_SECTION}]", message)
+        if keys.count(axis.key) > 1:
+            raise ConfigError("--values", axis.key, "each key once", f"invalid --values {axis.key}: given twice")
+    if not axes:
+        raise ConfigError("--values", None, "at least one KEY=V1,V2,... (e.g. contact.adhesive_over_elastic=0,0.1,0.2)")
+    base = configure(())
+    base_step, _ = resolve_time_step(base.contact, base.particles, base.run.time_step_s)
+    base_structure = jax.tree_util.tree_structure(base.contact.law())
+    members = []
+    for index, values in enumerate(itertools.product(*(axis.values for axis in axes))):
+        assignment = tuple(zip(keys, values))
+        config = configure(assignment)
+        time_step, collision_time = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
+        member = Member(index, assignment, config, collision_time)
+        if jax.tree_util.tree_structure(config.contact.law()) != base_structure:
+            raise ConfigError("--values", member.describe(), f"the contact model of the config ({base.contact.model!r})")
+        if time_step != base_step:
+            message = (
+                f"--values: {member.describe()} has the time step {time_step:.6g} s, the config {base_step:.6g} s; "
+                "the members share one time step: set run.time_step_s (--set run.time_step_s=...)"
+            )
+            raise ConfigError("--values", member.describe(), f"the time step of the config ({base_step:.6g} s)", message)
+        members.append(member)
+    return SweepPlan(base, tuple(axes), tuple(members))
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPaths:
+    """The files of a sweep in its folder (module doc)."""
+
+    folder: Path
+
+    def member(self, member: Member) -> OutputPaths:
+        return OutputPaths(self.folder / f"{member.label}.h5")
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.folder / "sweep.checkpoint.h5"
+
+    @property
+    def summary(self) -> Path:
+        return self.folder / "summary.csv"
+
+    def existing(self, plan: SweepPlan) -> list[Path]:
+        """The sweep's outputs already on disk."""
+        members = [path for member in plan.members for path in self.member(member).existing()]
+        return members + [path for path in (self.checkpoint, self.summary) if path.exists()]
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepOutcome:
+    """How a sweep ended: `outcome` of the batch, and the members that faulted (label → the fault's message)."""
+
+    outcome: Outcome
+    faults: dict[str, str]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sweep:
+    """The fixed context of a sweep."""
+
+    plan: SweepPlan
+    scenario: Scenario
+    paths: SweepPaths
+    run_id: str
+    laws: ContactLaw  # stacked, padded to `padded_count`
+    sharding: MemberSharding | None
+    padded_count: int
+
+    @property
+    def size(self) -> int:
+        return len(self.plan.members)
+
+    def member_run_id(self, member: Member) -> str:
+        return f"{self.run_id}-{member.index:03d}"
+
+    def resume_advice(self, time_s: float) -> str:
+        return (
+            f"the sweep stopped at t = {time_s:.6g} s; its last checkpoint {self.paths.checkpoint} is kept (if one was "
+            f"written): free space (or fix the file), then continue with `jdem sweep CONFIG --values ... --out "
+            f"{self.paths.folder} --resume`, or start again with --force"
+        )
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _padded(tree: Any, count: int) -> Any:
+    """A stacked pytree padded to `count` members with copies of member 0."""
+    extra = count - jax.tree_util.tree_leaves(tree)[0].shape[0]
+    return jax.tree_util.tree_map(lambda leaf: jnp.concatenate([leaf, jnp.repeat(leaf[:1], extra, axis=0)]), tree)
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _first(tree: Any, count: int) -> Any:
+    """The first `count` members of a stacked pytree."""
+    return jax.tree_util.tree_map(lambda leaf: leaf[:count], tree)
+
+
+def _member_of(tree: Any, index: int) -> Any:
+    return jax.tree_util.tree_map(lambda leaf: leaf[index], tree)
+
+
+def _context(plan: SweepPlan, scenario: Scenario, paths: SweepPaths, run_id: str, devices: int) -> _Sweep:
+    """The sweep's context on `devices` devices: the laws stacked and padded to a multiple of `devices`."""
+    sharding = member_sharding(devices) if devices > 1 else None
+    padded = math.ceil(len(plan.members) / devices) * devices
+    laws = _padded(stack([member.config.contact.law() for member in plan.members]), padded)
+    return _Sweep(plan, scenario, paths, run_id, laws, sharding, padded)
+
+
+def _describe(sweep: _Sweep) -> str:
+    scenario, schedule = sweep.scenario, sweep.scenario.schedule
+    devices = f"split over {sweep.sharding.device_count} devices" if sweep.sharding else "on one device"
+    padding = f" (padded to {sweep.padded_count})" if sweep.padded_count > sweep.size else ""
+    return (
+        f"sweep of {sweep.size} members{padding} {devices}: {sweep.plan.config.scenario} scenario, "
+        f"N = {scenario.particles.count} particles, dt = {schedule.time_step_s:.4g} s, "
+        f"{schedule.total_steps * scenario.particles.count * sweep.size:.3g} particle-steps in all\n"
+        f"  {schedule.describe()}\n"
+        f"  output: {sweep.paths.folder}/member_*.h5, checkpoint {sweep.paths.checkpoint}"
+    )
+
+
+def _commit(sweep: _Sweep, system: System, state: SimulationState, progress: RunProgress) -> None:
+    """Make the member run files durable, then write the batch's checkpoint (real members only) and the sidecars."""
+    for member in sweep.plan.members:
+        fsync_path(sweep.paths.member(member).run)
+    checkpoint = Checkpoint(
+        state=_first(state, sweep.size),
+        particles=sweep.scenario.particles,
+        contact_list=system.contact_list,
+        progress=progress,
+        run_id=sweep.run_id,
+        config_toml=sweep.plan.toml(),
+        seed=sweep.plan.config.run.seed,
+    )
+    save_checkpoint(sweep.paths.checkpoint, checkpoint)
+    for member in sweep.plan.members:
+        paths = sweep.paths.member(member)
+        write_xdmf(paths.run, paths.xdmf)
+
+
+def _member_fault(
+    member: Member, limits: FaultLimits, start: SimulationState, end: SimulationState, result: Any
+) -> SimulationError | None:
+    """The fault of `member` in the chunk from `start` to `end` (its host states), or None."""
+    window = f"between t = {float(start.time_s):.6g} s and t = {float(end.time_s):.6g} s"
+    if bool(np.asarray(result.diagnostics.nonfinite)[member.index]):
+        return SimulationError(
+            f"a position or force became NaN/Inf {window} (likely cause: time step too large for the member's "
+            "contact parameters, or overlapping initial positions)"
+        )
+    network, diagnostics = _member_of(result.network, member.index), _member_of(result.diagnostics, member.index)
+    try:
+        check_faults(limits, end, network, diagnostics, float(start.time_s))
+    except RunFault as fault:
+        return fault
+    return None
+
+
+def _advance(
+    sweep: _Sweep, system: System, state: SimulationState, progress: RunProgress, active: np.ndarray,
+    show_progress: bool, log: Log,
+) -> SweepOutcome:
+    """Run the remaining chunks of the `active` (B,) members, writing snapshots and checkpoints."""
+    schedule, particles = sweep.scenario.schedule, sweep.scenario.particles
+    config = sweep.plan.config
+    limits = FaultLimits(config.run.max_overlap_over_min_radius, sweep.scenario.escaped)
+    active = np.concatenate([active, np.zeros(sweep.padded_count - sweep.size, bool)])
+    state = _padded(state, sweep.padded_count)
+    started = last_checkpoint = time.monotonic()
+    bar = progress_bar(schedule.total_steps, progress.chunks_done * schedule.steps_per_chunk, show_progress)
+    with bar, interrupt_requests() as interrupted:
+        while progress.chunks_done < schedule.chunk_count and active.any():
+            steps = chunk_end_step(schedule, progress.chunks_done) - progress.chunks_done * schedule.steps_per_chunk
+            result = advance_batch(system, state, sweep.laws, particles, steps, active, sweep.sharding)
+            system = result.system
+            host_start, host_end = jax.device_get(result.start_state), jax.device_get(result.state)
+            moved = active.copy()
+            for member in sweep.plan.members:
+                if not moved[member.index]:
+                    continue
+                start, end = _member_of(host_start, member.index), _member_of(host_end, member.index)
+                fault = _member_fault(member, limits, start, end, result)
+                if fault is not None:
+                    active[member.index] = False
+                    paths = sweep.paths.member(member)
+                    with writes_advising(sweep.resume_advice(float(start.time_s)), paths.run):
+                        write_fault(paths.fault, fault, start, sweep.paths.checkpoint, member=member.describe())
+                    log(f"{member.describe()} stopped: {fault}; its run file {paths.run} keeps its snapshots, the others go on")
+            if not active.all():
+                state = select_members(active, result.state, result.start_state)
+            else:
+                state = result.state
+            chunks_done = progress.chunks_done + 1
+            wall_clock_due = time.monotonic() - last_checkpoint >= schedule.checkpoint_interval_wall_s
+            time_s = float(np.max(host_end.time_s))
+            with writes_advising(sweep.resume_advice(time_s), sweep.paths.folder):
+                if schedule.snapshot_after(chunks_done):
+                    _append_snapshots(sweep, active, host_end, result)
+                progress = RunProgress(chunks_done, snapshot_count_after(schedule, chunks_done))
+                if schedule.checkpoint_after(chunks_done) or wall_clock_due or interrupted.is_set() or not active.any():
+                    _commit(sweep, system, state, progress)
+                    last_checkpoint = time.monotonic()
+            show_time(bar, steps, time_s, config.run.duration_s)
+            if interrupted.is_set() and chunks_done < schedule.chunk_count:
+                log(f"interrupted at t = {time_s:.6g} s; checkpoint written to {sweep.paths.checkpoint}; continue with --resume")
+                return SweepOutcome(Outcome.INTERRUPTED, _write_summary(sweep, _first(state, sweep.size)))
+    log(f"sweep ended after {time.monotonic() - started:.1f} s of wall-clock time; members in {sweep.paths.folder}")
+    return SweepOutcome(Outcome.COMPLETED, _write_summary(sweep, _first(state, sweep.size)))
+
+
+def _append_snapshots(sweep: _Sweep, active: np.ndarray, host_end: SimulationState, result: Any) -> None:
+    """A snapshot of every active member at the end of the chunk."""
+    for member in sweep.plan.members:
+        if active[member.index]:
+            index = member.index
+            network, diagnostics = _member_of(result.network, index), _member_of(result.diagnostics, index)
+            snapshot = snapshot_of(_member_of(host_end, index), network, diagnostics.kinetic_energy_J, diagnostics)
+            append_snapshot(sweep.paths.member(member).run, snapshot)
+
+
+def _member_chunks(schedule: Any, state: SimulationState) -> np.ndarray:
+    """The chunks each member (B,) has done, from its step."""
+    step = np.asarray(state.step)
+    return np.where(step == schedule.total_steps, schedule.chunk_count, step // schedule.steps_per_chunk)
+
+
+def _write_summary(sweep: _Sweep, state: SimulationState) -> dict[str, str]:
+    """Write `summary.csv` (each member's parameters, status, end time and snapshots, and its fault if any) for
+    the members' `state` (B); returns the faulted members' labels and fault messages."""
+    schedule = sweep.scenario.schedule
+    chunks = _member_chunks(schedule, state)
+    rows = []
+    for member in sweep.plan.members:
+        paths = sweep.paths.member(member)
+        done = int(chunks[member.index])
+        faulted = paths.fault.exists()
+        status = "faulted" if faulted else ("completed" if done == schedule.chunk_count else "running")
+        rows.append(
+            SweepRow(
+                member=member.label,
+                run_file=paths.run.name,
+                adhesive_over_elastic=member.config.contact.adhesive_over_elastic,
+                friction_coefficient=member.config.contact.friction_coefficient,
+                parameters=";".join(f"{key}={_shown(value)}" for key, value in member.assignment),
+                status=status,
+                end_time_s=float(np.asarray(state.time_s)[member.index]),
+                snapshots=snapshot_count_after(schedule, done),
+                fault=json.loads(paths.fault.read_text())["error"] if faulted else "",
+            )
+        )
+    with writes_advising(sweep.resume_advice(float(np.max(np.asarray(state.time_s)))), sweep.paths.summary):
+        write_sweep_csv(sweep.paths.summary, rows)
+    return {row.member: row.fault for row in rows if row.status == "faulted"}
+
+
+def start_sweep(
+    plan: SweepPlan, folder: Path, force: bool, devices: int, show_progress: bool, log: Log
+) -> SweepOutcome:
+    """Start a new sweep in `folder` (created if needed) on `devices` devices.
+
+    Raises `ConfigError` (nothing written) if outputs exist and `force` is False.
+    """
+    paths = SweepPaths(folder)
+    with writer_lock(paths.checkpoint, create_folder=True):
+        existing = paths.existing(plan)
+        if existing and not force:
+            listed = ", ".join(str(path) for path in existing)
+            message = f"output exists: {listed} (use --force to overwrite or --resume to continue)"
+            raise ConfigError("--out", str(folder), "a new output", message)
+        sweep = _context(plan, build_scenario(plan.config), paths, uuid.uuid4().hex, devices)
+        log(_describe(sweep))
+        scenario = sweep.scenario
+        laws = [member.config.contact.law() for member in plan.members]
+        position = jnp.asarray(scenario.initial_position_m, scenario.dtype)
+        start = initialize_batch(
+            scenario.system, laws, scenario.particles, position, dtype=scenario.dtype, initializer=jitted_initialize
+        )
+        with writes_advising(sweep.resume_advice(0.0), folder):
+            for path in existing:
+                path.unlink()
+            for member, law in zip(plan.members, laws):
+                header = run_header(
+                    scenario, plan.config.scenario, canonical_config_toml(member.config), sweep.member_run_id(member),
+                    member.collision_time_s,
+                )
+                member_state = _member_of(start.state, member.index)
+                snapshot = first_snapshot(start.system, law, scenario.particles, member_state)
+                create_run_file(paths.member(member).run, header, snapshot)
+            progress = RunProgress(chunks_done=0, snapshot_count=1)
+            _commit(sweep, start.system, start.state, progress)
+        active = np.ones(len(plan.members), bool)
+        return _advance(sweep, start.system, start.state, progress, active, show_progress, log)
+
+
+def batched_template(template: Any, size: int) -> Any:
+    """Shape structs of a pytree with a leading member axis of `size` added to every leaf of `template`."""
+    return jax.tree_util.tree_map(lambda leaf: jax.ShapeDtypeStruct((size, *leaf.shape), leaf.dtype), template)
+
+
+def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: bool, log: Log) -> SweepOutcome:
+    """Continue the sweep in `folder` from its checkpoint (same plan required) on `devices` devices.
+
+    Raises `ConfigError` (nothing written) without a checkpoint, or if `plan` differs from the sweep's.
+    """
+    paths = SweepPaths(folder)
+    if not paths.checkpoint.is_file():
+        message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the sweep without --resume)"
+        raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
+    with writer_lock(paths.checkpoint):
+        scenario = build_scenario(plan.config)
+        template = batched_template(state_template(scenario), len(plan.members))
+        checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+        differences = toml_differences(checkpoint.config_toml, plan.toml())
+        if differences:
+            raise ConfigError(
+                "config", "differs", "the sweep's config and values",
+                "the config or values differ from the sweep's (a resumed sweep must use the same):\n  "
+                + "\n  ".join(differences),
+            )
+        sweep = _context(plan, scenario, paths, checkpoint.run_id, devices)
+        schedule = scenario.schedule
+        chunks = _member_chunks(schedule, checkpoint.state)
+        active = chunks == checkpoint.progress.chunks_done
+        time_s = float(np.max(np.asarray(checkpoint.state.time_s)))
+        with writes_advising(sweep.resume_advice(time_s), folder):
+            for member in plan.members:
+                member_paths = paths.member(member)
+                truncate_run(member_paths.run, snapshot_count_after(schedule, int(chunks[member.index])), sweep.member_run_id(member))
+                write_xdmf(member_paths.run, member_paths.xdmf)
+                if active[member.index]:
+                    member_paths.fault.unlink(missing_ok=True)  # it faulted after the checkpoint: it runs again
+        system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
+        if checkpoint.progress.chunks_done == schedule.chunk_count or not active.any():
+            log(f"the sweep in {folder} is already complete (t = {time_s:.6g} s)")
+            return SweepOutcome(Outcome.ALREADY_COMPLETE, _write_summary(sweep, checkpoint.state))
+        log(_describe(sweep))
+        log(f"resuming from chunk {checkpoint.progress.chunks_done} (t = {time_s:.6g} s)")
+        return _advance(sweep, system, checkpoint.state, checkpoint.progress, active, show_progress, log)
