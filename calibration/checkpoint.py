@@ -5,7 +5,8 @@
 - `/state/...`: every leaf of the simulation state to continue from (as a run's checkpoint,
   `jdem.runs.checkpoint`), `/optimizer/...`: the optax state's leaves, `/z`: the parameters (2,)
   in (log kc/k2, logit μ), `/last_locus/pressure_Pa`, `/last_locus/shear_stress_Pa`: the
-  usable bins of the last iteration's measured windows (for the plot);
+  usable bins of the last iteration's measured windows (for the plot), `/secant/...`: the secant
+  correction of the Jacobian and the last iteration's group residuals (after the first iteration);
 - attributes: `format` = "jdem-calibration-checkpoint", `schema_version`, `identity` (the JSON
   of what the calibration is: target, settings, start, cell; a resume must match it),
   `history` (the JSON list of the iterations' `IterationRecord`s), the contact-list sizes,
@@ -32,7 +33,7 @@ from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import SimulationState, System
 
-from calibration.optimizer import IterationRecord, Progress
+from calibration.optimizer import IterationRecord, Progress, SecantMemory
 
 FORMAT = "jdem-calibration-checkpoint"
 SCHEMA_VERSION = 1
@@ -59,6 +60,10 @@ def save_calibration(
     arrays["z"] = np.asarray(progress.z, dtype=np.float64)
     arrays["last_locus/pressure_Pa"] = np.asarray(progress.last_locus[0], dtype=np.float64)
     arrays["last_locus/shear_stress_Pa"] = np.asarray(progress.last_locus[1], dtype=np.float64)
+    if progress.correction is not None:
+        arrays["secant/correction"] = np.asarray(progress.correction, dtype=np.float64)
+    if progress.memory is not None:
+        arrays |= {f"secant/{name}": np.asarray(getattr(progress.memory, name), dtype=np.float64) for name in ("count", "residual", "z_free")}
     metadata = {
         "format": FORMAT,
         "schema_version": SCHEMA_VERSION,
@@ -114,7 +119,11 @@ def load_calibration(
     system = dataclasses.replace(system, contact_list=ContactListSpec(**json.loads(metadata["contact_list"])))
     history = tuple(_record(row) for row in json.loads(metadata["history"]))
     locus = (arrays["last_locus/pressure_Pa"], arrays["last_locus/shear_stress_Pa"])
-    progress = Progress(np.asarray(arrays["z"], dtype=np.float64), system, state, optimizer_state, history, locus)
+    secant = group("secant")
+    memory = SecantMemory(secant["count"], secant["residual"], secant["z_free"]) if "count" in secant else None
+    progress = Progress(
+        np.asarray(arrays["z"], dtype=np.float64), system, state, optimizer_state, history, locus, secant.get("correction"), memory
+    )
     return SavedCalibration(progress, float(metadata["compile_s"]))
 
 

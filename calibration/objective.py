@@ -45,6 +45,8 @@ zero bins means no information, not a perfect fit.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -140,6 +142,11 @@ def residuals(bins: LocusBins, target: Target, scale_Pa: Array | float | None = 
     return root * standardised
 
 
+def bin_weights(bins: LocusBins, target: Target, scale_Pa: Array | float | None = None) -> Array:
+    """(B,) w_b: the bin's locus weight where its p lies inside the target's range, else 0 (no gradient)."""
+    return _weights_and_standardised(bins, target, scale_Pa)[0]
+
+
 def locus_misfit(bins: LocusBins, target: Target, scale_Pa: Array | float | None = None) -> tuple[Array, Array]:
     """(misfit, count): the weighted mean of r_b² over the usable bins, and Σ w_b (see the module docstring).
 
@@ -156,6 +163,25 @@ def locus_misfit(bins: LocusBins, target: Target, scale_Pa: Array | float | None
     weight, standardised = _weights_and_standardised(bins, target, scale_Pa)
     count = jnp.sum(weight)
     return safe_divide(jnp.sum(weight * standardised**2), count), count
+
+
+RELATIVE_FLOOR = 0.1
+
+
+def with_relative_uncertainty(target: Target, floor: float = RELATIVE_FLOOR) -> Target:
+    """A target without standard deviations given the assumed s_i = |τ_i| + floor × mean |τ| (Pa).
+
+    With it the misfit weighs relative deviations, so that the low-pressure end of a locus, where
+    cohesion shows and |τ| is small, counts as much as the high-pressure end, where friction shows;
+    the floor keeps points near τ = 0 from dominating. The step is recorded in `Target.scalings`
+    (an assumed uncertainty, not a measured one: the covariance is then scaled by the misfit).
+    """
+    if target.shear_stress_sd_Pa is not None:
+        raise ConfigError("target", "has standard deviations", "a target without shear_stress_sd")
+    shear = np.abs(target.shear_stress_Pa)
+    sd = shear + floor * default_scale_Pa(target)
+    step = f"no standard deviations: relative weights, s = |τ| + {floor:g} × mean |τ| = |τ| + {floor * default_scale_Pa(target):.4g} Pa (assumed)"
+    return dataclasses.replace(target, shear_stress_sd_Pa=sd, scalings=(*target.scalings, step))
 
 
 def default_scale_Pa(target: Target) -> float:

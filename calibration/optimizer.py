@@ -10,22 +10,36 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
    J = ∂r/∂z (B, P) for the P free parameters, by **forward-mode** differentiation
    (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
    no checkpointing is needed and memory is that of a forward window; measured 2.3× the cost of a
-   forward window for P = 2 on the calibration cell, against 6–9× for the reverse-mode gradient
-   of one scalar, docs/calibration.md);
-3. the windows' normal equations are summed, A = Σ JᵀJ and g = Σ Jᵀr (one least-squares problem
-   over all their bins), and the optax transformation `gauss_newton(damping)` turns g into the
-   Levenberg–Marquardt step δ = −(A + λ diag A)⁻¹ g, chained with `optax.clip_by_global_norm`
-   (`max_step`, in z) and `optax.scale(learning_rate)`; z ← z + δ.
+   forward window for P = 2, against 6–9× for the reverse-mode gradient of one scalar);
+3. the bins are pooled into G groups by pressure, one per target point (edges at the midpoints
+   of the sorted target pressures): each group's mean residual R_g and mean window Jacobian J_g,
+   weighted by its bin count n_g. Groups keep their meaning from one iteration to the next (the
+   same stretch of the locus), which the secant update needs, and average out the noise of
+   single bins;
+4. the Jacobian used is J_g + C_g: the window's Jacobian plus a **secant correction** C (G, P),
+   updated from the last iteration by Broyden's rule (`secant_corrected`): the least change of
+   J + C that maps the step Δz actually taken to the change ΔR of the relaxed residuals;
+5. the normal equations A = Σ_g n_g (J + C)_gᵀ(J + C)_g, g = Σ_g n_g (J + C)_gᵀ R_g go to the optax
+   transformation `gauss_newton(damping)` (the Levenberg–Marquardt step δ = −(A + λ diag A)⁻¹ g),
+   chained with `optax.clip_by_global_norm` (`max_step`, in z) and `optax.scale(learning_rate)`;
+   z ← z + δ.
 
-**Why Gauss–Newton and not a gradient step.** The misfit is a sum of squares over bins whose
-Jacobian the forward-mode pass gives whole: A is the curvature of the misfit without any
-second derivative, so each step is scaled per parameter and the kc–μ coupling (a steeper locus
-with less cohesion fits almost as well) is undone by A⁻¹ instead of zig-zagging along the
-valley. A is also what the uncertainty needs. The short window's Jacobian is the instantaneous
-response of the stresses (the contact forces at the current packing); the steady-state response
-also carries the packing's slower change, so the step is a preconditioned fixed-point iteration,
-not Newton's method: its fixed point, where the relaxed state's locus matches the target, is
-the answer regardless of that difference, and the damping and clipping keep it stable.
+**Why a secant correction.** A window's Jacobian is the response of the *current packing* to the
+parameters: the contact forces change at once (friction limits every sliding contact, so its
+instantaneous effect on τ is large; adhesion acts only on the contacts in their attractive
+branch). The locus in steady shear responds differently, because the packing's structure
+adapts over a strain of order one: friction matters less and adhesion more (the paper's μ* moves
+little with μ, its cohesion much with kc). On the calibration cell the window's Jacobian alone
+sent μ down where the target needed it up (docs/calibration.md). Broyden's update learns the
+steady response along the directions the loop explores, starting from the window's, and the
+fixed point of the loop (the relaxed locus matching the target) does not depend on it; the
+window's Jacobian is what makes the first steps informed and keeps every later one anchored in
+the current state.
+
+**Why Gauss–Newton.** The misfit is a sum of squares whose Jacobian the forward-mode pass gives
+whole: A is the curvature without second derivatives, each step is scaled per parameter and the
+kc–μ coupling (a steeper locus with less cohesion fits almost as well) is undone by A⁻¹ instead
+of zig-zagging along the valley; A is also what the uncertainty needs.
 
 **Stopping rule.** Each iteration has a standard error se_k of z from its own windows
 (σ² A⁻¹, σ² = Σr² / (bins − P) where the target has no standard deviations, else 1). An
@@ -33,13 +47,13 @@ iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parame
 inside the noise. The loop stops after `patience` quiet iterations in a row, or at
 `max_iterations` (then the result is flagged not converged).
 
-**Estimate and uncertainty.** Each iteration's undamped-to-the-optimum estimate is
-ẑ_k = z_k + δ_k (before clipping). The result is the mean of ẑ over the last `patience`
-iterations; its standard error per parameter is the larger of (a) the Gauss–Newton error of the
-pooled windows, σ² (Σ A)⁻¹, which treats bins as independent (they are not: the kernel spreads a
-particle over neighbouring bins and frames within a window are correlated, so it is a lower
-bound), and (b) the spread of the ẑ_k, sd/√K. Both are mapped to kc/k2 and μ by the delta method
-(dkc = kc dz₀, dμ = μ(1 − μ) dz₁); the kc–μ correlation is that of (a).
+**Estimate and uncertainty.** Each iteration's estimate of the optimum is ẑ_k = z_k + δ_k
+(before clipping). The result is the mean of ẑ over the last `patience` iterations; its standard
+error per parameter is the larger of (a) the Gauss–Newton error of the pooled iterations,
+σ² (Σ A)⁻¹, which treats bins as independent (they are not: the kernel spreads a particle over
+neighbouring bins and frames within a window are correlated, so it is a lower bound), and (b) the
+spread of the ẑ_k, sd/√K. Both are mapped to kc/k2 and μ by the delta method (dkc = kc dz₀,
+dμ = μ(1 − μ) dz₁); the kc–μ correlation is that of (a).
 """
 
 from __future__ import annotations
@@ -62,7 +76,7 @@ from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_f
 from jdem.simulate.engine import SimulationState, System
 from jdem.simulate.particles import Particles
 
-from calibration.objective import from_unconstrained, locus_misfit, residuals, to_unconstrained
+from calibration.objective import bin_weights, from_unconstrained, residuals, to_unconstrained
 from calibration.settings import PARAMETERS, CalibrationSettings
 from calibration.targets import Target
 
@@ -110,7 +124,9 @@ class Problem:
     Attributes:
         spec, kernel: the window and its kernel (`jdem.forward.ring_window_spec`).
         target: the target in the model's units (Pa).
-        scale_Pa: σ_b for a target without standard deviations (Pa).
+        scale_Pa: σ_b for a target without standard deviations (Pa; None where it has them).
+        measured_sd: whether the target's standard deviations were measured (the covariance is then
+            σ² = 1 A⁻¹) or assumed (`calibration.objective.with_relative_uncertainty`: scaled by the misfit).
         law: the contact law whose kc and μ are replaced (its k2 converts kc/k2 to kc).
         particles: the cell's particles (N,).
         settings: the loop's settings.
@@ -123,6 +139,7 @@ class Problem:
     law: ContactLaw
     particles: Particles
     settings: CalibrationSettings
+    measured_sd: bool
 
     @property
     def elastic_stiffness_N_per_m(self) -> float:
@@ -138,15 +155,15 @@ class Problem:
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True)
 class Measured:
-    """A measured window: residuals r (B,), their Jacobian J (B, P) in the free z, the usable bins () and the result."""
+    """A measured window: residuals r (B,), their Jacobian J (B, P) in the free z, the bins' weights w (B,) and the result."""
 
     jacobian: Array
     residuals: Array
-    bins: Array
+    weight: Array
     result: WindowResult
 
     def tree_flatten(self):
-        return (self.jacobian, self.residuals, self.bins, self.result), None
+        return (self.jacobian, self.residuals, self.weight, self.result), None
 
     @classmethod
     def tree_unflatten(cls, _, children):
@@ -177,8 +194,7 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
             return vector, (vector, result)
 
         jacobian, (vector, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
-        _, bins = locus_misfit(result.locus, problem.target, problem.scale_Pa)
-        return Measured(jacobian, vector, bins, result)
+        return Measured(jacobian, vector, bin_weights(result.locus, problem.target, problem.scale_Pa), result)
 
     started = time.perf_counter()
     arguments = (state, jnp.asarray(z), problem.particles)
@@ -244,6 +260,8 @@ class Progress:
         history: the iterations so far.
         last_locus: (pressure_Pa, shear_stress_Pa), the locus bins (weight 1) of the last iteration's
             measured windows, all windows' bins together (Pa; empty before the first iteration).
+        correction: C (G, P), the secant correction of the windows' Jacobian (zeros at the start).
+        memory: the last iteration's groups for the next secant update (None before the first).
     """
 
     z: np.ndarray
@@ -252,6 +270,8 @@ class Progress:
     optimizer_state: optax.OptState
     history: tuple[IterationRecord, ...]
     last_locus: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+    correction: np.ndarray | None = None
+    memory: SecantMemory | None = None
 
     @property
     def iteration(self) -> int:
@@ -268,10 +288,18 @@ class Progress:
         return count
 
 
+def pressure_groups(target: Target) -> np.ndarray:
+    """The edges (G − 1,) between the G = P_target groups of bins: the midpoints of the sorted target pressures (Pa)."""
+    pressure = np.sort(target.pressure_Pa)
+    return 0.5 * (pressure[1:] + pressure[:-1])
+
+
 @dataclasses.dataclass
 class _Sums:
-    curvature: np.ndarray
-    gradient: np.ndarray
+    """The measured windows of an iteration, summed per target-pressure group (module doc)."""
+
+    edges: np.ndarray
+    parameters: int
     chi_squared: float = 0.0
     bins: float = 0.0
     friction: list = dataclasses.field(default_factory=list)
@@ -279,19 +307,65 @@ class _Sums:
     pressure: list = dataclasses.field(default_factory=list)
     shear: list = dataclasses.field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        groups = self.edges.size + 1
+        self.count = np.zeros(groups)
+        self.residual = np.zeros(groups)
+        self.jacobian = np.zeros((groups, self.parameters))
+
     def add(self, measured: Measured) -> None:
         jacobian = np.asarray(measured.jacobian, dtype=np.float64)
         vector = np.asarray(measured.residuals, dtype=np.float64)
-        self.curvature += jacobian.T @ jacobian
-        self.gradient += jacobian.T @ vector
+        weight = np.asarray(measured.weight, dtype=np.float64)
+        locus = measured.result.locus
+        used = weight > 0.0
+        group = np.searchsorted(self.edges, np.asarray(locus.pressure_Pa)[used])
+        np.add.at(self.count, group, 1.0)
+        np.add.at(self.residual, group, vector[used])
+        np.add.at(self.jacobian, group, jacobian[used])
         self.chi_squared += float(vector @ vector)
-        self.bins += float(measured.bins)
+        self.bins += float(weight.sum())
         self.friction.append(float(measured.result.fit.friction))
         self.cohesion.append(float(measured.result.fit.cohesion_Pa))
-        locus = measured.result.locus
         on_locus = np.asarray(locus.weight) > 0.0
         self.pressure.append(np.asarray(locus.pressure_Pa)[on_locus])
         self.shear.append(np.asarray(locus.shear_stress_Pa)[on_locus])
+
+    def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(count (G,), mean residual (G,), mean Jacobian (G, P)) of each group; 0 where a group has no bin."""
+        safe = np.maximum(self.count, 1.0)
+        return self.count, self.residual / safe, self.jacobian / safe[:, None]
+
+
+def secant_corrected(
+    correction: np.ndarray, jacobian: np.ndarray, residual: np.ndarray, count: np.ndarray,
+    previous: "SecantMemory | None", z_free: np.ndarray, min_step: float,
+) -> np.ndarray:
+    """The correction C (G, P) of the windows' Jacobian after Broyden's update from the last iteration (module doc).
+
+    With ΔR = R_k − R_{k−1} and Δz = z_k − z_{k−1} on the groups both iterations saw,
+    C ← C + (ΔR − (J_k + C) Δz) Δzᵀ / |Δz|², the least change of J_k + C that maps Δz to ΔR; no update
+    without a previous iteration or for |Δz| < `min_step`.
+    """
+    if previous is None:
+        return correction
+    step = z_free - previous.z_free
+    size = float(step @ step)
+    if size < min_step**2:
+        return correction
+    common = (count > 0.0) & (previous.count > 0.0)
+    change = residual - previous.residual
+    mismatch = np.where(common, change - (jacobian + correction) @ step, 0.0)
+    return correction + np.outer(mismatch, step) / size
+
+
+@dataclasses.dataclass(frozen=True)
+class SecantMemory:
+    """What the next iteration's secant update needs: this iteration's group counts (G,), mean residuals (G,) and z (P,)."""
+
+    count: np.ndarray
+    residual: np.ndarray
+    z_free: np.ndarray
 
 
 def residual_variance(chi_squared: float, bins: float, parameters: int, has_sd: bool) -> float:
@@ -307,19 +381,38 @@ def covariance_z(curvature: np.ndarray, variance: float) -> np.ndarray:
         return np.full_like(curvature, np.inf)
 
 
+_COMPILED: dict[tuple, CompiledWindows] = {}
+_COMPILED_SIZE = 8
+
+
+def _compile_key(problem: Problem, system: System) -> tuple:
+    """What the compiled windows depend on: the system, the window, the kernel, the target, the law's constants."""
+    target = problem.target
+    sd = b"" if target.shear_stress_sd_Pa is None else target.shear_stress_sd_Pa.tobytes()
+    kernel = (problem.kernel.shape, float(problem.kernel.radial_width_m), float(problem.kernel.height_width_m))
+    return (
+        system, problem.spec, kernel, target.pressure_Pa.tobytes(), target.shear_stress_Pa.tobytes(), sd,
+        problem.scale_Pa, repr(problem.law), problem.settings.free_index,
+    )
+
+
 class Windows:
-    """The compiled windows of a calibration, recompiled when the capacities grow (`compile_s` summed)."""
+    """The compiled windows of a calibration, recompiled when the capacities grow (`compile_s`: this
+    calibration's compile time, s). Compilations are shared, within a process, by calibrations of the
+    same problem (a resume, a test), the `_COMPILED_SIZE` most recent."""
 
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
         self.compile_s = 0.0
-        self._compiled: dict[System, CompiledWindows] = {}
 
     def for_system(self, system: System, state: SimulationState, z: Array) -> CompiledWindows:
-        if system not in self._compiled:
-            self._compiled[system] = compile_windows(self.problem, system, state, z)
-            self.compile_s += self._compiled[system].compile_s
-        return self._compiled[system]
+        key = _compile_key(self.problem, system)
+        if key not in _COMPILED:
+            if len(_COMPILED) >= _COMPILED_SIZE:
+                del _COMPILED[next(iter(_COMPILED))]
+            _COMPILED[key] = compile_windows(self.problem, system, state, z)
+            self.compile_s += _COMPILED[key].compile_s
+        return _COMPILED[key]
 
 
 def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: optax.GradientTransformationExtraArgs) -> Progress:
@@ -346,21 +439,27 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     for _ in range(settings.relaxation_windows):
         system, result = redo_until_fits(system, state, particles, evaluated("forward"), lambda r: r, steps)
         state = result.state
-    sums = _Sums(np.zeros((len(free), len(free))), np.zeros(len(free)))
+    sums = _Sums(pressure_groups(problem.target), len(free))
     for _ in range(settings.measured_windows):
         system, measured = redo_until_fits(system, state, particles, evaluated("measured"), lambda m: m.result, steps)
         state = measured.result.state
         sums.add(measured)
 
-    has_sd = problem.target.shear_stress_sd_Pa is not None
-    variance = residual_variance(sums.chi_squared, sums.bins, len(free), has_sd)
-    standard_error = np.sqrt(np.abs(np.diag(covariance_z(sums.curvature, variance))))
-    z_free = jnp.asarray(progress.z[free])
+    count, residual, window_jacobian = sums.means()
+    z_here = progress.z[free]
+    correction = progress.correction if progress.correction is not None else np.zeros_like(window_jacobian)
+    correction = secant_corrected(correction, window_jacobian, residual, count, progress.memory, z_here, settings.min_secant_step)
+    jacobian = np.where(count[:, None] > 0.0, window_jacobian + correction, 0.0)
+    curvature = jacobian.T @ (count[:, None] * jacobian)
+    gradient = jacobian.T @ (count * residual)
+    variance = residual_variance(sums.chi_squared, sums.bins, len(free), problem.measured_sd)
+    standard_error = np.sqrt(np.abs(np.diag(covariance_z(curvature, variance))))
+    z_free = jnp.asarray(z_here)
     direction, _ = gauss_newton(settings.damping).update(
-        jnp.asarray(sums.gradient), GaussNewtonState(), z_free, curvature=jnp.asarray(sums.curvature)
+        jnp.asarray(gradient), GaussNewtonState(), z_free, curvature=jnp.asarray(curvature)
     )
     updates, optimizer_state = optimizer.update(
-        jnp.asarray(sums.gradient), progress.optimizer_state, z_free, curvature=jnp.asarray(sums.curvature)
+        jnp.asarray(gradient), progress.optimizer_state, z_free, curvature=jnp.asarray(curvature)
     )
     direction = np.asarray(direction)
     estimate = progress.z.copy()
@@ -380,7 +479,7 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
         loss=sums.chi_squared / sums.bins if sums.bins > 0 else math.nan,
         chi_squared=sums.chi_squared,
         bins=sums.bins,
-        curvature_z=tuple(float(value) for value in sums.curvature.ravel()),
+        curvature_z=tuple(float(value) for value in curvature.ravel()),
         estimate_kc_over_k2=estimate_kc,
         estimate_mu=estimate_mu,
         step_z=tuple(float(value) for value in direction),
@@ -394,7 +493,8 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
         wall_s=time.perf_counter() - started - (windows.compile_s - compile_before),
     )
     last_locus = (np.concatenate(sums.pressure), np.abs(np.concatenate(sums.shear)))
-    return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus)
+    memory = SecantMemory(count, residual, z_here.copy())
+    return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus, correction, memory)
 
 
 def finished(settings: CalibrationSettings, progress: Progress) -> bool:

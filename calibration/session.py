@@ -12,7 +12,8 @@
    or the iteration limit, and writes result.json and calibration.png (`calibration.report`).
 
 Resume (`resume=True`): the checkpoint must be of the same calibration (its identity: target
-file digest, scaling, binning, config, start, settings); the loop continues from its iteration
+file digest, scaling, binning, config, start, settings except `max_iterations`, which a resume
+may raise to go on); the loop continues from its iteration
 bit for bit (the iteration depends only on the checkpoint's state, z and capacities). An
 interrupt (Ctrl-C) loses at most the iteration in progress. One writer: the output folder's
 `result.json` holds the writer lock for the whole calibration.
@@ -37,7 +38,7 @@ from jdem.runs.restart import load_restart
 from jdem.scenarios import RunnableConfig
 
 from calibration.checkpoint import check_resumable, load_calibration, save_calibration
-from calibration.objective import default_scale_Pa
+from calibration.objective import with_relative_uncertainty
 from calibration.optimizer import (
     CalibrationEstimate,
     Problem,
@@ -80,6 +81,7 @@ class CalibrationJob:
         start_kc_over_k2, start_mu: the start parameters (None: the config's contact values).
         scaling: the target's stresses to the model's (`StressScaling.identity()` for model units).
         normal_stress_as_pressure: take a target's normal stress σ_n as the mean stress p.
+        drop_tensile: leave out the target's rows with a negative pressure (else they are an error).
         target_bins: average a target of more than 2 × this many points into this many pressure bins
             of equal counts (0: never).
         start_checkpoint: a pre-sheared checkpoint to start from (None: the cached pre-shear of `config`).
@@ -94,6 +96,7 @@ class CalibrationJob:
     start_mu: float | None
     scaling: StressScaling
     normal_stress_as_pressure: bool
+    drop_tensile: bool
     target_bins: int
     start_checkpoint: Path | None
     cache_folder: Path
@@ -111,7 +114,7 @@ class CalibrationJob:
 
 def prepared_target(job: CalibrationJob, log: Log) -> Target:
     """The target in the model's units, as the objective compares it (module doc, step 1)."""
-    target = read_target(job.target_path, min_points=len(job.settings.free_parameters) + 1)
+    target = read_target(job.target_path, min_points=len(job.settings.free_parameters) + 1, drop_tensile=job.drop_tensile)
     log(f"target: {target.describe()}")
     if target.pressure_kind == "normal":
         if not job.normal_stress_as_pressure:
@@ -148,12 +151,18 @@ def calibrate(job: CalibrationJob, resume: bool, force: bool, show_progress: boo
 
 def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log) -> CalibrationEstimate:
     target = prepared_target(job, log)
-    scale_Pa = None if target.shear_stress_sd_Pa is not None else default_scale_Pa(target)
+    measured_sd = target.shear_stress_sd_Pa is not None
+    if not measured_sd:
+        target = with_relative_uncertainty(target)
+        log(f"target: {target.scalings[-1]}")
     checkpoint = job.start_checkpoint or presheared_start(job.config, job.cache_folder, show_progress, log)
     restart = load_restart(checkpoint)
     settings = job.settings
-    spec, kernel = ring_window_spec(restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame)
-    problem = Problem(spec, kernel, target, scale_Pa, restart.law, restart.particles, settings)
+    spec, kernel = ring_window_spec(
+        restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
+        pressure_scale_Pa=settings.pressure_scale_Pa,
+    )
+    problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, measured_sd)
     contact = restart.config.contact
     start_kc = contact.adhesive_over_elastic if job.start_kc_over_k2 is None else job.start_kc_over_k2
     start_mu = contact.friction_coefficient if job.start_mu is None else job.start_mu
@@ -167,12 +176,13 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         "config_toml": canonical_config_toml(job.config),
         "start_checkpoint_sha256": _file_digest(Path(checkpoint)),
         "start": {"kc_over_k2": start_kc, "mu": start_mu},
-        "settings": dataclasses.asdict(settings),
-    }
+        "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key != "max_iterations"},
+    }  # max_iterations may change on a resume: it extends the calibration
     context = {
         "target": {"file": str(job.target_path), "description": target.describe(), "scalings": list(target.scalings),
                    "pressure_kind": target.pressure_kind, "normal_stress_as_pressure": job.normal_stress_as_pressure,
-                   "scale_Pa": scale_Pa},
+                   "drop_tensile": job.drop_tensile,
+                   "measured_sd": measured_sd},
         "start": {"kc_over_k2": start_kc, "mu": start_mu, "checkpoint": str(checkpoint),
                   "time_s": float(restart.state.time_s)},
         "cell": {"particles": int(restart.particles.radius_m.shape[0]), "time_step_s": float(restart.system.time_step_s),
@@ -212,7 +222,7 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
                     f"over {record.bins:g} bins -> estimate kc/k2 = {record.estimate_kc_over_k2:.4g}, mu = {record.estimate_mu:.4g}"
                     f"{' (quiet)' if record.quiet else ''}; {record.wall_s:.1f} s"
                 )
-    result = estimate(settings, progress.history, target.shear_stress_sd_Pa is not None)
+    result = estimate(settings, progress.history, measured_sd)
     document = result_document(result, settings, progress, round(forward_run_steps), compile_before + windows.compile_s, context)
     write_result(job.out / RESULT_FILE, document)
     write_atomically(job.out / PLOT_FILE, calibration_png(target, progress, result, settings), "the calibration plot")

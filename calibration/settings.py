@@ -33,20 +33,22 @@ class CalibrationSettings:
         tolerance: an iteration is quiet when every |δ_i| <= tolerance × se_i (> 0).
         patience: quiet iterations in a row that stop the loop, and iterations averaged (>= 1).
         pressure_scale_Pa: p_f of Eq. 5 for the windows' fits (reported, not fitted).
+        min_secant_step: the smallest step |Δz| between iterations that updates the secant correction.
     """
 
     free_parameters: tuple[str, ...] = PARAMETERS
     window_steps: int = 1000
     steps_per_frame: int = 50
-    relaxation_windows: int = 2
+    relaxation_windows: int = 8
     measured_windows: int = 4
     max_iterations: int = 15
     damping: float = 0.01
-    max_step: float = 1.0
+    max_step: float = 0.5
     learning_rate: float = 1.0
     tolerance: float = 1.0
     patience: int = 3
     pressure_scale_Pa: float = 200.0
+    min_secant_step: float = 0.05
 
     def __post_init__(self) -> None:
         free = self.free_parameters
@@ -62,7 +64,10 @@ class CalibrationSettings:
                 raise ConfigError(name, value, f"an integer >= {least}")
         if self.window_steps % self.steps_per_frame:
             raise ConfigError("steps_per_frame", self.steps_per_frame, f"a divisor of window_steps = {self.window_steps}")
-        positive = (("max_step", self.max_step), ("tolerance", self.tolerance), ("pressure_scale_Pa", self.pressure_scale_Pa))
+        positive = (
+            ("max_step", self.max_step), ("tolerance", self.tolerance), ("pressure_scale_Pa", self.pressure_scale_Pa),
+            ("min_secant_step", self.min_secant_step),
+        )
         for name, value in positive:
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(name, value, "a finite number > 0")

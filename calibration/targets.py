@@ -229,12 +229,15 @@ def _rows(path: Path) -> list[tuple[int, list[str]]]:
     return kept
 
 
-def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS) -> Target:
+def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS, drop_tensile: bool = False) -> Target:
     """The target in the CSV file `path`, in Pa (see the module docstring for the format and the errors).
 
     Args:
         path: the CSV file.
         min_points: the fewest points accepted (the number of parameters to fit plus one, or more).
+        drop_tensile: leave out the rows with a negative pressure (the tensile bins near the free surface
+            that `jdem locus` lists for a cohesive run) instead of refusing the file; how many is
+            recorded in `Target.scalings`.
 
     Raises:
         ConfigError: naming the file, the row ("header" or the 1-based data row and its line) and the column.
@@ -247,8 +250,12 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS) -> Targe
     pressure_column, kind, shear_column, sd_column = _header_columns(path, header)
     columns = [column for column in (pressure_column, shear_column, sd_column) if column is not None]
     values: dict[str, list[float]] = {column.name: [] for column in columns}
+    tensile = 0
     for row, (line, cells) in enumerate(data, start=1):
         where = f"{row} (line {line})"
+        if drop_tensile and _is_negative(cells, pressure_column):
+            tensile += 1
+            continue
         for column in columns:
             cell = cells[column.index].strip() if column.index < len(cells) else ""
             try:
@@ -259,18 +266,22 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS) -> Targe
             if not math.isfinite(value):
                 raise _error(path, where, column.name, cell, "a finite number", f"{cell!r} is not finite")
             if column is pressure_column and value < 0.0:
-                raise _error(path, where, column.name, value, "a pressure >= 0", f"negative pressure {cell}")
+                raise _error(
+                    path, where, column.name, value, "a pressure >= 0",
+                    f"negative pressure {cell} (a tensile bin of a cohesive run? --drop-tensile leaves such rows out)",
+                )
             if column is sd_column and value <= 0.0:
                 raise _error(
                     path, where, column.name, value, "a standard deviation > 0",
                     f"standard deviation {cell} is not positive",
                 )
             values[column.name].append(value * column.factor_to_Pa)
-    if len(data) < min_points:
+    kept = len(data) - tensile
+    if kept < min_points:
         raise _error(
-            path, f"{len(data)} (the last)" if data else "header", pressure_column.name, len(data),
+            path, f"{len(data)} (the last)" if data else "header", pressure_column.name, kept,
             f"at least {min_points} points (more points than parameters)",
-            f"{len(data)} data row{'s' if len(data) != 1 else ''}, fewer than the {min_points} needed",
+            f"{kept} data row{'s' if kept != 1 else ''}{' with p >= 0' if tensile else ''}, fewer than the {min_points} needed",
         )
     return Target(
         pressure_Pa=np.array(values[pressure_column.name]),
@@ -281,7 +292,16 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS) -> Targe
         pressure_column=pressure_column,
         shear_column=shear_column,
         sd_column=sd_column,
+        scalings=(f"left out {tensile} rows with a negative (tensile) pressure",) if tensile else (),
     )
+
+
+def _is_negative(cells: list[str], column: Column) -> bool:
+    """Whether the row's pressure cell reads as a negative number (anything else is checked as usual)."""
+    try:
+        return float(cells[column.index]) < 0.0
+    except (ValueError, IndexError):
+        return False
 
 
 def binned(target: Target, bin_count: int) -> Target:

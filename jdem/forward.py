@@ -335,13 +335,15 @@ def ring_window_spec(
     steps_per_frame: int,
     min_strain_rate_per_s: float | None = None,
     steps_per_checkpoint: int | None = None,
+    pressure_scale_Pa: float = PAPER_PRESSURE_SCALE_PA,
 ) -> tuple[WindowSpec, Kernel]:
     """The window of a ring cell averaged as `jdem fields` does by default, and its kernel.
 
     Bins of the mean radius a0 in r over Ri..Ro (round((Ro − Ri)/a0) of them) and in z from 0 up to
     the highest free-particle top of `state` (rounded up to whole bins); a Gaussian kernel of width
     a0; the analytic walls (Ri, Ro, floor) for the wall correction; γ̇_c scaled from the paper's
-    0.08 1/s by the wall speed at the split (`scaled_min_strain_rate_per_s`) unless given (1/s).
+    0.08 1/s by the wall speed at the split (`scaled_min_strain_rate_per_s`) unless given (1/s);
+    p_f of the window's Eq. 5 fit `pressure_scale_Pa` (Pa).
     """
     geometry = geometry_of(config.ring, wall_height_m=0.0)
     size = config.particles.mean_radius_m
@@ -355,6 +357,7 @@ def ring_window_spec(
         min_strain_rate_per_s = scaled_min_strain_rate_per_s(config.ring.rotation_frequency_per_s, geometry.split_radius_m)
     spec = WindowSpec(
         steps=steps, steps_per_frame=steps_per_frame, grid=grid, bounds=CellBounds(inner, outer, 0.0),
-        min_strain_rate_per_s=min_strain_rate_per_s, steps_per_checkpoint=steps_per_checkpoint,
+        min_strain_rate_per_s=min_strain_rate_per_s, pressure_scale_Pa=pressure_scale_Pa,
+        steps_per_checkpoint=steps_per_checkpoint,
     )
     return spec, Kernel.gaussian(size)

@@ -1,8 +1,8 @@
 """The forward map (jdem.forward): equal to `jdem run` + `jdem fields` + `jdem locus` on the same window,
 AD gradients against central finite differences (float64), vmap over parameter sets, overflow handling.
 
-One small adhesive ring cell (60° sector, 120 free particles, kc/k2 = 1/5, f_o = 2 1/s, gravity × 10 so
-that a short fill lands the bed) is filled for 0.016 s and sheared by the CLI for 0.0036 s; its checkpoint is the start of the windows.
+One small adhesive ring cell (`tests.small_ring`: 60° sector, 120 free particles, kc/k2 = 1/5) is filled
+for 0.016 s and sheared by the CLI for 0.0036 s; its checkpoint is the start of the windows.
 """
 
 from __future__ import annotations
@@ -28,35 +28,13 @@ from jdem.runs.fields_file import read_fields
 from jdem.runs.restart import Restart, load_restart
 from jdem.runs.run_file import open_run
 
+from small_ring import STEPS_PER_CHUNK, TIME_STEP_S, sheared_small_ring
+
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("forward")]  # one worker builds the cell
 
-TIME_STEP_S = 3.6e-6
-STEPS_PER_CHUNK = 50
 START_STEPS = 1000  # the checkpoint the windows start from
 WINDOW_STEPS = 400  # the window compared with the CLI
 MIN_STRAIN_RATE_PER_S = 0.5
-CONFIG = f"""
-scenario = "ring_cell"
-[run]
-particle_count = 120
-seed = 3
-duration_s = {START_STEPS * TIME_STEP_S!r}
-time_step_s = {TIME_STEP_S!r}
-steps_per_chunk = {STEPS_PER_CHUNK}
-snapshot_interval_s = {STEPS_PER_CHUNK * TIME_STEP_S!r}
-[ring]
-inner_radius_m = 0.010
-split_radius_m = 0.020
-outer_radius_m = 0.026
-sector_angle_deg = 60.0
-rotation_frequency_per_s = 2.0
-gravity_scale = 10.0
-[filling]
-file = "FILL"
-max_duration_s = 0.016
-[contact]
-adhesive_over_elastic = 0.2
-"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,10 +51,7 @@ class Pipeline:
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
     folder = tmp_path_factory.mktemp("forward")
-    config = folder / "cell.toml"
-    config.write_text(CONFIG.replace("FILL", str(folder / "fill.npz")))
-    run = folder / "run.h5"
-    assert main(["run", str(config), "--out", str(run), "--no-progress"]) == 0
+    config, run = sheared_small_ring(folder, START_STEPS)
     start = folder / "start.checkpoint.h5"
     shutil.copy(folder / "run.checkpoint.h5", start)
     end_s = (START_STEPS + WINDOW_STEPS) * TIME_STEP_S

@@ -17,6 +17,8 @@ Options beyond the files:
   What was done is printed and recorded in result.json.
 - `--normal-stress-as-pressure` accepts a target that states the normal stress σ_n (a tester's
   column `normal_stress_*`) as the mean stress p of the model's locus.
+- `--drop-tensile` leaves out the target's rows with p < 0 (the tensile bins near the free surface
+  that `jdem locus` lists for a cohesive run), which are otherwise an error; the count is printed.
 - `--target-bins N` (default 8): a target of more than 2N points (e.g. the CSV of `jdem locus`,
   one row per coarse-graining bin) is averaged into N pressure bins first; 0 never.
 - The loop: `--iterations`, `--window-steps`, `--steps-per-frame`, `--relaxation-windows`,
@@ -76,6 +78,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     units.add_argument("--particle-radius", type=float, metavar="A", help="the tested particles' radius (m), with --particle-stiffness")
     parser.add_argument("--particle-stiffness", type=float, metavar="K", help="the tested particles' contact stiffness (N/m), with --particle-radius")
     parser.add_argument("--normal-stress-as-pressure", action="store_true", help="take a target's normal stress as the mean stress p")
+    parser.add_argument("--drop-tensile", action="store_true", help="leave out target rows with a negative pressure (tensile bins of jdem locus)")
     parser.add_argument("--target-bins", type=int, default=8, help="average a target of more than 2N points into N pressure bins (default 8; 0 never)")
     parser.add_argument("--start-checkpoint", type=Path, help="start from this pre-sheared run checkpoint instead of the config's cached pre-shear")
     parser.add_argument("--cache", type=Path, help="where the pre-shear is cached (default ~/.cache/jdem/calibration_starts)")
@@ -150,6 +153,7 @@ def handle(args: argparse.Namespace) -> int:
         start_mu=start.get("mu"),
         scaling=_scaling(args, config),
         normal_stress_as_pressure=args.normal_stress_as_pressure,
+        drop_tensile=args.drop_tensile,
         target_bins=args.target_bins,
         start_checkpoint=args.start_checkpoint,
         cache_folder=args.cache or default_cache_folder(),

@@ -1,0 +1,304 @@
+"""The calibration loop (calibration.optimizer, calibration.session, `jdem calibrate`).
+
+Unit tests of the Gauss–Newton step, the estimate and its errors, the settings and the target
+binning run in milliseconds. On the small adhesive ring cell of `small_ring` (sheared 600 steps by
+`jdem run`): the forward-mode Jacobian of the per-bin residuals against central finite differences
+(float64), and `jdem calibrate` end to end: its outputs, a resume that continues bit for bit, and
+its errors (exit code 2, nothing overwritten).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jdem  # noqa: F401  (float64)
+from jdem.cli import main
+from jdem.errors import ConfigError
+from jdem.forward import ring_window_spec
+from jdem.runs.restart import load_restart
+from jdem.runs.run_file import differing_datasets
+
+from calibration.objective import default_scale_Pa, residuals, with_relative_uncertainty
+from calibration.optimizer import (
+    IterationRecord,
+    Problem,
+    Windows,
+    estimate,
+    gauss_newton,
+    SecantMemory,
+    make_optimizer,
+    secant_corrected,
+    to_z,
+)
+from calibration.settings import CalibrationSettings
+from calibration.targets import Target, binned, read_target
+
+from small_ring import sheared_small_ring
+
+START_STEPS = 600
+
+
+# --------------------------------------------------------------------------- the step and the estimate
+
+
+def _linear_problem(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    generator = np.random.default_rng(seed)
+    return generator.normal(size=(30, 2)), generator.normal(size=30)
+
+
+def test_an_undamped_gauss_newton_step_solves_a_linear_least_squares_problem_in_one_step() -> None:
+    jacobian, data = _linear_problem()
+    z = jnp.array([0.3, -0.2])
+    residual = jacobian @ np.asarray(z) - data
+    step, _ = gauss_newton(0.0).update(jnp.asarray(jacobian.T @ residual), None, z, curvature=jnp.asarray(jacobian.T @ jacobian))
+    solution = np.linalg.lstsq(jacobian, data, rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(z + step), solution, rtol=1e-9)
+
+
+def test_the_optax_chain_damps_then_clips_the_step() -> None:
+    jacobian, data = _linear_problem(1)
+    z = jnp.zeros(2)
+    curvature = jacobian.T @ jacobian
+    gradient = jacobian.T @ (jacobian @ np.asarray(z) - data)
+    damped = -np.linalg.solve(curvature + 0.5 * np.diag(np.diag(curvature)), gradient)
+    settings = CalibrationSettings(damping=0.5, max_step=10.0)
+    optimizer = make_optimizer(settings)
+    updates, _ = optimizer.update(jnp.asarray(gradient), optimizer.init(z), z, curvature=jnp.asarray(curvature))
+    np.testing.assert_allclose(np.asarray(updates), damped, rtol=1e-9)
+    tight = make_optimizer(CalibrationSettings(damping=0.5, max_step=0.01))
+    clipped, _ = tight.update(jnp.asarray(gradient), tight.init(z), z, curvature=jnp.asarray(curvature))
+    assert float(optax.tree.norm(clipped)) == pytest.approx(0.01, rel=1e-9)
+    np.testing.assert_allclose(np.asarray(clipped) / 0.01, damped / np.linalg.norm(damped), rtol=1e-9)
+
+
+def _record(iteration: int, kc: float, mu: float, curvature: np.ndarray, quiet: bool = True) -> IterationRecord:
+    return IterationRecord(
+        iteration=iteration, kc_over_k2=kc, mu=mu, loss=1.0, chi_squared=90.0, bins=100.0,
+        curvature_z=tuple(curvature.ravel()), estimate_kc_over_k2=kc, estimate_mu=mu, step_z=(0.0, 0.0),
+        standard_error_z=(0.1, 0.1), quiet=quiet, friction=0.2, cohesion_Pa=10.0, time_s=0.0, particle_steps=1,
+        forward_equivalent_steps=1.0, wall_s=1.0,
+    )
+
+
+def test_the_estimate_is_the_mean_of_the_last_estimates_with_the_larger_error_mapped_to_the_parameters() -> None:
+    settings = CalibrationSettings(patience=3)
+    curvature = np.array([[400.0, 120.0], [120.0, 100.0]])
+    values = [(0.5, 0.3), (0.4, 0.2), (0.2, 0.25), (0.25, 0.22), (0.22, 0.28)]  # the first two are not averaged
+    history = tuple(_record(i + 1, kc, mu, curvature) for i, (kc, mu) in enumerate(values))
+    result = estimate(settings, history, has_sd=False)
+    z = np.array([to_z(kc, mu) for kc, mu in values[2:]])
+    mean = z.mean(axis=0)
+    kc, mu = math.exp(mean[0]), 1.0 / (1.0 + math.exp(-mean[1]))
+    assert result.parameters["kc"].value == pytest.approx(kc, rel=1e-12)
+    assert result.parameters["mu"].value == pytest.approx(mu, rel=1e-12)
+    pooled = 3.0 * curvature
+    variance = 3.0 * 90.0 / (300.0 - 2.0)
+    covariance = variance * np.linalg.inv(pooled)
+    spread = z.std(axis=0, ddof=1) / math.sqrt(3.0)
+    derivative = np.array([kc, mu * (1.0 - mu)])
+    for i, name in enumerate(("kc", "mu")):
+        parameter = result.parameters[name]
+        assert parameter.gauss_newton_error == pytest.approx(derivative[i] * math.sqrt(covariance[i, i]), rel=1e-9)
+        assert parameter.spread_error == pytest.approx(derivative[i] * spread[i], rel=1e-9)
+        assert parameter.standard_error == max(parameter.gauss_newton_error, parameter.spread_error)
+    assert result.correlation == pytest.approx(covariance[0, 1] / math.sqrt(covariance[0, 0] * covariance[1, 1]), rel=1e-9)
+    assert result.converged and result.iterations_averaged == 3
+    restless = history[:-1] + (_record(5, 0.22, 0.28, curvature, quiet=False),)
+    assert not estimate(settings, restless, has_sd=False).converged
+
+
+def test_a_fixed_parameter_has_no_error_and_no_correlation() -> None:
+    settings = CalibrationSettings(free_parameters=("kc",), patience=2)
+    history = tuple(_record(i + 1, kc, 0.01, np.array([[50.0]])) for i, kc in enumerate((0.1, 0.12)))
+    result = estimate(settings, history, has_sd=True)
+    assert result.parameters["mu"].standard_error == 0.0
+    assert result.parameters["mu"].value == pytest.approx(0.01, rel=1e-9)
+    assert result.parameters["kc"].gauss_newton_error == pytest.approx(result.parameters["kc"].value / math.sqrt(100.0), rel=1e-9)
+    assert math.isnan(result.correlation)
+
+
+@pytest.mark.parametrize(
+    ("options", "name"),
+    [
+        ({"free_parameters": ("kc", "phi")}, "params"),
+        ({"free_parameters": ()}, "params"),
+        ({"window_steps": 0}, "window_steps"),
+        ({"window_steps": 100, "steps_per_frame": 30}, "steps_per_frame"),
+        ({"relaxation_windows": 0}, "relaxation_windows"),
+        ({"damping": -1.0}, "damping"),
+        ({"learning_rate": 1.5}, "learning_rate"),
+        ({"tolerance": 0.0}, "tolerance"),
+    ],
+)
+def test_bad_settings_name_the_setting(options: dict, name: str) -> None:
+    with pytest.raises(ConfigError, match=name):
+        CalibrationSettings(**options)
+
+
+def test_binning_a_target_averages_equal_counts_in_pressure_order() -> None:
+    pressure = np.array([5.0, 1.0, 3.0, 2.0, 6.0, 4.0])
+    target = Target(pressure, -2.0 * pressure, shear_stress_sd_Pa=np.full(6, 0.3))
+    averaged = binned(target, 3)
+    np.testing.assert_allclose(averaged.pressure_Pa, [1.5, 3.5, 5.5])
+    np.testing.assert_allclose(averaged.shear_stress_Pa, [3.0, 7.0, 11.0])
+    np.testing.assert_allclose(averaged.shear_stress_sd_Pa, [0.3 / math.sqrt(2.0)] * 3)
+    assert "averaged 6 points into 3 pressure bins" in averaged.scalings[-1]
+    with pytest.raises(ConfigError, match="target bins"):
+        binned(target, 7)
+
+
+def test_a_target_without_standard_deviations_gets_relative_ones_with_a_floor_and_says_so() -> None:
+    target = Target(np.array([10.0, 20.0, 40.0]), np.array([-2.0, 6.0, 10.0]))
+    weighted = with_relative_uncertainty(target)
+    np.testing.assert_allclose(weighted.shear_stress_sd_Pa, np.array([2.0, 6.0, 10.0]) + 0.1 * 6.0)
+    assert "relative weights" in weighted.scalings[-1] and "assumed" in weighted.scalings[-1]
+    with pytest.raises(ConfigError, match="standard deviations"):
+        with_relative_uncertainty(weighted)
+
+
+# --------------------------------------------------------------------------- on the small cell
+
+
+def _write_eq5_target(path: Path, friction: float = 0.3, cohesion_Pa: float = 5.0) -> None:
+    pressure = np.linspace(10.0, 300.0, 10)
+    shear = friction * pressure + cohesion_Pa * (pressure / 200.0) ** 2
+    path.write_text("pressure_Pa,shear_stress_Pa\n" + "".join(f"{float(p)!r},{float(s)!r}\n" for p, s in zip(pressure, shear)))
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("calibration")
+    config, run = sheared_small_ring(folder, START_STEPS)
+    target = folder / "target.csv"
+    _write_eq5_target(target)
+    return {"folder": folder, "config": config, "checkpoint": run.with_suffix(".checkpoint.h5"), "target": target}
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("calibration")
+def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_differences(cell: dict[str, Path]) -> None:
+    restart = load_restart(cell["checkpoint"])
+    settings = CalibrationSettings(window_steps=100, steps_per_frame=50)
+    spec, kernel = ring_window_spec(restart.config, restart.state, restart.particles, 100, 50)  # as `jdem calibrate`'s
+    target = read_target(cell["target"])
+    problem = Problem(spec, kernel, target, default_scale_Pa(target), restart.law, restart.particles, settings, measured_sd=False)
+    z = jnp.asarray(to_z(0.2, 0.01))
+    windows = Windows(problem).for_system(restart.system, restart.state, z)  # compiled once for the tests of this module
+    measured = windows.measured(restart.state, z, restart.particles)
+    jacobian = np.asarray(measured.jacobian)
+    used = np.asarray(measured.residuals) != 0.0
+    assert used.sum() >= 5 and np.all(np.isfinite(jacobian))
+    h = 1e-6
+    for i in range(2):
+        shift = jnp.zeros(2).at[i].set(h)
+        plus, minus = (windows.forward(restart.state, z + sign * shift, restart.particles) for sign in (1.0, -1.0))
+        plus_r, minus_r = (np.asarray(residuals(result.locus, target, problem.scale_Pa)) for result in (plus, minus))
+        both = used & (plus_r != 0.0) & (minus_r != 0.0)  # bins on the locus in all three windows
+        expected = (plus_r - minus_r) / (2 * h)
+        column = jacobian[both, i]
+        scale = np.max(np.abs(expected[both]))
+        assert scale > 0.0
+        np.testing.assert_allclose(column, expected[both], atol=0.05 * scale, rtol=0.0)
+        correlation = np.corrcoef(column, expected[both])[0, 1]
+        assert correlation > 0.999, f"parameter {i}: AD and FD columns correlate only {correlation}"
+
+
+def _calibrate(cell: dict[str, Path], out: Path, *extra: str) -> int:
+    return main([
+        "calibrate", "--target", str(cell["target"]), "--config", str(cell["config"]), "--out", str(out),
+        "--start-checkpoint", str(cell["checkpoint"]), "--window-steps", "100", "--steps-per-frame", "50",
+        "--relaxation-windows", "1", "--measured-windows", "1", "--start", "kc_over_k2=0.3,mu=0.1", "--no-progress", *extra,
+    ])
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("calibration")
+def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[str, Path], tmp_path: Path, capsys) -> None:
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    assert _calibrate(cell, straight, "--iterations", "2") == 0
+    document = json.loads((straight / "result.json").read_text())
+    for key in ("adhesive_over_elastic", "friction_coefficient"):
+        assert set(document[key]) >= {"value", "standard_error"}
+        assert math.isfinite(document[key]["value"]) and document[key]["standard_error"] >= 0.0
+    assert document["iterations"] == 2
+    assert document["particle_steps"] == 2 * (1 + 1) * 100 * document["cell"]["particles"]
+    assert document["forward_run_equivalents"] > 0.0 and "loss" in document
+    assert (straight / "calibration.png").stat().st_size > 10_000
+    rows = (straight / "history.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("iteration,kc_over_k2,mu,loss")
+
+    assert _calibrate(cell, resumed, "--iterations", "1") == 0
+    assert _calibrate(cell, resumed, "--iterations", "2", "--resume") == 0
+    assert differing_datasets(straight / "calibration.checkpoint.h5", resumed / "calibration.checkpoint.h5") == []
+    columns = rows[0].split(",")
+    timing = {columns.index("wall_s"), columns.index("forward_equivalent_steps")}
+    for first, second in zip(rows, (resumed / "history.csv").read_text().splitlines()):
+        keep = lambda row: [value for index, value in enumerate(row.split(",")) if index not in timing]  # noqa: E731
+        assert keep(first) == keep(second)
+    capsys.readouterr()
+
+    before = (straight / "result.json").read_bytes()
+    assert _calibrate(cell, straight, "--iterations", "2") == 2  # exists: --resume or --force
+    assert "use --resume to continue or --force" in capsys.readouterr().err
+    assert _calibrate(cell, straight, "--iterations", "3", "--resume", "--damping", "0.5") == 2
+    assert "damping" in capsys.readouterr().err
+    assert (straight / "result.json").read_bytes() == before
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("calibration")
+def test_bad_calibration_input_exits_with_2_naming_the_problem(cell: dict[str, Path], tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("pressure_Pa,tau_Pa\n1,2\n3,4\n5,6\n")
+    assert _calibrate({**cell, "target": bad}, tmp_path / "a") == 2
+    assert "shear" in capsys.readouterr().err
+    normal = tmp_path / "normal.csv"
+    normal.write_text("normal_stress_kPa,shear_stress_kPa\n1,0.5\n2,0.9\n3,1.3\n")
+    assert _calibrate({**cell, "target": normal}, tmp_path / "b") == 2
+    assert "--normal-stress-as-pressure" in capsys.readouterr().err
+    assert _calibrate(cell, tmp_path / "c", "--params", "kc,phi") == 2
+    assert "params" in capsys.readouterr().err
+    assert _calibrate(cell, tmp_path / "d", "--start", "mu=1.5") == 2
+    assert "--start mu" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in "abcd")
+    shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_the_secant_correction_turns_a_wrong_window_jacobian_into_the_steady_one() -> None:
+    """A linear steady state R(z) = J_ss (z − z*) seen through a window Jacobian that weighs the parameters
+    wrongly (the second 10× too strongly, the first 3× too weakly): with the secant correction the damped
+    Gauss–Newton loop converges to z*; with the window Jacobian alone its steps point elsewhere."""
+    generator = np.random.default_rng(3)
+    steady = generator.normal(size=(8, 2)) + np.array([1.0, 0.5])
+    window = steady @ np.diag([1.0 / 3.0, 10.0])
+    optimum = np.array([-2.0, 0.8])
+    count = np.full(8, 5.0)
+    settings = CalibrationSettings(damping=0.0, max_step=0.5)
+    optimizer = make_optimizer(settings)
+
+    def run(corrected: bool, iterations: int) -> np.ndarray:
+        z, state, correction, memory = np.array([0.0, 0.0]), optimizer.init(jnp.zeros(2)), np.zeros((8, 2)), None
+        for _ in range(iterations):
+            residual = steady @ (z - optimum)
+            if corrected:
+                correction = secant_corrected(correction, window, residual, count, memory, z, settings.min_secant_step)
+            jacobian = window + correction
+            gradient = jacobian.T @ (count * residual)
+            curvature = jacobian.T @ (count[:, None] * jacobian)
+            updates, state = optimizer.update(jnp.asarray(gradient), state, jnp.asarray(z), curvature=jnp.asarray(curvature))
+            memory = SecantMemory(count, residual, z.copy())
+            z = z + np.asarray(updates)
+        return z
+
+    np.testing.assert_allclose(run(corrected=True, iterations=40), optimum, atol=1e-6)
+    assert np.linalg.norm(run(corrected=False, iterations=40) - optimum) > 0.1  # it overshoots the first parameter 3×
+    first_uncorrected = run(corrected=False, iterations=1)
+    assert np.allclose(first_uncorrected, run(corrected=True, iterations=1))  # the first step has no secant yet
