@@ -2,8 +2,9 @@
 
 The closed forms here are derived from the spec (sections 3–5) in plain
 Python, independently of jdem's own helpers, so that a wrong formula in the
-code makes a test fail. SI units throughout. The last section runs `jdem run`
-in subprocesses and watches its checkpoint (the kill-and-resume tests).
+code makes a test fail. SI units throughout. The last sections run `jdem`
+in-process (`run_cli`, with a config from `write_config`) and `jdem run` in subprocesses, watching its
+checkpoint (the kill-and-resume tests).
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ import h5py
 import jax
 import numpy as np
 import pytest
+import tomli_w
 
+from jdem.cli import main
 from jdem.scenarios.collision import CollisionConfig, CollisionRecord, CollisionSummary, simulate_collision, summarize
 from jdem.config import ContactConfig
 from jdem.contact.law import ContactForces, ContactLaw, luding_law
@@ -251,3 +254,15 @@ def attributes_but_run_id(path: Path) -> dict:
     """The HDF5 file's root attributes without its run id."""
     with h5py.File(path, "r") as handle:
         return {key: value for key, value in handle.attrs.items() if key != "run_id"}
+
+
+def write_config(directory: Path, table: dict, name: str = "config.toml") -> Path:
+    """`table` written as the TOML config `directory / name`."""
+    path = directory / name
+    path.write_text(tomli_w.dumps(table))
+    return path
+
+
+def run_cli(*args: str | Path) -> int:
+    """`jdem ARGS` in this process: its exit code."""
+    return main([str(arg) for arg in args])

@@ -11,15 +11,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import tomli_w
 
 from jdem.runs import driver
 from jdem.runs.checkpoint import read_checkpoint_file
-from jdem.cli import main
 from jdem.runs.restart import state_template
 from jdem.runs.run_file import differing_datasets, open_run
 from jdem.pytree import replace
 from jdem.scenarios import build_scenario, parse_config
+
+from helpers import run_cli, write_config
 
 # 64 particles falling onto the bottom wall: 8 chunks of 1000 steps, a snapshot after every chunk, a checkpoint
 # after every 2. The contact list starts with 32 pair slots and overflows in the 7th chunk, as the bed forms.
@@ -48,16 +48,6 @@ def with_changes(base: dict, changes: dict) -> dict:
         else:
             merged[key] = value
     return merged
-
-
-def write_config(directory: Path, table: dict, name: str = "config.toml") -> Path:
-    path = directory / name
-    path.write_text(tomli_w.dumps(table))
-    return path
-
-
-def run_cli(*args: str | Path) -> int:
-    return main([str(arg) for arg in args])
 
 
 @pytest.fixture(scope="module")

@@ -15,14 +15,14 @@ import h5py
 import jax
 import numpy as np
 import pytest
-import tomli_w
 
-from jdem.cli import main
 from jdem.runs import sweep
 from jdem.runs.checkpoint import read_checkpoint_file
 from jdem.runs.run_file import differing_datasets, open_run
 from jdem.scenarios import parse_config
 from jdem.scenarios.ring_cell import make_cell
+
+from helpers import run_cli, write_config
 
 jax.devices()  # JAX's backend starts with this process's device count: `--devices 64` cannot add devices here
 
@@ -43,16 +43,6 @@ BOX = {
 }
 ADHESION = "contact.adhesive_over_elastic=0,0.2"
 LABELS = ("member_000_kc0", "member_001_kc0.2")
-
-
-def write_config(directory: Path, table: dict, name: str = "config.toml") -> Path:
-    path = directory / name
-    path.write_text(tomli_w.dumps(table))
-    return path
-
-
-def run_cli(*args: str | Path) -> int:
-    return main([str(arg) for arg in args])
 
 
 def trajectory(path: Path) -> dict[str, np.ndarray]:
@@ -168,6 +158,7 @@ def test_sharded_over_two_cpu_devices_matches_the_unsharded_batch(swept, tmp_pat
         (["--values", "contact.model=\"luding\",\"linear\"", "--set", "contact.adhesive_over_elastic=0"], "contact model"),
         (["--values", "contact.adhesive_over_elastic=0,1", "--devices", "64"], "invalid --devices = 64: allowed 1 to"),
         (["--values", "contact.adhesive_over_elastic=0,1", "--devices", "0"], "--devices"),
+        (["--values", "contact.adhesive_over_elastic=0,1", "--locus-from", "0"], "invalid --locus-from = 0.0: allowed a sweep of a ring cell"),
     ],
 )
 def test_bad_input_exits_2_naming_the_parameter_and_writes_nothing(tmp_path, capsys, options, message):
@@ -188,23 +179,30 @@ def test_an_existing_sweep_is_kept_without_force(swept, capsys):
 
 RING = {
     "scenario": "ring_cell",
-    "run": {"duration_s": 0.002, "particle_count": 150, "seed": 3, "steps_per_chunk": 100, "snapshot_interval_s": 0.0005},
+    "run": {"duration_s": 0.0004, "particle_count": 150, "seed": 3, "time_step_s": 4e-6, "steps_per_chunk": 100},
     "ring": {"inner_radius_m": 0.010, "split_radius_m": 0.020, "outer_radius_m": 0.026, "sector_angle_deg": 60.0,
              "rotation_frequency_per_s": 2.0},
 }
 
 
-def test_ring_cell_members_are_read_by_fields_and_export(tmp_path):
+def test_ring_cell_members_are_read_by_fields_and_export_and_give_their_loci(tmp_path, capsys):
     """A ring-cell sweep from a given packing (`[filling] file`: here the loose lattice): `jdem fields` and
-    `jdem export` read each member's run file as a `jdem run` file."""
+    `jdem export` read a member's run file as a `jdem run` file; `--locus-from` writes each member's locus
+    (here none: nothing has sheared) to loci.csv and loci.png."""
     table = RING | {"filling": {"file": str(tmp_path / "packing.npz")}}
     np.savez(tmp_path / "packing.npz", position_m=make_cell(parse_config(table)).lattice_position_m)
     out = tmp_path / "out"
     values = "contact.friction_coefficient=0.01,0.5"
-    assert run_cli("sweep", write_config(tmp_path, table), "--values", values, "--out", out, "--no-progress") == 0
-    for label in ("member_000_mu0.01", "member_001_mu0.5"):
-        member = out / f"{label}.h5"
-        assert run_cli("fields", member, "--from", "0", "--out", tmp_path / f"{label}.fields.h5", "--no-progress") == 0
-        assert run_cli("export", member, "--force") == 0
-        with h5py.File(member) as handle:
-            assert tomllib.loads(handle.attrs["config_toml"])["filling"]["file"] == str(tmp_path / "packing.npz")
+    config = write_config(tmp_path, table)
+    assert run_cli("sweep", config, "--values", values, "--out", out, "--locus-from", "0", "--no-progress") == 0
+    assert "member_000_mu0.01: 0 bins on the locus" in capsys.readouterr().out
+    loci = (out / "loci.csv").read_text().splitlines()
+    assert loci[0].startswith("member,adhesive_over_elastic,friction_coefficient,points,friction,friction_error,cohesion_Pa")
+    assert [row.split(",")[:4] for row in loci[1:]] == [["member_000_mu0.01", "0.2", "0.01", "0"], ["member_001_mu0.5", "0.2", "0.5", "0"]]
+    assert (out / "loci.png").stat().st_size > 0
+    member = out / "member_001_mu0.5.h5"
+    assert run_cli("fields", member, "--from", "0", "--out", tmp_path / "fields.h5", "--no-progress") == 0
+    assert run_cli("export", member, "--force") == 0
+    with h5py.File(member) as handle:
+        recorded = tomllib.loads(handle.attrs["config_toml"])
+    assert recorded["contact"]["friction_coefficient"] == 0.5 and recorded["filling"]["file"] == str(tmp_path / "packing.npz")

@@ -33,26 +33,25 @@ from pathlib import Path
 
 import numpy as np
 
-from jdem.analysis.coarse_graining import (
-    KERNEL_SHAPES,
-    CellBounds,
-    Kernel,
-    ToroidalFields,
-    ToroidalGrid,
-    fields_from_sums,
-)
+from jdem.analysis.coarse_graining import KERNEL_SHAPES, Kernel, ToroidalFields, ToroidalGrid
 from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.errors import ConfigError
 from jdem.runs.fields_file import AveragingSetup, write_fields
 from jdem.runs.file_safety import writer_lock
 from jdem.runs.paths import check_output_path
 from jdem.runs.ring_run import RingRun, ring_run, run_time_range
-from jdem.runs.run_averaging import material_top_m, window_indices, window_sums
+from jdem.runs.run_averaging import (
+    INCLUDE_TANGENTIAL,
+    OCCUPIED_VOLUME_FRACTION,
+    cell_bounds,
+    material_top_m,
+    square_bins_grid,
+    window_fields,
+    window_indices,
+)
 from jdem.runs.run_file import open_run
 
 MILLIMETRES_PER_M = 1e3
-INCLUDE_TANGENTIAL = True  # the library's default: stress_Pa includes the (small) tangential contact stress
-OCCUPIED_VOLUME_FRACTION = 0.01
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -95,8 +94,7 @@ def averaging_grid(args: argparse.Namespace, cell: RingRun, top_m: float) -> Tor
     size = cell.config.particles.mean_radius_m if args.bin_size is None else args.bin_size
     if not 0.0 < size <= outer - inner:
         raise ConfigError("--bin-size", size, f"> 0 and <= Ro - Ri = {outer - inner:.6g} m")
-    height_bins = math.ceil(top_m / size)
-    return ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size), max(1, round((outer - inner) / size)), height_bins)
+    return square_bins_grid(geometry, top_m, size)
 
 
 def averaging_kernel(args: argparse.Namespace, cell: RingRun) -> Kernel:
@@ -150,7 +148,6 @@ def _handle(args: argparse.Namespace) -> int:
         top = material_top_m(run, indices)
         grid = averaging_grid(args, cell, top)
         geometry = cell.geometry
-        space = geometry.space(float(np.max(run.radius_m)), grid.height_range_m[1])
         times = run.time_s[indices]
         print(
             f"ring-cell run {args.run}: {times.size} snapshots from t = {times[0]:.4g} s to {times[-1]:.4g} s "
@@ -164,11 +161,10 @@ def _handle(args: argparse.Namespace) -> int:
             f"{r_hi * MILLIMETRES_PER_M:.4g} mm, z = {z_lo * MILLIMETRES_PER_M:.4g} to {z_hi * MILLIMETRES_PER_M:.4g} mm; "
             f"kernel {kernel.shape}{width}"
         )
-        sums = window_sums(run, indices, grid, kernel, space, not args.no_progress)
+        fields = window_fields(run, geometry, indices, grid, kernel, not args.no_progress)
         run_id = run.run_id
         config_toml = run.config_toml
-    bounds = CellBounds(geometry.inner_radius_m, geometry.outer_radius_m, 0.0)
-    fields = fields_from_sums(sums, grid, kernel, bounds, INCLUDE_TANGENTIAL, OCCUPIED_VOLUME_FRACTION)
+    bounds = cell_bounds(geometry)
     for line in _summary(fields):
         print(line)
     setup = AveragingSetup(

@@ -13,6 +13,12 @@ writes and how faults and resume work).
   `XLA_FLAGS=--xla_force_host_platform_device_count=N` before JAX starts).
 - `--resume` continues an interrupted sweep bitwise (same CONFIG, `--set`,
   `--values` and `--devices`); `--force` overwrites an existing one.
+- `--locus-from T` (ring cells): once the members are done, each completed
+  member's termination locus over t ≥ T with the defaults of `jdem fields` and
+  `jdem locus` (bins and Gaussian kernel of a0; bins with γ̇ ≥ `--min-strain-rate`,
+  default the paper's 0.08 1/s; Eq. 5 at p_f = 200 N/m²): `loci.csv` and `loci.png`
+  in the folder (`jdem.runs.sweep.member_loci`). For other windows, thresholds or
+  fits, run `jdem fields` and `jdem locus` on the member files.
 
 Exit codes: 0 all members completed, 2 invalid config, values or options
 (nothing written), 3 a member faulted (the others completed; each fault is
@@ -22,17 +28,19 @@ named) or a write failed, 130 interrupted (a checkpoint was written).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
 import jax
 
+from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.cli import EXIT_INTERRUPTED, EXIT_SIMULATION_ERROR
 from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
 from jdem.config import load_toml
 from jdem.errors import ConfigError
 from jdem.runs.driver import Outcome
-from jdem.runs.sweep import Assignment, SweepAxis, SweepPlan, plan_sweep, resume_sweep, start_sweep
+from jdem.runs.sweep import Assignment, SweepAxis, SweepPlan, SweepPaths, member_loci, plan_sweep, resume_sweep, start_sweep
 from jdem.scenarios import RunnableConfig, parse_config
 
 VALUES_EXAMPLE = "KEY=V1,V2,... with a [contact] key, e.g. contact.adhesive_over_elastic=0,0.1,0.2,0.4,0.6,1"
@@ -59,6 +67,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     mode.add_argument("--force", action="store_true", help="overwrite an existing sweep")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help=f"override a config key for all members ({SET_EXAMPLE})"
+    )
+    parser.add_argument(
+        "--locus-from", type=float, metavar="T", help="ring cells: fit each member's locus over t >= T (s) into loci.csv, loci.png"
+    )
+    parser.add_argument(
+        "--min-strain-rate", type=float, default=PAPER_MIN_STRAIN_RATE_PER_S, metavar="R",
+        help=f"with --locus-from: bins on the locus have a strain rate >= R (1/s; default {PAPER_MIN_STRAIN_RATE_PER_S:g})",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=handle)
@@ -115,8 +130,37 @@ def _log(message: str) -> None:
     print(message, flush=True)
 
 
+def check_locus_options(args: argparse.Namespace, plan: SweepPlan) -> None:
+    """`--locus-from` on a ring cell, within the run, and a finite `--min-strain-rate` >= 0; raises `ConfigError`."""
+    if args.locus_from is None:
+        return
+    duration = plan.config.run.duration_s
+    if plan.config.scenario != "ring_cell":
+        raise ConfigError("--locus-from", args.locus_from, "a sweep of a ring cell (the locus needs its (r, z) fields)")
+    if not 0.0 <= args.locus_from <= duration:
+        raise ConfigError("--locus-from", args.locus_from, f"a time from 0 to run.duration_s = {duration:g} s")
+    if not 0.0 <= args.min_strain_rate < math.inf:
+        raise ConfigError("--min-strain-rate", args.min_strain_rate, "a finite strain rate >= 0 (1/s)")
+
+
+def write_loci(args: argparse.Namespace, plan: SweepPlan) -> None:
+    """`loci.csv` and `loci.png` of the completed members (`--locus-from`)."""
+    from jdem.plots.locus import save_loci_png  # matplotlib only when drawing
+
+    loci = member_loci(plan, args.out, args.locus_from, args.min_strain_rate)
+    for locus in loci:
+        fit = locus.fit
+        described = locus.problem if fit is None else f"mu* = {fit.friction:.4g} ± {fit.friction_error:.2g}, c2 = {fit.cohesion_Pa:.4g} ± {fit.cohesion_error_Pa:.2g} Pa"
+        print(f"{locus.member.label}: {locus.points.count} bins on the locus; {described}")
+    paths = SweepPaths(args.out)
+    title = f"{args.out.name}: loci over t >= {args.locus_from:g} s, strain rate >= {args.min_strain_rate:g} 1/s"
+    save_loci_png(paths.loci_png, [(locus.member.label, locus.points, locus.fit) for locus in loci], title)
+    print(f"wrote {paths.loci_csv} and {paths.loci_png}")
+
+
 def handle(args: argparse.Namespace) -> int:
     plan = build_plan(args)
+    check_locus_options(args, plan)
     require_devices(args.devices)
     show_progress = not args.no_progress
     try:
@@ -131,4 +175,6 @@ def handle(args: argparse.Namespace) -> int:
         print(f"jdem sweep: member {label} stopped: {fault}", file=sys.stderr)
     if result.outcome is Outcome.INTERRUPTED:
         return EXIT_INTERRUPTED
+    if args.locus_from is not None:
+        write_loci(args, plan)
     return EXIT_SIMULATION_ERROR if result.faults else 0

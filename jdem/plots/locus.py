@@ -1,16 +1,18 @@
-"""The termination locus |τ| against p, in the style of the paper's Fig. 5.
+"""The termination locus |τ| against p, in the style of the paper's Fig. 5; the loci of a sweep's members.
 
 Each bin on the locus is a point coloured by its strain rate γ̇ (a colour bar,
 logarithmic when every γ̇ > 0 and they differ), with the fitted Eq. 5 curve and the
 high-pressure line μ* p + χ_f c_f drawn over the pressures they were fitted
 to, and optionally the paper's fitted curves: μ* = 0.15, p_f = 200 N/m² and
 c2 = 4, 15, 68 N/m² for kc/k2 = 0, 1/10, 1/5 (Sect. 3.3). Stresses in N/m²
-(= Pa) as in the paper. Agg canvas, no pyplot.
+(= Pa) as in the paper. `save_loci_png` draws several loci in one diagram (`jdem sweep
+--locus-from`): each member's points and its Eq. 5 curve in one colour. Agg canvas, no pyplot.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -94,5 +96,35 @@ def save_locus_png(
     figure = Figure(figsize=(7.2, 5.4), layout="constrained")
     FigureCanvasAgg(figure)
     draw_locus(figure.add_subplot(), points, parabolic, cohesive, paper_curves)
+    figure.suptitle(title, fontsize="small")
+    figure.savefig(path, dpi=150, format="png")
+
+
+def save_loci_png(
+    path: str | Path, loci: Sequence[tuple[str, LocusPoints, ParabolicLocusFit | None]], title: str
+) -> None:
+    """Write the loci (label, points, Eq. 5 fit or None) in one diagram, one colour each, to the PNG `path`."""
+    figure = Figure(figsize=(7.2, 5.4), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    highest = max((float(np.max(points.pressure_Pa)) for _, points, _ in loci if points.count), default=1.0)
+    pressure = np.linspace(0.0, highest, CURVE_POINTS)
+    for index, (label, points, fit) in enumerate(loci):
+        colour = f"C{index % 10}"
+        axes.scatter(points.pressure_Pa, points.shear_stress_Pa, color=colour, s=10, edgecolors="none", zorder=3)
+        if fit is None:
+            axes.plot([], [], "o", color=colour, label=f"{label}: no fit ({points.count} points)")
+        else:
+            axes.plot(
+                pressure, np.asarray(fit.predict_Pa(pressure)), "-", color=colour, linewidth=1.2,
+                label=rf"{label}: $\mu^*$ = {fit.friction:.3g}, $c_2$ = {fit.cohesion_Pa:.3g} N/m²",
+            )
+    axes.set_xlim(0.0, 1.05 * highest)
+    axes.set_ylim(0.0, None)
+    axes.set_xlabel(r"pressure $p$ (N/m²)")
+    axes.set_ylabel(r"shear stress $|\tau|$ (N/m²)")
+    axes.grid(True, linewidth=0.3)
+    if loci:
+        axes.legend(fontsize="x-small", loc="upper left")
     figure.suptitle(title, fontsize="small")
     figure.savefig(path, dpi=150, format="png")

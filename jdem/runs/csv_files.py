@@ -13,8 +13,10 @@ Each format is a column tuple and a writer; the header row is the column names.
   row of a height). Described in docs/ring_cell.md.
 - `LOCUS_CSV_COLUMNS`, `write_locus_csv` (`jdem locus --out`): one row per bin
   on the locus (`LocusPoints`), SI. Described in docs/averaging.md.
-- `SWEEP_CSV_COLUMNS`, `write_sweep_csv` (`jdem sweep`, `summary.csv`): one row
-  per member (`SweepRow`). Described in docs/output_schema.md.
+- `SweepRow` (`jdem sweep`, `summary.csv`): one row per member; `SweepLocusRow`
+  (`jdem sweep --locus-from`, `loci.csv`): one row per completed member, its Eq. 5
+  fit; both written by `write_rows_csv`, their columns their fields. Described in
+  docs/output_schema.md.
 
 This module imports no JAX (writing the collision record imports
 `jdem.scenarios.collision` for the branch names).
@@ -159,16 +161,44 @@ class SweepRow:
     fault: str
 
 
-SWEEP_CSV_COLUMNS = tuple(field.name for field in dataclasses.fields(SweepRow))
+@dataclasses.dataclass(frozen=True)
+class SweepLocusRow:
+    """A completed member's termination locus in `loci.csv` (`jdem sweep --locus-from`): Eq. 5 fitted at fixed
+    p_f as `jdem locus` fits it (`nan` and the reason in `problem` where there is no fit).
+
+    Attributes:
+        member: its label.
+        adhesive_over_elastic, friction_coefficient: its kc/k2 and μ.
+        points: bins on the locus.
+        friction, friction_error: μ* and its standard error.
+        cohesion_Pa, cohesion_error_Pa: c2 and its standard error (Pa).
+        pressure_scale_Pa: p_f (Pa).
+        rms_residual_Pa: the fit's rms residual (Pa).
+        problem: why there is no fit ("" if there is one).
+    """
+
+    member: str
+    adhesive_over_elastic: float
+    friction_coefficient: float
+    points: int
+    friction: float
+    friction_error: float
+    cohesion_Pa: float
+    cohesion_error_Pa: float
+    pressure_scale_Pa: float
+    rms_residual_Pa: float
+    problem: str
 
 
-def write_sweep_csv(path: Path, rows: list[SweepRow]) -> None:
-    """The members of a sweep, one row each, columns `SWEEP_CSV_COLUMNS` (floats to 9 significant digits)."""
+def write_rows_csv(path: Path, rows: list[SweepRow] | list[SweepLocusRow]) -> None:
+    """Rows of one dataclass (`SweepRow`, `SweepLocusRow`) as CSV, columns its fields in order (floats to 9
+    significant digits)."""
+    columns = [field.name for field in dataclasses.fields(rows[0])] if rows else []
 
     def shown(value: object) -> str:
         return f"{value:.9g}" if isinstance(value, float) else str(value)
 
     with path.open("w", newline="") as stream:
         writer = csv.writer(stream)
-        writer.writerow(SWEEP_CSV_COLUMNS)
-        writer.writerows([shown(getattr(row, name)) for name in SWEEP_CSV_COLUMNS] for row in rows)
+        writer.writerow(columns)
+        writer.writerows([shown(getattr(row, name)) for name in columns] for row in rows)

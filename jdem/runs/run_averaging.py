@@ -8,7 +8,11 @@ turns each into a frame (`jdem.analysis.coarse_graining.make_frame`, contacts
 padded to the window's largest count) and adds up their `frame_sums` with
 `combine`, so memory does not grow with the window; the particles are the file's
 radii, masses and fixed mask (`jdem.simulate.particles.spheres_from_masses`).
-`fields_from_sums` turns the result into fields. Importing this module imports JAX (the coarse graining).
+`fields_from_sums` turns the result into fields. `square_bins_grid` is the default grid of
+`jdem fields` (bins of about one mean radius a0), and `default_window_fields` the fields that
+`jdem fields RUN --from T0 --to T1` computes with its defaults (that grid, a Gaussian kernel of
+width a0), for a whole window in one call (`jdem sweep --locus-from`). Importing this module
+imports JAX (the coarse graining).
 """
 
 from __future__ import annotations
@@ -20,9 +24,20 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from jdem.analysis.coarse_graining import BinSums, Kernel, ToroidalGrid, combine, frame_sums, make_frame
+from jdem.analysis.coarse_graining import (
+    BinSums,
+    CellBounds,
+    Kernel,
+    ToroidalFields,
+    ToroidalGrid,
+    combine,
+    fields_from_sums,
+    frame_sums,
+    make_frame,
+)
 from jdem.errors import ConfigError
-from jdem.runs.ring_run import TIME_TOLERANCE_S, run_time_range
+from jdem.runs.ring_run import TIME_TOLERANCE_S, ring_run, run_time_range
+from jdem.scenarios.ring_geometry import RingGeometry
 from jdem.runs.run_file import RunFile
 from jdem.simulate.particles import spheres_from_masses
 from jdem.simulate.space import Space
@@ -74,3 +89,42 @@ def window_sums(
 
     progress = tqdm(indices, desc="averaging", unit="snapshot", disable=not show_progress, file=sys.stderr)
     return functools.reduce(combine, map(snapshot_sums, progress))
+
+
+INCLUDE_TANGENTIAL = True  # the library's default: stress_Pa includes the (small) tangential contact stress
+OCCUPIED_VOLUME_FRACTION = 0.01  # a bin with a lower volume fraction counts as empty
+
+
+def square_bins_grid(geometry: RingGeometry, top_m: float, size_m: float) -> ToroidalGrid:
+    """Bins of `size_m` in z (and the nearest whole number of bins in r) over Ri ≤ r ≤ Ro, 0 ≤ z ≤ the first
+    bin edge at or above `top_m` (m)."""
+    inner, outer = geometry.inner_radius_m, geometry.outer_radius_m
+    height_bins = math.ceil(top_m / size_m)
+    radial_bins = max(1, round((outer - inner) / size_m))
+    return ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size_m), radial_bins, height_bins)
+
+
+def cell_bounds(geometry: RingGeometry) -> CellBounds:
+    """The walls of a ring cell as the bounds of its fields: the cylinders Ri, Ro and the bottom z = 0."""
+    return CellBounds(geometry.inner_radius_m, geometry.outer_radius_m, 0.0)
+
+
+def window_fields(
+    run: RunFile, geometry: RingGeometry, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, show_progress: bool
+) -> ToroidalFields:
+    """The (r, z) fields of the snapshots `indices` of a ring-cell run of `geometry` (`window_sums`, then
+    `fields_from_sums` within `cell_bounds`)."""
+    space = geometry.space(float(np.max(run.radius_m)), grid.height_range_m[1])
+    sums = window_sums(run, indices, grid, kernel, space, show_progress)
+    return fields_from_sums(sums, grid, kernel, cell_bounds(geometry), INCLUDE_TANGENTIAL, OCCUPIED_VOLUME_FRACTION)
+
+
+def default_window_fields(run: RunFile, start_s: float, end_s: float | None = None) -> ToroidalFields:
+    """The (r, z) fields of the snapshots start ≤ t ≤ end (s) of a ring-cell run with `jdem fields`' defaults:
+    bins of a0 (`square_bins_grid`), a Gaussian kernel of width a0. Raises `ConfigError` for a run of another
+    scenario or an empty window."""
+    cell = ring_run(run)
+    indices = window_indices(run, start_s, end_s)
+    mean_radius = cell.config.particles.mean_radius_m
+    grid = square_bins_grid(cell.geometry, material_top_m(run, indices), mean_radius)
+    return window_fields(run, cell.geometry, indices, grid, Kernel.gaussian(mean_radius), show_progress=False)

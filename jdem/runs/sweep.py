@@ -22,7 +22,10 @@ Outputs in the sweep's folder (`SweepPaths`):
   driver's schedule (after `checkpoint_every_chunks` chunks, after
   `checkpoint_interval_wall_s`, on SIGINT/SIGTERM, at the end);
 - `<label>.fault.json` for a member that faulted;
-- `summary.csv`: one row per member (`jdem.runs.csv_files.SWEEP_CSV_COLUMNS`).
+- `summary.csv`: one row per member (`jdem.runs.csv_files.SweepRow`);
+- with `member_loci` (`jdem sweep --locus-from T`, ring cells): `loci.csv`, each completed
+  member's termination locus over t ≥ T with the defaults of `jdem fields` and
+  `jdem locus` (`SweepLocusRow`), and `loci.png` (drawn by `jdem.plots.locus.save_loci_png`).
 
 Faults: after every chunk each active member is checked as `jdem run` checks a
 run (NaN/Inf, an overlap above `[run] max_overlap_over_min_radius`, particles
@@ -59,11 +62,18 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
+from jdem.analysis.locus import (
+    PAPER_PRESSURE_SCALE_PA,
+    LocusPoints,
+    ParabolicLocusFit,
+    fit_parabolic_locus,
+    select_locus_points,
+)
 from jdem.config import to_mapping
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError
 from jdem.runs.checkpoint import Checkpoint, RunProgress, load_checkpoint, save_checkpoint
-from jdem.runs.csv_files import SweepRow, write_sweep_csv
+from jdem.runs.csv_files import SweepLocusRow, SweepRow, write_rows_csv
 from jdem.runs.driver import (
     FaultLimits,
     Log,
@@ -87,10 +97,12 @@ from jdem.runs.driver import (
 )
 from jdem.runs.file_safety import writer_lock
 from jdem.runs.restart import state_template
-from jdem.runs.run_file import append_snapshot, create_run_file, fsync_path, truncate_run, write_xdmf
+from jdem.runs.run_averaging import default_window_fields
+from jdem.runs.run_file import append_snapshot, create_run_file, fsync_path, open_run, truncate_run, write_xdmf
 from jdem.scenarios import RunnableConfig, Scenario, build_scenario
-from jdem.scenarios.run_config import resolve_time_step
+from jdem.scenarios.run_config import RunSchedule, resolve_time_step
 from jdem.simulate.batch import (
+    BatchChunkResult,
     MemberSharding,
     advance_batch,
     initialize_batch,
@@ -217,10 +229,19 @@ class SweepPaths:
     def summary(self) -> Path:
         return self.folder / "summary.csv"
 
+    @property
+    def loci_csv(self) -> Path:
+        return self.folder / "loci.csv"
+
+    @property
+    def loci_png(self) -> Path:
+        return self.folder / "loci.png"
+
     def existing(self, plan: SweepPlan) -> list[Path]:
         """The sweep's outputs already on disk."""
         members = [path for member in plan.members for path in self.member(member).existing()]
-        return members + [path for path in (self.checkpoint, self.summary) if path.exists()]
+        others = (self.checkpoint, self.summary, self.loci_csv, self.loci_png)
+        return members + [path for path in others if path.exists()]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,7 +337,7 @@ def _commit(sweep: _Sweep, system: System, state: SimulationState, progress: Run
 
 
 def _member_fault(
-    member: Member, limits: FaultLimits, start: SimulationState, end: SimulationState, result: Any
+    member: Member, limits: FaultLimits, start: SimulationState, end: SimulationState, result: BatchChunkResult
 ) -> SimulationError | None:
     """The fault of `member` in the chunk from `start` to `end` (its host states), or None."""
     window = f"between t = {float(start.time_s):.6g} s and t = {float(end.time_s):.6g} s"
@@ -351,10 +372,7 @@ def _advance(
             result = advance_batch(system, state, sweep.laws, particles, steps, active, sweep.sharding)
             system = result.system
             host_start, host_end = jax.device_get(result.start_state), jax.device_get(result.state)
-            moved = active.copy()
-            for member in sweep.plan.members:
-                if not moved[member.index]:
-                    continue
+            for member in [member for member in sweep.plan.members if active[member.index]]:
                 start, end = _member_of(host_start, member.index), _member_of(host_end, member.index)
                 fault = _member_fault(member, limits, start, end, result)
                 if fault is not None:
@@ -385,7 +403,7 @@ def _advance(
     return SweepOutcome(Outcome.COMPLETED, _write_summary(sweep, _first(state, sweep.size)))
 
 
-def _append_snapshots(sweep: _Sweep, active: np.ndarray, host_end: SimulationState, result: Any) -> None:
+def _append_snapshots(sweep: _Sweep, active: np.ndarray, host_end: SimulationState, result: BatchChunkResult) -> None:
     """A snapshot of every active member at the end of the chunk."""
     for member in sweep.plan.members:
         if active[member.index]:
@@ -395,7 +413,7 @@ def _append_snapshots(sweep: _Sweep, active: np.ndarray, host_end: SimulationSta
             append_snapshot(sweep.paths.member(member).run, snapshot)
 
 
-def _member_chunks(schedule: Any, state: SimulationState) -> np.ndarray:
+def _member_chunks(schedule: RunSchedule, state: SimulationState) -> np.ndarray:
     """The chunks each member (B,) has done, from its step."""
     step = np.asarray(state.step)
     return np.where(step == schedule.total_steps, schedule.chunk_count, step // schedule.steps_per_chunk)
@@ -426,7 +444,7 @@ def _write_summary(sweep: _Sweep, state: SimulationState) -> dict[str, str]:
             )
         )
     with writes_advising(sweep.resume_advice(float(np.max(np.asarray(state.time_s)))), sweep.paths.summary):
-        write_sweep_csv(sweep.paths.summary, rows)
+        write_rows_csv(sweep.paths.summary, rows)
     return {row.member: row.fault for row in rows if row.status == "faulted"}
 
 
@@ -513,3 +531,58 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
         log(_describe(sweep))
         log(f"resuming from chunk {checkpoint.progress.chunks_done} (t = {time_s:.6g} s)")
         return _advance(sweep, system, checkpoint.state, checkpoint.progress, active, show_progress, log)
+
+
+@dataclasses.dataclass(frozen=True)
+class MemberLocus:
+    """A completed member's termination locus (`member_loci`).
+
+    Attributes:
+        member: the member.
+        points: its bins on the locus.
+        fit: Eq. 5 at fixed p_f, None if it could not be fitted.
+        problem: why there is no fit ("" if there is one).
+    """
+
+    member: Member
+    points: LocusPoints
+    fit: ParabolicLocusFit | None
+    problem: str
+
+    def row(self) -> SweepLocusRow:
+        fit, contact = self.fit, self.member.config.contact
+        values = (
+            (math.nan,) * 6 if fit is None
+            else (fit.friction, fit.friction_error, fit.cohesion_Pa, fit.cohesion_error_Pa, fit.pressure_scale_Pa,
+                  fit.rms_residual_Pa)
+        )
+        return SweepLocusRow(
+            self.member.label, contact.adhesive_over_elastic, contact.friction_coefficient, self.points.count,
+            *values, self.problem,
+        )
+
+
+def member_loci(
+    plan: SweepPlan, folder: Path, start_s: float, min_strain_rate_per_s: float,
+    pressure_scale_Pa: float = PAPER_PRESSURE_SCALE_PA,
+) -> list[MemberLocus]:
+    """The loci of the completed members of the ring-cell sweep in `folder`, over their snapshots at t ≥
+    `start_s` (s), as `jdem fields RUN --from start_s` and `jdem locus --min-strain-rate R` compute them with
+    their defaults (`jdem.runs.run_averaging.default_window_fields`, Eq. 5 at p_f = `pressure_scale_Pa`); writes
+    `loci.csv`. Raises `ConfigError` for a sweep of another scenario or a window without snapshots."""
+    paths = SweepPaths(folder)
+    loci = []
+    for member in plan.members:
+        member_paths = paths.member(member)
+        if member_paths.fault.exists():
+            continue
+        with open_run(member_paths.run) as run:
+            fields = default_window_fields(run, start_s)
+        points = select_locus_points(fields, min_strain_rate_per_s)
+        try:
+            fit, problem = fit_parabolic_locus(points.pressure_Pa, points.shear_stress_Pa, pressure_scale_Pa), ""
+        except ValueError as error:
+            fit, problem = None, str(error)
+        loci.append(MemberLocus(member, points, fit, problem))
+    write_rows_csv(paths.loci_csv, [locus.row() for locus in loci])
+    return loci
