@@ -150,7 +150,10 @@ def write_loci(args: argparse.Namespace, plan: SweepPlan) -> None:
     loci = member_loci(plan, args.out, args.locus_from, args.min_strain_rate)
     for locus in loci:
         fit = locus.fit
-        described = locus.problem if fit is None else f"mu* = {fit.friction:.4g} ± {fit.friction_error:.2g}, c2 = {fit.cohesion_Pa:.4g} ± {fit.cohesion_error_Pa:.2g} Pa"
+        described = (
+            f"no fit: {locus.problem}" if fit is None
+            else f"mu* = {fit.friction:.4g} ± {fit.friction_error:.2g}, c2 = {fit.cohesion_Pa:.4g} ± {fit.cohesion_error_Pa:.2g} Pa"
+        )
         print(f"{locus.member.label}: {locus.points.count} bins on the locus; {described}")
     paths = SweepPaths(args.out)
     title = f"{args.out.name}: loci over t >= {args.locus_from:g} s, strain rate >= {args.min_strain_rate:g} 1/s"
