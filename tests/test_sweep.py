@@ -129,6 +129,35 @@ def test_a_faulting_member_is_stopped_and_named_while_the_others_go_on(tmp_path,
     assert arrays["state/step"].tolist() == [4000, fault["chunk_start_step"]]  # the faulted member stays frozen
 
 
+def test_a_member_faulted_before_the_checkpoint_stays_stopped_on_resume(tmp_path, monkeypatch, capsys):
+    """Interrupted after the soft member's fault (at step 1000) and resumed: the same files as uninterrupted."""
+    config = write_config(tmp_path, BOX)
+    values = ("--values", "contact.elastic_stiffness_N_per_m=500,5")
+    reference, out = tmp_path / "reference", tmp_path / "out"
+    assert run_cli("sweep", config, *values, "--out", reference, "--no-progress") == 3
+    append = sweep.append_snapshot
+    appended = []
+
+    def append_then_interrupt(path, snapshot):  # 2 + 2 snapshots of chunks 1 and 2, then 1 per chunk
+        append(path, snapshot)
+        appended.append(snapshot.step)
+        if len(appended) == 6:
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(sweep, "append_snapshot", append_then_interrupt)
+    assert run_cli("sweep", config, *values, "--out", out, "--no-progress") == 130
+    monkeypatch.undo()
+    soft = "member_001_elastic_stiffness_N_per_m5"
+    assert json.loads((out / f"{soft}.fault.json").read_text())["chunk_start_step"] == 1000
+    capsys.readouterr()
+    assert run_cli("sweep", config, *values, "--out", out, "--resume", "--no-progress") == 3
+    assert f"member {soft} stopped: explosion" in capsys.readouterr().err  # still named as faulted
+    for label in ("member_000_elastic_stiffness_N_per_m500", soft):
+        assert differing_datasets(out / f"{label}.h5", reference / f"{label}.h5") == []
+    assert differing_datasets(out / "sweep.checkpoint.h5", reference / "sweep.checkpoint.h5") == []
+    assert (out / "summary.csv").read_text() == (reference / "summary.csv").read_text()
+
+
 def test_sharded_over_two_cpu_devices_matches_the_unsharded_batch(swept, tmp_path):
     """`--devices 2` in a fresh process (it asks JAX for 2 CPU devices), 3 members padded to 4, the first 5
     chunks (contacts from the 4th)."""
