@@ -11,15 +11,21 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
    (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
    no checkpointing is needed and memory is that of a forward window; measured 2.3× the cost of a
    forward window for P = 2, against 6–9× for the reverse-mode gradient of one scalar);
-3. the bins are pooled into G groups by pressure, one per target point (edges at the midpoints
+3. the locus bins are chosen once per iteration, on the average of all its windows (forward and
+   measured, `relaxation_windows` + `measured_windows` of them): occupied, with a valid γ̇ ≥ γ̇_c
+   of that average. A single window's velocity field fluctuates, so its own γ̇ passes the
+   threshold in bins that do not shear (and stand below yield), which biases |τ| low; the
+   longer average is closer to a run's, whose γ̇ is that of the mean flow. Each measured
+   window's residuals and Jacobian are taken on those bins;
+4. the bins are pooled into G groups by pressure, one per target point (edges at the midpoints
    of the sorted target pressures): each group's mean residual R_g and mean window Jacobian J_g,
    weighted by its bin count n_g. Groups keep their meaning from one iteration to the next (the
    same stretch of the locus), which the secant update needs, and average out the noise of
    single bins;
-4. the Jacobian used is J_g + C_g: the window's Jacobian plus a **secant correction** C (G, P),
+5. the Jacobian used is J_g + C_g: the window's Jacobian plus a **secant correction** C (G, P),
    updated from the last iteration by Broyden's rule (`secant_corrected`): the least change of
    J + C that maps the step Δz actually taken to the change ΔR of the relaxed residuals;
-5. the normal equations A = Σ_g n_g (J + C)_gᵀ(J + C)_g, g = Σ_g n_g (J + C)_gᵀ R_g go to the optax
+6. the normal equations A = Σ_g n_g (J + C)_gᵀ(J + C)_g, g = Σ_g n_g (J + C)_gᵀ R_g go to the optax
    transformation `gauss_newton(damping)` (the Levenberg–Marquardt step δ = −(A + λ diag A)⁻¹ g),
    chained with `optax.clip_by_global_norm` (`max_step`, in z) and `optax.scale(learning_rate)`;
    z ← z + δ.
@@ -69,7 +75,8 @@ import numpy as np
 import optax
 from jax import Array
 
-from jdem.analysis.coarse_graining import Kernel
+from jdem.analysis.coarse_graining import BinSums, Kernel, combine, fields_from_sums
+from jdem.analysis.locus import locus_bins
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
 from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits
@@ -155,7 +162,8 @@ class Problem:
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True)
 class Measured:
-    """A measured window: residuals r (B,), their Jacobian J (B, P) in the free z, the bins' weights w (B,) and the result."""
+    """A measured window: residuals r (B,) and their Jacobian J (B, P) in the free z of every candidate bin (occupied,
+    valid γ̇, inside the target's range: weight w (B,) 1, whatever its γ̇), and the window's result."""
 
     jacobian: Array
     residuals: Array
@@ -190,11 +198,12 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
     def measured(state: SimulationState, z: Array, particles: Particles) -> Measured:
         def residual_of(z_free: Array):
             result = window(state, problem.law_at(z.at[free].set(z_free)), particles)
-            vector = residuals(result.locus, problem.target, problem.scale_Pa)
-            return vector, (vector, result)
+            candidates = locus_bins(result.fields, 0.0)  # every occupied bin with a valid γ̇: selected on the host
+            vector = residuals(candidates, problem.target, problem.scale_Pa)
+            return vector, (vector, candidates, result)
 
-        jacobian, (vector, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
-        return Measured(jacobian, vector, bin_weights(result.locus, problem.target, problem.scale_Pa), result)
+        jacobian, (vector, candidates, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
+        return Measured(jacobian, vector, bin_weights(candidates, problem.target, problem.scale_Pa), result)
 
     started = time.perf_counter()
     arguments = (state, jnp.asarray(z), problem.particles)
@@ -313,12 +322,13 @@ class _Sums:
         self.residual = np.zeros(groups)
         self.jacobian = np.zeros((groups, self.parameters))
 
-    def add(self, measured: Measured) -> None:
+    def add(self, measured: Measured, selected: np.ndarray) -> None:
+        """Add a window's bins that are candidates and `selected` (B,) bool (the iteration's locus)."""
+        used = (np.asarray(measured.weight) > 0.0) & selected
         jacobian = np.asarray(measured.jacobian, dtype=np.float64)
-        vector = np.asarray(measured.residuals, dtype=np.float64)
-        weight = np.asarray(measured.weight, dtype=np.float64)
+        vector = np.where(used, np.asarray(measured.residuals, dtype=np.float64), 0.0)
+        weight = used.astype(np.float64)
         locus = measured.result.locus
-        used = weight > 0.0
         group = np.searchsorted(self.edges, np.asarray(locus.pressure_Pa)[used])
         np.add.at(self.count, group, 1.0)
         np.add.at(self.residual, group, vector[used])
@@ -327,9 +337,8 @@ class _Sums:
         self.bins += float(weight.sum())
         self.friction.append(float(measured.result.fit.friction))
         self.cohesion.append(float(measured.result.fit.cohesion_Pa))
-        on_locus = np.asarray(locus.weight) > 0.0
-        self.pressure.append(np.asarray(locus.pressure_Pa)[on_locus])
-        self.shear.append(np.asarray(locus.shear_stress_Pa)[on_locus])
+        self.pressure.append(np.asarray(locus.pressure_Pa)[selected])
+        self.shear.append(np.asarray(locus.shear_stress_Pa)[selected])
 
     def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(count (G,), mean residual (G,), mean Jacobian (G, P)) of each group; 0 where a group has no bin."""
@@ -404,6 +413,13 @@ class Windows:
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
         self.compile_s = 0.0
+        spec, kernel = problem.spec, problem.kernel
+
+        def selection(sums: BinSums) -> Array:
+            fields = fields_from_sums(sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
+            return locus_bins(fields, spec.min_strain_rate_per_s).weight > 0.0
+
+        self.selection = jax.jit(selection)
 
     def for_system(self, system: System, state: SimulationState, z: Array) -> CompiledWindows:
         key = _compile_key(self.problem, system)
@@ -436,14 +452,24 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
 
     timings = {"forward": 0.0, "measured": 0.0}
     compile_before = windows.compile_s
+    window_sums: list[BinSums] = []
     for _ in range(settings.relaxation_windows):
         system, result = redo_until_fits(system, state, particles, evaluated("forward"), lambda r: r, steps)
         state = result.state
-    sums = _Sums(pressure_groups(problem.target), len(free))
+        window_sums.append(result.sums)
+    measured_windows: list[Measured] = []
     for _ in range(settings.measured_windows):
         system, measured = redo_until_fits(system, state, particles, evaluated("measured"), lambda m: m.result, steps)
         state = measured.result.state
-        sums.add(measured)
+        window_sums.append(measured.result.sums)
+        measured_windows.append(measured)
+    pooled = window_sums[0]
+    for more in window_sums[1:]:
+        pooled = combine(pooled, more)
+    selected = np.asarray(windows.selection(pooled))  # the locus of the iteration's whole average (module doc)
+    sums = _Sums(pressure_groups(problem.target), len(free))
+    for measured in measured_windows:
+        sums.add(measured, selected)
 
     count, residual, window_jacobian = sums.means()
     z_here = progress.z[free]

@@ -49,9 +49,11 @@ from jdem.analysis.coarse_graining import (
     Kernel,
     ToroidalFields,
     ToroidalGrid,
+    cell_bounds,
     combine,
     fields_from_sums,
     frame_sums,
+    square_bins_grid,
 )
 from jdem.analysis.locus import (
     PAPER_PRESSURE_SCALE_PA,
@@ -347,16 +349,13 @@ def ring_window_spec(
     """
     geometry = geometry_of(config.ring, wall_height_m=0.0)
     size = config.particles.mean_radius_m
-    inner, outer = geometry.inner_radius_m, geometry.outer_radius_m
     free = ~np.asarray(particles.fixed)
     top = float(np.max(np.asarray(state.motion.position_m)[free, 2] + np.asarray(particles.radius_m)[free]))
-    height_bins = math.ceil(top / size)
-    radial_bins = max(1, round((outer - inner) / size))
-    grid = ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size), radial_bins, height_bins)
+    grid = square_bins_grid(geometry, top, size)
     if min_strain_rate_per_s is None:
         min_strain_rate_per_s = scaled_min_strain_rate_per_s(config.ring.rotation_frequency_per_s, geometry.split_radius_m)
     spec = WindowSpec(
-        steps=steps, steps_per_frame=steps_per_frame, grid=grid, bounds=CellBounds(inner, outer, 0.0),
+        steps=steps, steps_per_frame=steps_per_frame, grid=grid, bounds=cell_bounds(geometry),
         min_strain_rate_per_s=min_strain_rate_per_s, pressure_scale_Pa=pressure_scale_Pa,
         steps_per_checkpoint=steps_per_checkpoint,
     )

@@ -22,6 +22,7 @@ import pytest
 import jdem  # noqa: F401  (float64)
 from jdem.cli import main
 from jdem.errors import ConfigError
+from jdem.analysis.locus import locus_bins
 from jdem.forward import ring_window_spec
 from jdem.runs.restart import load_restart
 from jdem.runs.run_file import differing_datasets
@@ -200,7 +201,7 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
     for i in range(2):
         shift = jnp.zeros(2).at[i].set(h)
         plus, minus = (windows.forward(restart.state, z + sign * shift, restart.particles) for sign in (1.0, -1.0))
-        plus_r, minus_r = (np.asarray(residuals(result.locus, target, problem.scale_Pa)) for result in (plus, minus))
+        plus_r, minus_r = (np.asarray(residuals(locus_bins(result.fields, 0.0), target, problem.scale_Pa)) for result in (plus, minus))
         both = used & (plus_r != 0.0) & (minus_r != 0.0)  # bins on the locus in all three windows
         expected = (plus_r - minus_r) / (2 * h)
         column = jacobian[both, i]

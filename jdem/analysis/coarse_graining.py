@@ -91,6 +91,7 @@ from jax.scipy.special import ndtr
 
 from jdem.contact.history import NormalBranch
 from jdem.pytree import pytree_dataclass, static_field
+from jdem.scenarios.ring_geometry import RingGeometry
 from jdem.safe_math import safe_divide, safe_norm
 from jdem.simulate.engine import ContactNetwork
 from jdem.simulate.particles import Particles
@@ -775,3 +776,20 @@ def coarse_grain(
     """
     sums = series_sums(frames, particles, grid, kernel, space, chunk_size)
     return fields_from_sums(sums, grid, kernel, bounds, include_tangential, occupied_volume_fraction)
+
+
+# --------------------------------------------------------------------------- the ring cell's default grid
+
+
+def square_bins_grid(geometry: RingGeometry, top_m: float, size_m: float) -> ToroidalGrid:
+    """Bins of `size_m` in z (and the nearest whole number of bins in r) over Ri ≤ r ≤ Ro, 0 ≤ z ≤ the first
+    bin edge at or above `top_m` (m)."""
+    inner, outer = geometry.inner_radius_m, geometry.outer_radius_m
+    height_bins = math.ceil(top_m / size_m)
+    radial_bins = max(1, round((outer - inner) / size_m))
+    return ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size_m), radial_bins, height_bins)
+
+
+def cell_bounds(geometry: RingGeometry) -> CellBounds:
+    """The walls of a ring cell as the bounds of its fields: the cylinders Ri, Ro and the bottom z = 0."""
+    return CellBounds(geometry.inner_radius_m, geometry.outer_radius_m, 0.0)

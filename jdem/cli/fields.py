@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jdem.analysis.coarse_graining import KERNEL_SHAPES, Kernel, ToroidalFields, ToroidalGrid
+from jdem.analysis.coarse_graining import KERNEL_SHAPES, Kernel, ToroidalFields, ToroidalGrid, cell_bounds, square_bins_grid
 from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.errors import ConfigError
 from jdem.runs.fields_file import AveragingSetup, write_fields
@@ -43,9 +43,7 @@ from jdem.runs.ring_run import RingRun, ring_run, run_time_range
 from jdem.runs.run_averaging import (
     INCLUDE_TANGENTIAL,
     OCCUPIED_VOLUME_FRACTION,
-    cell_bounds,
     material_top_m,
-    square_bins_grid,
     window_fields,
     window_indices,
 )

@@ -8,7 +8,7 @@ turns each into a frame (`jdem.analysis.coarse_graining.make_frame`, contacts
 padded to the window's largest count) and adds up their `frame_sums` with
 `combine`, so memory does not grow with the window; the particles are the file's
 radii, masses and fixed mask (`jdem.simulate.particles.spheres_from_masses`).
-`fields_from_sums` turns the result into fields. `square_bins_grid` is the default grid of
+`fields_from_sums` turns the result into fields. `jdem.analysis.coarse_graining.square_bins_grid` is the default grid of
 `jdem fields` (bins of about one mean radius a0), and `default_window_fields` the fields that
 `jdem fields RUN --from T0 --to T1` computes with its defaults (that grid, a Gaussian kernel of
 width a0), for a whole window in one call (`jdem sweep --locus-from`). Importing this module
@@ -25,8 +25,9 @@ import numpy as np
 from tqdm import tqdm
 
 from jdem.analysis.coarse_graining import (
+    cell_bounds,
+    square_bins_grid,
     BinSums,
-    CellBounds,
     Kernel,
     ToroidalFields,
     ToroidalGrid,
@@ -93,20 +94,6 @@ def window_sums(
 
 INCLUDE_TANGENTIAL = True  # the library's default: stress_Pa includes the (small) tangential contact stress
 OCCUPIED_VOLUME_FRACTION = 0.01  # a bin with a lower volume fraction counts as empty
-
-
-def square_bins_grid(geometry: RingGeometry, top_m: float, size_m: float) -> ToroidalGrid:
-    """Bins of `size_m` in z (and the nearest whole number of bins in r) over Ri ≤ r ≤ Ro, 0 ≤ z ≤ the first
-    bin edge at or above `top_m` (m)."""
-    inner, outer = geometry.inner_radius_m, geometry.outer_radius_m
-    height_bins = math.ceil(top_m / size_m)
-    radial_bins = max(1, round((outer - inner) / size_m))
-    return ToroidalGrid(geometry.sector_angle_rad, (inner, outer), (0.0, height_bins * size_m), radial_bins, height_bins)
-
-
-def cell_bounds(geometry: RingGeometry) -> CellBounds:
-    """The walls of a ring cell as the bounds of its fields: the cylinders Ri, Ro and the bottom z = 0."""
-    return CellBounds(geometry.inner_radius_m, geometry.outer_radius_m, 0.0)
 
 
 def window_fields(
