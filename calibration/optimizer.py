@@ -9,8 +9,9 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
    r (B,) of its locus against the target (`calibration.objective.residuals`) and its Jacobian
    J = ∂r/∂z (B, P) for the P free parameters, by **forward-mode** differentiation
    (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
-   no checkpointing is needed and memory is that of a forward window; measured 2.3× the cost of a
-   forward window for P = 2, against 6–9× for the reverse-mode gradient of one scalar);
+   no checkpointing is needed; `python -m benchmarks.forward_mode` on the calibration cell,
+   W = 1,000, quiet machine: 4.78 s against 1.63 s for a forward window (2.9×), XLA buffers 12.0
+   against 10.9 MiB; the reverse-mode gradient of one scalar cost 6–9× a forward window);
 3. the locus bins are chosen once per iteration, on the average of all its windows (forward and
    measured, `relaxation_windows` + `measured_windows` of them): occupied, with a valid γ̇ ≥ γ̇_c
    of that average. A single window's velocity field fluctuates, so its own γ̇ passes the

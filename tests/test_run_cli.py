@@ -254,10 +254,11 @@ def test_sigint_checkpoints_and_resume_continue_bitwise_after_a_contact_list_gro
 
     monkeypatch.setattr(driver, "append_snapshot", append_then_interrupt)
     out = tmp_path / "run.h5"
+    before = signal.getsignal(signal.SIGINT)  # the default handler, or SIG_IGN where the suite runs in the background
     assert run_cli("run", config, "--out", out, "--no-progress") == 130
     assert "interrupted at t = 0.028 s (step 7000)" in capsys.readouterr().out
     monkeypatch.undo()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run's handler is gone
+    assert signal.getsignal(signal.SIGINT) is before  # the run's handler is gone, the one before it is back
     _, interrupted = read_checkpoint_file(out.with_suffix(".checkpoint.h5"))
     assert interrupted["chunks_done"] == 7 and interrupted["snapshot_count"] == 8
     assert interrupted["pair_capacity"] > 32  # the list grew before the interruption
