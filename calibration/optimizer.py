@@ -587,7 +587,8 @@ def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...]
         for i, (name, value) in enumerate(zip(PARAMETERS, (kc_over_k2, mu)))
     }
     correlation = float(covariance[0, 1] / math.sqrt(covariance[0, 0] * covariance[1, 1])) if size == 2 else math.nan
-    return CalibrationEstimate(parameters, correlation, len(last), history[-1].quiet and len(last) >= settings.patience and all(r.quiet for r in last))
+    converged = len(last) >= settings.patience and all(record.quiet for record in last)
+    return CalibrationEstimate(parameters, correlation, len(last), converged)
 
 
 def to_z(kc_over_k2: float, mu: float) -> np.ndarray:
