@@ -26,6 +26,14 @@ def safe_divide(numerator: Array, denominator: Array, fallback: Array | float = 
     return jnp.where(is_zero, fallback, numerator / jnp.where(is_zero, 1.0, denominator))
 
 
+def safe_reciprocal(value: Array) -> Array:
+    """1 / value, or 0 where the value is zero."""
+    return safe_divide(1.0, value)
+
+
 def safe_unit(vector: Array) -> Array:
-    """vector / |vector| along the last axis, and the zero vector for a zero input."""
-    return safe_divide(vector, safe_norm(vector)[..., None])
+    """vector / |vector| along the last axis, and the zero vector for a zero input.
+
+    One division per vector (its components are multiplied by the reciprocal norm): the contact law
+    takes several unit vectors per contact and step, and divisions are its most expensive operations."""
+    return vector * safe_reciprocal(safe_norm(vector))[..., None]

@@ -50,6 +50,7 @@ from engine_helpers import (
     touching_pair_history,
 )
 from jdem.contact.history import ContactHistory
+from jdem.simulate.cells import RegularGrid, SectorGrid, half_neighbours
 from jdem.simulate.contact_list import ContactListSpec, build, rekey
 from jdem.errors import ConfigError
 from jdem.simulate.engine import System, grow_until_fits
@@ -398,3 +399,38 @@ def test_rebuilds_and_capacity_growth_do_not_change_the_trajectory() -> None:
     assert mid_run.log[0][:2] == (first_chunk_pairs, first_chunk_cells)  # the first chunk fitted
     assert mid_run.log[-1][0] > first_chunk_pairs  # a later chunk overflowed and grew the list
     _assert_same_trajectory(mid_run, plain, ROUND_OFF_TOLERANCE, "overflow mid-run")
+
+
+# ---------------------------------------------------------------------------------------------
+# the half-shell table the search uses
+
+
+def _unordered_neighbour_pairs(grid) -> set:
+    table = grid.neighbours
+    return {
+        tuple(sorted((cell, int(other))))
+        for cell, row in enumerate(table)
+        for other in row[row < grid.num_cells]
+        if other != cell
+    }
+
+
+@pytest.mark.parametrize(
+    "grid",
+    [
+        RegularGrid.covering((0.0, 0.0, 0.0), (3.0, 4.0, 5.0), 1.0, (True, True, False)),  # 3 cells: periodic images
+        RegularGrid.covering((0.0, 0.0, 0.0), (7.0, 2.0, 1.0), 1.0, (False, False, False)),
+        SectorGrid.covering(0.02, 0.055, math.radians(30.0), 0.0, 0.02, 2.4e-3),
+    ],
+    ids=["periodic-3", "open", "sector"],
+)
+def test_half_shell_table_holds_each_neighbouring_cell_pair_once(grid) -> None:
+    """Every cell in its own row, and every unordered pair of neighbouring cells in exactly one row; the rows
+    hold about half of the full table's (so no particle pair is tested twice, none is missed)."""
+    half = half_neighbours(grid)
+    listed = [(cell, int(other)) for cell, row in enumerate(half) for other in row[row < grid.num_cells]]
+    assert all(cell in set(row[row < grid.num_cells].tolist()) for cell, row in enumerate(half))
+    pairs = [tuple(sorted(pair)) for pair in listed if pair[0] != pair[1]]
+    assert len(pairs) == len(set(pairs))
+    assert set(pairs) == _unordered_neighbour_pairs(grid)
+    assert half.shape[1] <= grid.neighbours.shape[1] // 2 + 3

@@ -175,3 +175,24 @@ def test_seam_run_is_the_interior_run_rotated() -> None:
         _check_springs_map(seam, interior, turns)
         if chunk > 0:
             _check_contact_force_magnitudes_agree(seam, interior)
+
+
+def test_rotation_by_turns_and_nearest_image_match_the_trigonometric_ones() -> None:
+    """`PeriodicSector.rotate` (cosine and sine of Φ taken on the host, turns in {−1, 0, 1}) equals the rotation
+    by turns·Φ, and `image` picks the nearest of j rotated by −Φ, 0, Φ, with its turns (pairs across the seam
+    included)."""
+    angle = math.radians(30.0)
+    space = PeriodicSector(angle, 0.01, 0.05, 0.0, 0.02)
+    rng = np.random.default_rng(5)
+    radius, phi = rng.uniform(0.02, 0.03, (2, 400)), rng.uniform(0.0, angle, (2, 400))
+    phi[0, :100], phi[1, :100] = rng.uniform(0.0, 0.02, (2, 100)) * [[1.0], [-1.0]] + [[0.0], [angle]]  # across the seam
+    points = np.stack([radius * np.cos(phi), radius * np.sin(phi), rng.uniform(0.0, 0.02, (2, 400))], axis=-1)
+    turns = rng.integers(-1, 2, 400).astype(np.int8)
+    rotated = np.asarray(space.rotate(jnp.asarray(points[1]), jnp.asarray(turns)))
+    np.testing.assert_allclose(rotated, _rotate(points[1], turns * angle), rtol=0, atol=1e-17)
+    image, image_turns = (np.asarray(value) for value in space.image(jnp.asarray(points[0]), jnp.asarray(points[1])))
+    candidates = np.stack([_rotate(points[1], k * angle) for k in (-1, 0, 1)])
+    nearest = np.argmin(np.sum((points[0][None] - candidates) ** 2, axis=-1), axis=0)
+    np.testing.assert_array_equal(image_turns, nearest - 1)
+    assert np.sum(image_turns == -1) >= 90  # the seam pairs meet through the image turned back by Φ
+    np.testing.assert_allclose(image, candidates[nearest, np.arange(400)], rtol=0, atol=1e-17)

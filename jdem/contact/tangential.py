@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jdem.pytree import pytree_dataclass
-from jdem.safe_math import safe_divide, safe_norm, safe_unit
+from jdem.safe_math import safe_divide, safe_norm, safe_reciprocal, safe_unit
 
 
 def project_to_tangent_plane(spring_m: Array, normal: Array) -> Array:
@@ -15,7 +15,7 @@ def project_to_tangent_plane(spring_m: Array, normal: Array) -> Array:
     Shapes: spring_m (..., 3), normal (..., 3) unit vectors.
     """
     projected = spring_m - jnp.sum(spring_m * normal, axis=-1, keepdims=True) * normal
-    return safe_unit(projected) * safe_norm(spring_m)[..., None]
+    return projected * safe_divide(safe_norm(spring_m), safe_norm(projected))[..., None]
 
 
 @pytree_dataclass
@@ -53,6 +53,6 @@ class TangentialSpring:
         sliding = trial_magnitude > coulomb_limit
         sliding_force = coulomb_limit[..., None] * safe_unit(trial_force)
         force = jnp.where(sliding[..., None], sliding_force, trial_force)
-        sliding_spring = safe_divide(-(sliding_force + gamma_t * tangential_velocity_m_per_s), kt)
+        sliding_spring = -(sliding_force + gamma_t * tangential_velocity_m_per_s) * safe_reciprocal(kt)
         spring = jnp.where(sliding[..., None], sliding_spring, spring)
         return force, spring, sliding

@@ -7,6 +7,10 @@ short rows are padded with `num_cells`, an always-empty virtual cell. The
 table is computed once on the host (numpy) and baked into the compiled
 program; `cell_of(position)` is JAX.
 
+The contact list searches the half-shell table `half_neighbours(grid)`: each unordered pair of
+neighbouring cells once, and each cell in its own row (its pairs there are taken with i < j), so
+that no pair of particles is tested twice.
+
 - `RegularGrid`: a Cartesian grid, periodic along chosen axes (boxes, free space).
 - `SectorGrid`: rings in r, each with its own number of angular cells (so that
   an angular cell's arc is about one cutoff at every radius), periodic in φ,
@@ -37,6 +41,26 @@ def _pad_rows(rows: list[list[int]], fill: int) -> np.ndarray:
     for index, row in enumerate(rows):
         table[index, : len(row)] = row
     return table
+
+
+@functools.lru_cache(maxsize=16)
+def half_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
+    """(num_cells, K') int32: for each cell, itself and half of its neighbours, padded with `num_cells`.
+
+    The relation is made symmetric (c' neighbours c if either row lists the other), and each pair of
+    neighbouring cells {c, c'}, c < c', goes to the row of c if c' − c is even, else to that of c': a
+    cell then keeps one of the two neighbours at each index distance d > 0 (c + d or c − d), so the
+    rows hold about half of the 26 neighbours of a cubic grid, also where periodic images make the
+    index distances large (assigning every pair to its lower cell would give the first cells all 26).
+    """
+    table = grid.neighbours
+    rows: list[set[int]] = [{cell} for cell in range(grid.num_cells)]
+    for cell, row in enumerate(table):
+        for other in row[row < grid.num_cells]:
+            low, high = sorted((cell, int(other)))
+            if low != high:
+                rows[low if (high - low) % 2 == 0 else high].add(low if (high - low) % 2 else high)
+    return _pad_rows([sorted(row) for row in rows], grid.num_cells)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -113,15 +113,24 @@ class PeriodicSector:
     upper_z_m: float
 
     def image(self, position_i: Array, position_j: Array) -> tuple[Array, Array]:
-        phi_i = jnp.arctan2(position_i[..., 1], position_i[..., 0])
-        phi_j = jnp.arctan2(position_j[..., 1], position_j[..., 0])
-        difference = phi_j - phi_i
-        half = 0.5 * self.angle_rad
-        turns = jnp.where(difference > half, -1, jnp.where(difference < -half, 1, 0)).astype(jnp.int8)
-        return self.rotate(position_j, turns), turns
+        """The nearest of j and its images one sector turn either way (no transcendental functions: this runs
+        for every pair slot at every step)."""
+        candidates = (self.rotate(position_j, jnp.int8(-1)), position_j, self.rotate(position_j, jnp.int8(1)))
+        distance2 = [jnp.sum((position_i - candidate) ** 2, axis=-1) for candidate in candidates]
+        minus_nearer = distance2[0] < jnp.minimum(distance2[1], distance2[2])
+        plus_nearer = distance2[2] < jnp.minimum(distance2[0], distance2[1])
+        turns = jnp.where(minus_nearer, -1, jnp.where(plus_nearer, 1, 0)).astype(jnp.int8)
+        image = jnp.where(minus_nearer[..., None], candidates[0], jnp.where(plus_nearer[..., None], candidates[2], position_j))
+        return image, turns
 
     def rotate(self, vectors: Array, turns: Array) -> Array:
-        return rotation_about_z(vectors, turns * self.angle_rad)
+        """Rotation by `turns` ∈ {−1, 0, 1} sector angles (the only turns that images and wraps make), with the
+        cosine and sine taken once on the host."""
+        cosine = jnp.where(turns == 0, 1.0, math.cos(self.angle_rad)).astype(vectors.dtype)
+        sine = (turns * math.sin(self.angle_rad)).astype(vectors.dtype)
+        x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+        rotated_x, rotated_y = cosine * x - sine * y, sine * x + cosine * y
+        return jnp.stack([rotated_x, rotated_y, jnp.broadcast_to(z, rotated_x.shape)], axis=-1)
 
     def wrap(self, position: Array) -> tuple[Array, Array]:
         phi = jnp.mod(jnp.arctan2(position[..., 1], position[..., 0]), 2.0 * math.pi)
