@@ -20,11 +20,11 @@ PARAMETER_SETS = [
 LAWS = [paper_law(**parameters) for parameters in PARAMETER_SETS]
 
 
-def assert_trees_equal(batched: object, singles: list[object]) -> None:
-    """Entry i of every leaf of `batched` equals the same leaf of `singles[i]`."""
+def assert_trees_equal(batched: object, singles: list[object], rtol: float = 1e-13) -> None:
+    """Entry i of every leaf of `batched` equals the same leaf of `singles[i]` to `rtol`."""
     for index, single in enumerate(singles):
         for batched_leaf, single_leaf in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
-            np.testing.assert_allclose(np.asarray(batched_leaf)[index], np.asarray(single_leaf), rtol=1e-13, atol=0.0)
+            np.testing.assert_allclose(np.asarray(batched_leaf)[index], np.asarray(single_leaf), rtol=rtol, atol=0.0)
 
 
 def test_vmap_of_one_evaluation_over_parameter_sets() -> None:
@@ -50,4 +50,7 @@ def test_vmap_of_a_collision_over_parameter_sets() -> None:
     config = collision_config(0.2, 0.002, impact_angle_deg=20.0)
     batched = jax.jit(jax.vmap(simulate_collision, in_axes=(0, None)), static_argnums=1)(stack_laws(LAWS), config)
     single = jax.jit(simulate_collision, static_argnums=1)
-    assert_trees_equal(batched, [single(law, config) for law in LAWS])
+    # The batched and the single programs are compiled separately, and a collision's 500 steps accumulate
+    # their round-off differences (measured 1.01e-13 relative at most); another member's parameters would
+    # differ by far more than 1e-12.
+    assert_trees_equal(batched, [single(law, config) for law in LAWS], rtol=1e-12)
