@@ -1,0 +1,121 @@
+"""Issue 14's rate test on a ring cell: the same rotation at several rates, and what changes with the rate.
+
+    .venv/bin/python experiments/rate_test.py                  # the calibration cell, kc = 0, f_o = 0.1 ... 0.0125 1/s
+    .venv/bin/python experiments/rate_test.py --rates 0.1 0.05 --turns 0.06 --out-dir out/rates
+
+For each f_o it runs (or reuses a finished) `jdem run CONFIG --set contact.adhesive_over_elastic=KC
+--set ring.rotation_frequency_per_s=F --set run.duration_s=TURNS/F` with snapshots every
+`--snapshot-turns`/F, two runs at a time, then averages the second half of each run (`jdem fields
+--from`, the same shear strain at every rate), keeps the bins that sheared by the same strain as the
+scaled paper threshold at f_o = 0.1 1/s over that window (`jdem locus --min-shear-strain`) and draws
+the band (`jdem profile`). It prints and writes (`summary.json`) per rate: |τ|/p of the locus (least
+squares through the origin, and by pressure bin with standard errors), Eq. 5's μ* and c2, the band's
+R_c and W per height, and, in the band's bins by pressure, ν, the inertial number I = γ̇ d / √(p/ρ),
+the mean overlap per contact over the mean radius and the mean normal force per contact, and the
+boundary-torque imbalance (moving + resting) / moving over the window. Results: docs/paper_study.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+JDEM = str(Path(sys.executable).parent / "jdem")
+PAPER_THRESHOLD_AT_FASTEST_PER_S = 0.188  # 0.08 1/s x f_o Rs / (0.01 1/s x 85 mm) for the calibration cell at f_o = 0.1
+PRESSURE_BINS_PA = ((10, 50), (50, 100), (100, 200), (200, 400))
+LOCUS_PRESSURE_BINS_PA = ((20, 60), (60, 100), (100, 140), (140, 200))
+
+
+def run_rate(config: Path, out_dir: Path, rate: float, turns: float, snapshot_turns: float, adhesion: float) -> Path:
+    run = out_dir / f"f{rate}.h5"
+    if not run.exists():
+        command = [JDEM, "run", str(config), "--set", f"contact.adhesive_over_elastic={adhesion}",
+                   "--set", f"ring.rotation_frequency_per_s={rate}", "--set", f"run.duration_s={turns / rate}",
+                   "--set", f"run.snapshot_interval_s={snapshot_turns / rate}", "--out", str(run), "--no-progress"]
+        with open(out_dir / f"f{rate}.log", "w") as log:
+            subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT)
+    return run
+
+
+def analyse(run: Path, rate: float, turns: float, strain: float, density_kg_per_m3: float) -> dict:
+    duration = turns / rate
+    start, stem = duration / 2, run.with_suffix("")
+    fields = Path(f"{stem}.fields.h5")
+    if not fields.exists():
+        subprocess.run([JDEM, "fields", str(run), "--from", str(start), "--out", str(fields), "--no-progress"],
+                       check=True, capture_output=True)
+    locus_csv = Path(f"{stem}.locus.csv")
+    locus_text = subprocess.run([JDEM, "locus", str(fields), "--min-shear-strain", str(strain), "--out", str(locus_csv),
+                                 "--plot", f"{stem}.locus.png", "--force"], check=True, capture_output=True, text=True).stdout
+    profile_text = subprocess.run([JDEM, "profile", str(run), "--from", str(start), "--out", f"{stem}.profile.csv", "--force"],
+                                  check=True, capture_output=True, text=True).stdout
+    with h5py.File(fields) as handle:
+        field = {name: handle["fields"][name][()] for name in handle["fields"]}
+    with h5py.File(run) as handle:
+        time_s = handle["time"][()]
+        moving, resting = handle["diagnostics/moving_boundary_torque"][()], handle["diagnostics/resting_boundary_torque"][()]
+        radius, fixed = handle["particles/radius"][()], handle["particles/fixed"][()]
+    window = time_s >= start
+    imbalance = (np.nanmean(moving[window]) + np.nanmean(resting[window])) / np.nanmean(moving[window])
+    mean_radius = float(np.mean(radius[~fixed]))
+    pressure, strain_rate = field["pressure_Pa"], field["strain_rate_per_s"]
+    band = (strain_rate * (duration - start) >= strain) & field["strain_rate_valid"] & field["occupied"]
+    inertial = strain_rate * 2 * mean_radius / np.sqrt(np.maximum(pressure, 1e-12) / density_kg_per_m3)
+    by_pressure = []
+    for low, high in PRESSURE_BINS_PA:
+        chosen = band & (pressure >= low) & (pressure < high)
+        mean = (lambda values: float(np.mean(values[chosen])) if chosen.any() else None)
+        by_pressure.append({"pressure_Pa": [low, high], "bins": int(chosen.sum()), "volume_fraction": mean(field["volume_fraction"]),
+                            "inertial_number_median": float(np.median(inertial[chosen])) if chosen.any() else None,
+                            "mean_overlap_over_mean_radius": None if not chosen.any() else mean(field["mean_overlap_m"]) / mean_radius,
+                            "mean_normal_force_N": mean(field["mean_normal_force_N"])})
+    points = list(csv.DictReader(open(locus_csv)))
+    p = np.array([float(point["pressure_Pa"]) for point in points])
+    tau = np.array([float(point["shear_stress_Pa"]) for point in points])
+    ratios = []
+    for low, high in LOCUS_PRESSURE_BINS_PA:
+        chosen = (p >= low) & (p < high)
+        ratio = tau[chosen] / p[chosen]
+        ratios.append({"pressure_Pa": [low, high], "points": int(chosen.sum()),
+                       "tau_over_p": float(ratio.mean()) if chosen.any() else None,
+                       "standard_error": float(ratio.std(ddof=1) / np.sqrt(chosen.sum())) if chosen.sum() > 1 else None})
+    return {"rotation_frequency_per_s": rate, "duration_s": duration, "window_from_s": start, "band_bins": int(band.sum()),
+            "torque_imbalance": float(imbalance), "tau_over_p_through_origin": float(np.sum(p * tau) / np.sum(p * p)),
+            "tau_over_p_by_pressure": ratios, "band_by_pressure": by_pressure,
+            "locus_fit": locus_text.strip().splitlines(), "band_profile": profile_text.strip().splitlines()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=REPOSITORY / "experiments" / "ring_calibration.toml")
+    parser.add_argument("--rates", type=float, nargs="+", default=[0.1, 0.05, 0.025, 0.0125], help="f_o (1/s)")
+    parser.add_argument("--turns", type=float, default=0.06, help="rotation of every run (turns)")
+    parser.add_argument("--snapshot-turns", type=float, default=0.0025, help="rotation between snapshots (turns)")
+    parser.add_argument("--adhesion", type=float, default=0.0, help="kc/k2")
+    parser.add_argument("--density", type=float, default=2000.0, help="particle density for I (kg/m^3)")
+    parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "rates")
+    args = parser.parse_args(argv)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    strain = PAPER_THRESHOLD_AT_FASTEST_PER_S * 0.5 * args.turns / max(args.rates)
+    with ThreadPoolExecutor(args.processes) as pool:
+        runs = list(pool.map(lambda rate: run_rate(args.config, args.out_dir, rate, args.turns, args.snapshot_turns, args.adhesion), args.rates))
+    rows = [analyse(run, rate, args.turns, strain, args.density) for run, rate in zip(runs, args.rates)]
+    (args.out_dir / "summary.json").write_text(json.dumps(rows, indent=1))
+    for row in rows:
+        print(f"f_o = {row['rotation_frequency_per_s']} 1/s: |tau|/p = {row['tau_over_p_through_origin']:.3f}, "
+              f"torque imbalance {100 * row['torque_imbalance']:+.1f} %, {row['band_bins']} band bins")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
