@@ -99,7 +99,7 @@ def find_candidates(
 
     Each particle tests the particles of the cells in its cell's row of the half-shell table
     (`jdem.simulate.cells.half_neighbours`; in its own cell only those of higher index), so every
-    pair is tested once. The candidates are compacted by a cumulative sum of the test mask and a
+    pair is tested once. The candidates are compacted by a cumulative sum (`lax.associative_scan`) of the test mask and a
     scatter of their keys min·N + max to their ranks (those beyond the capacity are dropped and
     counted in `needed_pairs`), then sorted.
 

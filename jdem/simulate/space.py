@@ -88,12 +88,16 @@ class PeriodicBox:
         return RegularGrid.covering(self.lower, self.upper, cutoff_m, self.periodic)
 
 
+def _rotated_about_z(vectors: Array, cosine: Array, sine: Array) -> Array:
+    """Vectors (..., 3) rotated about the z axis by the angle whose cosine and sine (...,) are given."""
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    rotated_x, rotated_y = cosine * x - sine * y, sine * x + cosine * y
+    return jnp.stack([rotated_x, rotated_y, jnp.broadcast_to(z, rotated_x.shape)], axis=-1)
+
+
 def rotation_about_z(vectors: Array, angle_rad: Array) -> Array:
     """Rotate vectors (..., 3) by angle_rad (...,) about the z axis."""
-    cos, sin = jnp.cos(angle_rad), jnp.sin(angle_rad)
-    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
-    rotated_x, rotated_y = cos * x - sin * y, sin * x + cos * y
-    return jnp.stack([rotated_x, rotated_y, jnp.broadcast_to(z, rotated_x.shape)], axis=-1)
+    return _rotated_about_z(vectors, jnp.cos(angle_rad), jnp.sin(angle_rad))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,9 +132,7 @@ class PeriodicSector:
         cosine and sine taken once on the host."""
         cosine = jnp.where(turns == 0, 1.0, math.cos(self.angle_rad)).astype(vectors.dtype)
         sine = (turns * math.sin(self.angle_rad)).astype(vectors.dtype)
-        x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
-        rotated_x, rotated_y = cosine * x - sine * y, sine * x + cosine * y
-        return jnp.stack([rotated_x, rotated_y, jnp.broadcast_to(z, rotated_x.shape)], axis=-1)
+        return _rotated_about_z(vectors, cosine, sine)
 
     def wrap(self, position: Array) -> tuple[Array, Array]:
         phi = jnp.mod(jnp.arctan2(position[..., 1], position[..., 0]), 2.0 * math.pi)
