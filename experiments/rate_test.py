@@ -7,7 +7,7 @@ For each f_o it runs (or reuses a finished) `jdem run CONFIG --set contact.adhes
 --set ring.rotation_frequency_per_s=F --set run.duration_s=TURNS/F` with snapshots every
 `--snapshot-turns`/F, two runs at a time, then averages the second half of each run (`jdem fields
 --from`, the same shear strain at every rate), keeps the bins that sheared by the same strain as the
-scaled paper threshold at f_o = 0.1 1/s over that window (`jdem locus --min-shear-strain`) and draws
+scaled paper threshold at the fastest rate over its window (`jdem locus --min-shear-strain`) and draws
 the band (`jdem profile`). It prints and writes (`summary.json`) per rate: |τ|/p of the locus (least
 squares through the origin, and by pressure bin with standard errors), Eq. 5's μ* and c2, the band's
 R_c and W per height, and, in the band's bins by pressure, ν, the inertial number I = γ̇ d / √(p/ρ),
@@ -22,15 +22,19 @@ import csv
 import json
 import subprocess
 import sys
+import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from jdem.analysis.locus import scaled_min_strain_rate_per_s
+from jdem.scenarios import parse_config
+from jdem.scenarios.ring_cell import geometry_of
+
 REPOSITORY = Path(__file__).resolve().parent.parent
 JDEM = str(Path(sys.executable).parent / "jdem")
-PAPER_THRESHOLD_AT_FASTEST_PER_S = 0.188  # 0.08 1/s x f_o Rs / (0.01 1/s x 85 mm) for the calibration cell at f_o = 0.1
 PRESSURE_BINS_PA = ((10, 50), (50, 100), (100, 200), (200, 400))
 LOCUS_PRESSURE_BINS_PA = ((20, 60), (60, 100), (100, 140), (140, 200))
 
@@ -106,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "rates")
     args = parser.parse_args(argv)
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    strain = PAPER_THRESHOLD_AT_FASTEST_PER_S * 0.5 * args.turns / max(args.rates)
+    ring = parse_config(tomllib.loads(args.config.read_text())).ring
+    split_radius_m = geometry_of(ring, wall_height_m=0.0).split_radius_m
+    fastest = max(args.rates)  # the scaled paper threshold at the fastest rate, times its averaging window
+    strain = scaled_min_strain_rate_per_s(fastest, split_radius_m) * 0.5 * args.turns / fastest
     with ThreadPoolExecutor(args.processes) as pool:
         runs = list(pool.map(lambda rate: run_rate(args.config, args.out_dir, rate, args.turns, args.snapshot_turns, args.adhesion), args.rates))
     rows = [analyse(run, rate, args.turns, strain, args.density) for run, rate in zip(runs, args.rates)]
