@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 from helpers import PAPER_ADHESION_RATIOS, PAPER_LIMIT_ADHESION
-from test_coarse_graining import band_fields
+from test_coarse_graining import QUARTER, all_free, at_polar, band_angular_velocity, band_fields, motion_frame, one_snapshot
 
+from jdem.analysis.coarse_graining import Kernel, ToroidalGrid
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
@@ -18,6 +19,7 @@ from jdem.analysis.locus import (
     min_strain_rate_for_shear_per_s,
     scaled_min_strain_rate_per_s,
     fit_at_fixed_friction,
+    free_surface_height_m,
     parabolic_locus_Pa,
     select_locus_points,
 )
@@ -168,6 +170,39 @@ def test_locus_points_are_the_valid_bins_at_or_above_the_strain_rate_threshold()
     np.testing.assert_array_equal(points.radius_m, np.asarray(fields.radius_m)[radius_index])
     np.testing.assert_array_equal(points.height_m, np.asarray(fields.height_m)[height_index])
     np.testing.assert_array_equal(points.volume_fraction, np.asarray(fields.volume_fraction)[expected])
+
+
+SURFACE_HEIGHT_M = 0.0123  # the bed's top: points on an (r, z) lattice of 0.25 mm fill 0 <= z < 12.3 mm
+
+
+def surface_bed_fields(kernel: Kernel):
+    """A uniform bed with a flat free surface at SURFACE_HEIGHT_M, sheared as the band of test_coarse_graining."""
+    spacing = 0.25e-3
+    r, z = (grid.ravel() for grid in np.meshgrid(np.arange(0.02 + 0.5 * spacing, 0.06, spacing),
+                                                  np.arange(0.5 * spacing, SURFACE_HEIGHT_M, spacing), indexing="ij"))
+    position = at_polar(r, np.random.default_rng(5).uniform(0.0, QUARTER, r.size), z)
+    omega = np.asarray(band_angular_velocity(r, z))
+    velocity = omega[:, None] * np.stack([-position[:, 1], position[:, 0], np.zeros(r.size)], -1)
+    grid = ToroidalGrid(QUARTER, (0.02, 0.06), (0.0, 0.02), 20, 20)  # 2 mm by 1 mm bins
+    return one_snapshot(motion_frame(position, velocity), all_free(np.full(r.size, 5e-4)), grid, kernel)
+
+
+@pytest.mark.parametrize("kernel", [Kernel.gaussian(1e-3), Kernel.bin()], ids=["gaussian", "bin"])
+def test_the_free_surface_is_where_the_volume_fraction_falls_to_half(kernel):
+    surface = free_surface_height_m(surface_bed_fields(kernel))
+    # the smoothed step is at half height at the edge; the lattice's edge is its last row + half a spacing
+    np.testing.assert_allclose(surface, SURFACE_HEIGHT_M, atol=0.15e-3)
+
+
+def test_a_surface_margin_leaves_out_the_bins_near_the_free_surface_and_counts_them():
+    fields = surface_bed_fields(Kernel.gaussian(1e-3))
+    every = select_locus_points(fields, 0.0)
+    margin_m = 2e-3
+    below = select_locus_points(fields, 0.0, surface_margin_m=margin_m)
+    assert every.surface_excluded_count == 0 and below.count + below.surface_excluded_count == every.count
+    assert below.surface_excluded_count > 0 and np.all(below.height_m <= SURFACE_HEIGHT_M - margin_m + 0.15e-3)
+    kept_near_the_edge = every.height_m[(every.height_m <= SURFACE_HEIGHT_M - margin_m - 0.15e-3)]
+    assert below.count >= kept_near_the_edge.size  # every bin clearly below the margin stays
 
 
 # --------------------------------------------------------------------------- the differentiable (weighted) fit

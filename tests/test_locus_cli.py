@@ -136,6 +136,19 @@ def test_the_scaled_paper_threshold_follows_the_runs_wall_speed(fields_file: Pat
     assert f"at strain rate >= {rate:.4g} 1/s" in printed
 
 
+def test_a_surface_margin_leaves_out_the_top_bins_and_says_how_many(fields_file: Path, tmp_path: Path, capsys) -> None:
+    """ν never halves in the synthetic columns, so the surface is the top bin's centre (9 mm); one bin height
+    (the bin kernel's width) below it keeps z <= 7 mm."""
+    out = tmp_path / "locus.csv"
+    assert main(["locus", str(fields_file), "--surface-margin", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    every = expected_rows(0.08)
+    kept = every[every[:, 4] <= 0.007 + 1e-12]
+    assert 0 < kept.shape[0] < every.shape[0]
+    np.testing.assert_allclose(read_rows(out), kept, rtol=1e-8)
+    assert f"{every.shape[0] - kept.shape[0]} more left out within 2 mm of the free surface" in printed
+
+
 def test_the_papers_regimes_at_a_fixed_friction(fields_file: Path, capsys) -> None:
     assert main(["locus", str(fields_file), "--fixed-friction", "0.15"]) == 0
     printed = capsys.readouterr().out
@@ -184,6 +197,7 @@ def test_no_bin_on_the_locus_exits_2_and_writes_nothing(fields_file: Path, tmp_p
         (["--k1-over-k2", "1.5"], "invalid --k1-over-k2 = 1.5"),
         (["--kc-over-k2=-0.1"], "invalid --kc-over-k2 = -0.1"),
         (["--high-pressure-min=-5"], "invalid --high-pressure-min = -5.0"),
+        (["--surface-margin=-1"], "invalid --surface-margin = -1.0: allowed a finite number >= 0"),
         (["--out", "locus.txt"], "invalid --out = "),
         (["--plot", "locus.csv"], "invalid --plot = "),
     ],

@@ -12,7 +12,7 @@ import jdem  # noqa: F401
 from jdem.config import from_mapping
 from jdem.simulate.engine import initialize, run_chunk
 from jdem.errors import ConfigError
-from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, wall_particles
+from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, wall_particles
 from jdem.scenarios.ring_cell import RingRunConfig, _particles, _system, expected_filling_height_m, make_cell, particles_for_height
 
 TINY = {
@@ -64,6 +64,51 @@ def test_lattice_has_no_overlap_even_through_the_seam():
     np.fill_diagonal(distance, np.inf)
     both_fixed = cell.fixed[:, None] & cell.fixed[None, :]
     assert np.all((distance >= reach - 1e-12) | both_fixed)
+
+
+SAMPLE_GEOMETRY = RingGeometry(inner_radius_m=0.02, split_radius_m=0.03, outer_radius_m=0.04, sector_angle_rad=math.radians(30.0),
+                               wall_height_m=0.02, rotation_rad_per_s=0.0)
+SAMPLE_RADII_M, SAMPLE_HEIGHTS_M = (0.02, 0.04), (0.0, 0.02)
+SAMPLE_VOLUME_M3 = 0.5 * SAMPLE_GEOMETRY.sector_angle_rad * (0.04**2 - 0.02**2) * 0.02
+SPHERE_RADIUS_M = 0.003
+
+
+def sampled_volume_m3(position_m: list[list[float]], radius_m: list[float], samples: int = 400_000) -> tuple[float, float]:
+    fraction, error = solid_fraction(np.array(position_m), np.array(radius_m), SAMPLE_GEOMETRY, SAMPLE_RADII_M, SAMPLE_HEIGHTS_M, samples)
+    return fraction * SAMPLE_VOLUME_M3, error * SAMPLE_VOLUME_M3
+
+
+def at_angle(radius_m: float, angle_rad: float, z_m: float) -> list[float]:
+    return [radius_m * math.cos(angle_rad), radius_m * math.sin(angle_rad), z_m]
+
+
+SPHERE_VOLUME_M3 = 4.0 / 3.0 * math.pi * SPHERE_RADIUS_M**3
+LENS_DISTANCE_M = 0.004  # two spheres at this distance overlap in a lens of π (4a + d)(2a − d)² / 12
+SOLID_CASES = {
+    "one sphere inside": ([[at_angle(0.03, 0.25, 0.01)]], SPHERE_VOLUME_M3),
+    "one sphere on the seam, its image inside": ([[at_angle(0.03, 0.0, 0.01)]], SPHERE_VOLUME_M3),
+    "half a sphere below the bottom": ([[at_angle(0.03, 0.25, 0.0)]], 0.5 * SPHERE_VOLUME_M3),
+    "two overlapping spheres count once": (
+        [[at_angle(0.03, 0.2, 0.01), at_angle(0.03, 0.2, 0.01 + LENS_DISTANCE_M)]],
+        2 * SPHERE_VOLUME_M3 - math.pi * (4 * SPHERE_RADIUS_M + LENS_DISTANCE_M) * (2 * SPHERE_RADIUS_M - LENS_DISTANCE_M) ** 2 / 12,
+    ),
+}
+
+
+CENTRE = at_angle(0.03, 0.25, 0.01)
+SMALL_GRID_M = 0.0008 * np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+SOLID_CASES["27 small spheres inside a big one add nothing"] = (
+    [[CENTRE] + (np.array(CENTRE) + SMALL_GRID_M).tolist()], SPHERE_VOLUME_M3)  # near the centre the 8 nearest are small
+
+
+@pytest.mark.parametrize("case", SOLID_CASES)
+def test_solid_fraction_is_the_union_volume_of_the_spheres_in_the_region(case: str) -> None:
+    """Analytic volumes within 4 standard errors (about 1 % here): images across the seam, cuts, overlaps, and
+    a point with more than 8 centres within the largest radius (the neighbour search must widen)."""
+    (positions,), expected_m3 = SOLID_CASES[case]
+    radii = [SPHERE_RADIUS_M] + [0.0003] * (len(positions) - 1) if len(positions) > 2 else [SPHERE_RADIUS_M] * len(positions)
+    volume_m3, error_m3 = sampled_volume_m3(positions, radii)
+    assert abs(volume_m3 - expected_m3) < 4 * error_m3, (volume_m3, expected_m3, error_m3)
 
 
 def test_expected_height_and_particles_for_height_are_inverse():

@@ -54,6 +54,7 @@ class LocusPoints:
         volume_fraction, coordination_number: ν and C there.
         min_strain_rate_per_s: the threshold γ̇_c used.
         candidate_count: bins with a valid strain rate (the points are those with γ̇ ≥ γ̇_c).
+        surface_excluded_count: bins with γ̇ ≥ γ̇_c left out for lying within the surface margin.
     """
 
     pressure_Pa: np.ndarray
@@ -65,6 +66,7 @@ class LocusPoints:
     coordination_number: np.ndarray
     min_strain_rate_per_s: float
     candidate_count: int
+    surface_excluded_count: int = 0
 
     @property
     def count(self) -> int:
@@ -100,20 +102,55 @@ def scaled_min_strain_rate_per_s(rotation_frequency_per_s: float, split_radius_m
     return PAPER_MIN_STRAIN_RATE_PER_S * wall_speed_ratio
 
 
-def select_locus_points(fields: ToroidalFields, min_strain_rate_per_s: float) -> LocusPoints:
-    """The occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s), in grid order."""
+def free_surface_height_m(fields: ToroidalFields) -> np.ndarray:
+    """Per radial column (Nr,), the height (m) where ν falls to half the column's largest ν, going up.
+
+    Linear interpolation between the bin centres, above the column's densest bin; the top bin's centre if ν
+    never falls that far; NaN for an empty column. With a Gaussian kernel of width w_z, the material's
+    edge convolved with the kernel falls to half its bulk value at the edge itself.
+    """
+    fraction = np.asarray(fields.volume_fraction)
+    height = np.asarray(fields.height_m)
+    surface = np.full(fraction.shape[0], np.nan)
+    for column, values in enumerate(fraction):
+        densest = int(np.argmax(values))
+        if values[densest] <= 0.0:
+            continue
+        below_half = np.flatnonzero(values[densest:] < 0.5 * values[densest])
+        if below_half.size == 0:
+            surface[column] = height[-1]
+            continue
+        upper = densest + int(below_half[0])
+        share = (values[upper - 1] - 0.5 * values[densest]) / (values[upper - 1] - values[upper])
+        surface[column] = height[upper - 1] + share * (height[upper] - height[upper - 1])
+    return surface
+
+
+def select_locus_points(fields: ToroidalFields, min_strain_rate_per_s: float, surface_margin_m: float | None = None) -> LocusPoints:
+    """The occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s), in grid order.
+
+    With `surface_margin_m`, only bins whose centre lies at least that far (m) below the column's free
+    surface (`free_surface_height_m`): near the surface the kernel averages material and air, which
+    scales p and |τ| alike but the cohesion only by the filled share (docs/averaging.md).
+    """
     valid = np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
     rate = np.asarray(fields.strain_rate_per_s)
     chosen = valid & (rate >= min_strain_rate_per_s)
     radius, height = np.meshgrid(np.asarray(fields.radius_m), np.asarray(fields.height_m), indexing="ij")
+    below_surface = np.ones_like(chosen)
+    if surface_margin_m is not None:
+        with np.errstate(invalid="ignore"):  # an empty column's NaN surface keeps none of it
+            below_surface = height <= free_surface_height_m(fields)[:, None] - surface_margin_m
+    kept = chosen & below_surface
     return LocusPoints(
-        pressure_Pa=np.asarray(fields.pressure_Pa)[chosen],
-        shear_stress_Pa=np.asarray(fields.shear_stress_Pa)[chosen],
-        strain_rate_per_s=rate[chosen],
-        radius_m=radius[chosen],
-        height_m=height[chosen],
-        volume_fraction=np.asarray(fields.volume_fraction)[chosen],
-        coordination_number=np.asarray(fields.coordination_number)[chosen],
+        pressure_Pa=np.asarray(fields.pressure_Pa)[kept],
+        shear_stress_Pa=np.asarray(fields.shear_stress_Pa)[kept],
+        strain_rate_per_s=rate[kept],
+        radius_m=radius[kept],
+        height_m=height[kept],
+        volume_fraction=np.asarray(fields.volume_fraction)[kept],
+        coordination_number=np.asarray(fields.coordination_number)[kept],
+        surface_excluded_count=int(np.sum(chosen & ~below_surface)),
         min_strain_rate_per_s=float(min_strain_rate_per_s),
         candidate_count=int(np.sum(valid)),
     )

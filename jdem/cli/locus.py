@@ -7,7 +7,9 @@ occupied bins with a valid strain rate γ̇ ≥ γ̇_c, where γ̇_c is
 window, t_av the time between the first and the last snapshot averaged); or with
 `--scaled-paper-threshold` the paper's 0.08 1/s scaled by the wall speed at the
 split, f_o Rs / (0.01 1/s · 85 mm), from the run's config (for reduced or faster
-cells; `jdem.analysis.locus.scaled_min_strain_rate_per_s`).
+cells; `jdem.analysis.locus.scaled_min_strain_rate_per_s`). With `--surface-margin K`
+only bins at least K kernel widths w_z below their column's free surface (where ν falls
+to half the column's largest, `jdem.analysis.locus.free_surface_height_m`).
 
 Fits (`jdem.analysis.locus`, least squares, standard errors from the covariance, rms
 residual):
@@ -37,6 +39,8 @@ import argparse
 import contextlib
 import math
 from pathlib import Path
+
+import numpy as np
 
 from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.analysis.locus import (
@@ -92,6 +96,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--fixed-friction", type=float, metavar="MU",
         help="also fit c2 (p < p_f) and chi_f c_f (p >= p_f) at mu* = MU (the paper's two regimes; paper: 0.15)",
+    )
+    parser.add_argument(
+        "--surface-margin", type=float, metavar="K",
+        help="leave out bins less than K kernel widths w_z (bin heights for the bin kernel) below the column's free "
+        "surface, where the kernel averages material and air (docs/averaging.md; 2 keeps 98 %% of a Gaussian below it)",
     )
     parser.add_argument("--kc-over-k2", type=float, metavar="X", help="kc/k2 for chi_f; default the run's config")
     parser.add_argument("--k1-over-k2", type=float, metavar="Y", help="k1/k2 for chi_f; default the run's config")
@@ -189,6 +198,8 @@ def _handle(args: argparse.Namespace) -> int:
     if pressure_scale is not None:
         _finite("--pressure-scale", pressure_scale, 0.0, low_open=True)
     high_pressure_min = _finite("--high-pressure-min", args.high_pressure_min, 0.0, low_open=False)
+    if args.surface_margin is not None:
+        _finite("--surface-margin", args.surface_margin, 0.0, low_open=False)
     if args.fixed_friction is not None:
         _finite("--fixed-friction", args.fixed_friction, 0.0, low_open=False)
         if pressure_scale is None:
@@ -198,7 +209,11 @@ def _handle(args: argparse.Namespace) -> int:
     plastic, adhesive = stiffness_ratios(args, stored)
     chi = limit_adhesion_ratio(plastic, adhesive)
     setup = stored.setup
-    points = select_locus_points(ToroidalFields(**stored.arrays), min_rate)
+    surface_margin_m = None
+    if args.surface_margin is not None:
+        bin_height_m = float(np.diff(setup.height_edges_m).mean())
+        surface_margin_m = args.surface_margin * (setup.kernel_height_width_m if setup.kernel == "gaussian" else bin_height_m)
+    points = select_locus_points(ToroidalFields(**stored.arrays), min_rate, surface_margin_m)
     times = setup.snapshot_times_s
     print(
         f"fields {args.fields} of {setup.run_file}: {times.size} snapshots, t = {times[0]:.4g} to {times[-1]:.4g} s "
@@ -210,6 +225,8 @@ def _handle(args: argparse.Namespace) -> int:
     )
     if flag == "--min-shear-strain":
         qualified += f" (shear t_av * rate >= {value:g})"
+    if surface_margin_m is not None:
+        qualified += f", {points.surface_excluded_count} more left out within {surface_margin_m * 1e3:.3g} mm of the free surface"
     if points.count == 0:
         largest = float(stored.arrays["strain_rate_per_s"].max())
         raise ConfigError(

@@ -43,7 +43,7 @@ from jdem.config import ContactConfig, ParticlesConfig, param, to_mapping
 from jdem.simulate.engine import System, initialize, run_chunk
 from jdem.errors import ConfigError
 from jdem.simulate.particles import Particles, make_particles, sample_radii_m
-from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, surface_height_m, wall_particles
+from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, surface_height_m, wall_particles
 from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
 from jdem.scenarios import Preparation, Scenario
 from jdem.simulate.space import PeriodicSector
@@ -295,7 +295,8 @@ def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> n
     report = filling_report(config, position, cell)
     print(
         f"filled in {settling_time_s:.3g} s: H = {report['filling_height_m'] * 1e3:.2f} mm, "
-        f"volume fraction {report['volume_fraction']:.3f} below 0.8 H, "
+        f"volume fraction {report['interior_volume_fraction']:.3f} ± {report['interior_volume_fraction_error']:.3f} in the interior "
+        f"(whole cell {report['whole_cell_volume_fraction']:.3f}), "
         f"{report['free_particles']} free + {report['fixed_particles']} fixed particles",
         file=sys.stderr,
     )
@@ -341,12 +342,22 @@ def build(config: RingRunConfig, show_progress: bool = True) -> Scenario:
 
 
 def filling_report(config: RingRunConfig, position_m: np.ndarray, cell: Cell) -> dict[str, float]:
-    """Measured filling height H (m) and bulk volume fraction below 0.8 H of the free particles."""
-    free = ~cell.fixed
-    radius = cell.radius_m[free]
-    height = surface_height_m(position_m[free], radius, cell.geometry, 4.0 * config.particles.mean_radius_m)
-    below = position_m[free][:, 2] < 0.8 * height
-    volume = 4.0 / 3.0 * math.pi * np.sum(radius[below] ** 3)
-    fraction = volume / (cell.geometry.area_m2() * 0.8 * height)
-    return {"filling_height_m": height, "volume_fraction": float(fraction), "free_particles": cell.free_count,
-            "fixed_particles": int(np.sum(cell.fixed))}
+    """The settled packing's filling height H (m) and volume fractions (docs/ring_cell.md, "Filling").
+
+    - `interior_volume_fraction`: the fill's ν, in r from Ri + 4ā to Ro − 4ā and z from 4ā to 0.8 H
+      (ā the mean radius), away from the walls' layering and the free surface: the value to compare
+      with the paper's ν. `interior_volume_fraction_error` is its sampling error.
+      Both are NaN in a cell too small to have such an interior.
+    - `whole_cell_volume_fraction`: Ri ≤ r ≤ Ro, 0 ≤ z ≤ H, walls and surface included (lower).
+    Both count the union of all spheres, the walls' grains too (`solid_fraction`).
+    """
+    free, geometry = ~cell.fixed, cell.geometry
+    margin = 4.0 * config.particles.mean_radius_m
+    height = surface_height_m(position_m[free], cell.radius_m[free], geometry, margin)
+    interior_radii_m = (geometry.inner_radius_m + margin, geometry.outer_radius_m - margin)
+    interior, interior_error = math.nan, math.nan  # a cell too small to have an interior
+    if interior_radii_m[0] < interior_radii_m[1] and margin < 0.8 * height:
+        interior, interior_error = solid_fraction(position_m, cell.radius_m, geometry, interior_radii_m, (margin, 0.8 * height))
+    whole, _ = solid_fraction(position_m, cell.radius_m, geometry, (geometry.inner_radius_m, geometry.outer_radius_m), (0.0, height))
+    return {"filling_height_m": height, "interior_volume_fraction": interior, "interior_volume_fraction_error": interior_error,
+            "whole_cell_volume_fraction": whole, "free_particles": cell.free_count, "fixed_particles": int(np.sum(cell.fixed))}

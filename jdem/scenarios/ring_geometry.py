@@ -27,6 +27,7 @@ import dataclasses
 import math
 
 import numpy as np
+import scipy.spatial
 
 from jdem.errors import ConfigError
 from jdem.simulate.space import PeriodicSector
@@ -171,3 +172,42 @@ def surface_height_m(position_m: np.ndarray, radius_m: np.ndarray, geometry: Rin
     order = np.lexsort((top, column))
     last = np.r_[np.diff(column[order]) != 0, True]
     return float(np.median(top[order][last]))
+
+
+def solid_fraction(
+    position_m: np.ndarray,
+    radius_m: np.ndarray,
+    geometry: RingGeometry,
+    radial_range_m: tuple[float, float],
+    height_range_m: tuple[float, float],
+    sample_count: int = 200_000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Volume fraction ν of the region r ∈ `radial_range_m`, z ∈ `height_range_m` (m), 0 ≤ φ < Φ, and its error.
+
+    The fraction of `sample_count` points, uniform in the region's volume (from `seed`), that lie in
+    at least one sphere (centres (N, 3) in m, radii (N,) in m, the sector's periodic images included):
+    the spheres' union volume, so overlapping spheres count once and a sphere cut by the region's
+    boundary counts by its part inside. Returns (ν, its binomial standard error √(ν(1 − ν)/n)).
+    """
+    rng = np.random.default_rng(seed)
+    (inner, outer), (bottom, top) = radial_range_m, height_range_m
+    r = np.sqrt(rng.uniform(inner**2, outer**2, sample_count))
+    phi = rng.uniform(0.0, geometry.sector_angle_rad, sample_count)
+    points = np.column_stack([r * np.cos(phi), r * np.sin(phi), rng.uniform(bottom, top, sample_count)])
+    images = [position_m]
+    for turns in (-1, 1):
+        cosine, sine = math.cos(turns * geometry.sector_angle_rad), math.sin(turns * geometry.sector_angle_rad)
+        x, y = position_m[:, 0], position_m[:, 1]
+        images.append(np.column_stack([cosine * x - sine * y, sine * x + cosine * y, position_m[:, 2]]))
+    centres, radii = np.concatenate(images), np.tile(radius_m, 3)
+    largest = float(np.max(radius_m))
+    tree, neighbours = scipy.spatial.cKDTree(centres), 8
+    while True:  # every centre within the largest radius of each point: more neighbours until the last is missing
+        distance, index = tree.query(points, k=neighbours, distance_upper_bound=largest)
+        if np.all(np.isinf(distance[:, -1])):
+            break
+        neighbours *= 2
+    inside = np.any(distance < np.append(radii, 0.0)[index], axis=1)  # a missing neighbour has index N and radius 0
+    fraction = float(np.mean(inside))
+    return fraction, math.sqrt(fraction * (1.0 - fraction) / sample_count)

@@ -1,0 +1,26 @@
+"""The suite's JAX compilation cache: one fresh folder per test session, shared by the xdist workers.
+
+Importing jdem turns on JAX's persistent compilation cache in the user's cache folder (jdem/__init__.py).
+The tests use a folder of their own instead, so that they neither depend on nor fill the user's cache:
+the controller makes it before the workers start (they inherit the environment) and removes it at the
+end. Many tests compile the same programs (every `jdem` subprocess, every factory rebuilt per test), and
+loading them from the cache is bitwise the same program. A `JAX_COMPILATION_CACHE_DIR` set by the caller
+is used as it is.
+"""
+
+import os
+import shutil
+import tempfile
+
+import pytest
+
+SESSION_CACHE = "JDEM_TEST_SESSION_COMPILATION_CACHE"  # set by the controller for the folder it removes
+
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ[SESSION_CACHE] = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jdem-tests-xla-")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The controller (or a run without workers) removes the folder it made."""
+    if not hasattr(config, "workerinput") and SESSION_CACHE in os.environ:
+        shutil.rmtree(os.environ.pop(SESSION_CACHE), ignore_errors=True)
