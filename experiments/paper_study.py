@@ -233,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, default=REPOSITORY / "experiments" / "ring_study.toml")
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="kc/k2 values")
     parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "study")
-    parser.add_argument("--from", dest="start_s", type=float, default=0.4, help="start of the averaging window (s)")
+    parser.add_argument("--from", dest="start_s", type=float, default=None,
+                        help="start of the averaging window (s); default 0.4 of the config's duration (0.4 s of ring_study's former 1 s)")
     parser.add_argument("--processes", type=int, default=2,
                         help="runs side by side (one jdem process keeps about one core busy); 1: one after the other with progress bars")
     parser.add_argument("--high-pressure-min", type=float, default=200.0, help="p (Pa) above which μ* p + χ_f c_f is fitted")
@@ -242,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         if not 0.0 <= ratio <= 10.0:
             parser.error(f"--ratios: kc/k2 = {ratio:g} is outside 0 <= kc/k2 <= 10")
     config = parse_config(tomllib.loads(args.config.read_text()))
+    if args.start_s is None:
+        args.start_s = 0.4 * config.run.duration_s
     if not 0.0 <= args.start_s < config.run.duration_s:
         parser.error(f"--from: {args.start_s:g} s is outside 0 <= t < duration_s = {config.run.duration_s:g} s of {args.config}")
     if args.processes < 1:

@@ -13,7 +13,8 @@ scaled paper threshold at the fastest rate over its window (`jdem locus --min-sh
 the band (`jdem profile`). It prints and writes (`summary.json`) per rate: |τ|/p of the locus (least
 squares through the origin, and by pressure bin with standard errors), Eq. 5's μ* and c2, the band's
 R_c and W per height, and, in the band's bins by pressure, ν, the inertial number I = γ̇ d / √(p/ρ),
-the mean overlap per contact over the mean radius and the mean normal force per contact, and the
+the mean overlap per contact over the mean radius and the mean normal force per contact (ν also over
+the band's bins at least 2 kernel widths below the free surface only), and the
 boundary-torque imbalance (moving + resting) / moving over the window; and |τ|/p again without the bins
 within 2 kernel widths of the free surface (`jdem locus --surface-margin 2`), and the fill's interior and
 whole-cell ν (`filling_report` on snapshot 0). Results: docs/paper_study.md.
@@ -33,7 +34,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from jdem.analysis.locus import scaled_min_strain_rate_per_s
+from jdem.analysis.coarse_graining import ToroidalFields
+from jdem.analysis.locus import free_surface_height_m, scaled_min_strain_rate_per_s
+from jdem.runs.fields_file import read_fields
 from jdem.runs.ring_run import ring_run
 from jdem.runs.run_file import open_run
 from jdem.scenarios import parse_config
@@ -81,8 +84,8 @@ def analyse(run: Path, rate: float, turns: float, strain: float, density_kg_per_
                                         check=True, capture_output=True, text=True).stdout
     profile_text = subprocess.run([JDEM, "profile", str(run), "--from", str(start), "--out", f"{stem}.profile.csv", "--force"],
                                   check=True, capture_output=True, text=True).stdout
-    with h5py.File(fields) as handle:
-        field = {name: handle["fields"][name][()] for name in handle["fields"]}
+    stored_fields = read_fields(fields)
+    field = stored_fields.arrays
     with open_run(run) as stored:
         config = ring_run(stored).config
         fill = filling_report(config, stored.snapshot(0).position_m, make_cell(config))
@@ -95,12 +98,18 @@ def analyse(run: Path, rate: float, turns: float, strain: float, density_kg_per_
     mean_radius = float(np.mean(radius[~fixed]))
     pressure, strain_rate = field["pressure_Pa"], field["strain_rate_per_s"]
     band = (strain_rate * (duration - start) >= strain) & field["strain_rate_valid"] & field["occupied"]
+    surface_m = free_surface_height_m(ToroidalFields(**field))
+    margin_m = SURFACE_MARGIN_WIDTHS * stored_fields.setup.kernel_height_width_m
+    below_surface = field["height_m"][None, :] <= surface_m[:, None] - margin_m
     inertial = strain_rate * 2 * mean_radius / np.sqrt(np.maximum(pressure, 1e-12) / density_kg_per_m3)
     by_pressure = []
     for low, high in PRESSURE_BINS_PA:
         chosen = band & (pressure >= low) & (pressure < high)
         mean = (lambda values: float(np.mean(values[chosen])) if chosen.any() else None)
+        deep = chosen & below_surface
         by_pressure.append({"pressure_Pa": [low, high], "bins": int(chosen.sum()), "volume_fraction": mean(field["volume_fraction"]),
+                            "bins_below_surface_margin": int(deep.sum()),
+                            "volume_fraction_below_surface_margin": float(np.mean(field["volume_fraction"][deep])) if deep.any() else None,
                             "inertial_number_median": float(np.median(inertial[chosen])) if chosen.any() else None,
                             "mean_overlap_over_mean_radius": None if not chosen.any() else mean(field["mean_overlap_m"]) / mean_radius,
                             "mean_normal_force_N": mean(field["mean_normal_force_N"])})
