@@ -13,6 +13,7 @@ The first snapshot (t = 0) has every force and overlap doubled.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -22,11 +23,14 @@ from contact_runs import contacts, cylindrical_point, pair_around, write_run
 from ring_helpers import BOX_TABLE, RING_TABLE
 
 from jdem.cli import EXIT_CONFIG_ERROR, main
+from jdem.contact.history import NormalBranch
+from jdem.scenarios import parse_config
 
 RADIUS_M = 1.1e-3
 RADIAL_RANGE = "0.0188:0.0192"
 HEIGHTS = "3e-3,6e-3"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+MAX_OVER_OVERLAP = 1.5  # every contact's δ_max is 1.5 δ
 # (contact point (r, φ, z), normal in (r, φ, z), δ (m), f_n (N))
 PAIRS = (
     ((19e-3, math.radians(30), 3.0e-3), (1.0, 0.0, 0.0), 10e-6, 0.5e-3),
@@ -35,6 +39,7 @@ PAIRS = (
     ((25e-3, math.radians(30), 3.0e-3), (1.0, 0.0, 0.0), 10e-6, 9e-3),
     ((19e-3, math.radians(45), 4.5e-3), (1.0, 0.0, 0.0), 10e-6, 9e-3),
 )
+BRANCHES = (NormalBranch.LOADING, NormalBranch.UNLOADING, NormalBranch.ADHESIVE, NormalBranch.LIMIT, NormalBranch.LIMIT)
 
 
 def cartesian_normal(angle_rad: float, normal: tuple[float, float, float]) -> np.ndarray:
@@ -50,6 +55,7 @@ def snapshot(time_s: float, scale: float):
         centres += pair_around(cylindrical_point(r, phi, z), cartesian_normal(phi, normal), scale * overlap, RADIUS_M)
     position = np.array(centres)
     touching = contacts([(2 * k, 2 * k + 1) for k in range(len(PAIRS))], [scale * p[2] for p in PAIRS], [scale * p[3] for p in PAIRS])
+    touching = dataclasses.replace(touching, max_overlap_m=MAX_OVER_OVERLAP * touching.overlap_m, branch=np.array(BRANCHES, np.int8))
     return time_s, position, np.zeros_like(position), touching
 
 
@@ -63,7 +69,7 @@ def ring_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def table_rows(printed: str) -> dict[float, list[str]]:
     """The per-height table: height (mm) -> [contacts, mean overlap (m), mean f_n (mN)]."""
-    lines = printed.split("mean f_n (mN)\n")[1].splitlines()
+    lines = printed.split("mean f_n (mN)\n")[1].split("history")[0].splitlines()
     return {float(line.split()[0]): line.split()[1:] for line in lines if not line.startswith("wrote")}
 
 
@@ -78,6 +84,19 @@ def test_contacts_are_selected_by_their_contact_point_and_averaged_per_height(ri
     assert rows[6.0][0] == "1" and float(rows[6.0][1]) == pytest.approx(20e-6) and float(rows[6.0][2]) == pytest.approx(0.8)
     png = plot.read_bytes()
     assert png.startswith(PNG_SIGNATURE) and len(png) > 20_000
+
+
+def test_the_history_per_height_gives_delta_max_the_overlap_over_first_loading_and_the_branch_shares(ring_run: Path, capsys) -> None:
+    assert main(["contacts", str(ring_run), "--r", RADIAL_RANGE, "--z", HEIGHTS]) == 0
+    printed = capsys.readouterr().out
+    k1 = float(parse_config(RING_TABLE).contact.law().spring.plastic_stiffness_N_per_m)
+    assert f"history (k1 = {k1:.4g} N/m)" in printed
+    history = {float(line.split()[0]): line.split()[1:] for line in printed.split("adhesive (%)\n")[1].splitlines()}
+    # 3 mm: pairs 0 (first loading) and 1 (un- and reloading), δ 10 and 30 µm, f_n 0.5 and 1.5 mN
+    assert float(history[3.0][0]) == pytest.approx(MAX_OVER_OVERLAP * 20e-6)
+    assert float(history[3.0][1]) == pytest.approx(20e-6 / (1.0e-3 / k1), rel=1e-3)
+    assert history[3.0][2:] == ["50", "/", "50", "/", "0", "/", "0"]
+    assert history[6.0][2:] == ["0", "/", "0", "/", "0", "/", "100"]  # pair 2: adhesive
 
 
 def test_from_takes_every_snapshot_from_that_time(ring_run: Path, capsys) -> None:

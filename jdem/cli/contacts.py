@@ -8,7 +8,11 @@ snapshot at t ≥ T. n is the unit vector from j (its image nearest i, across
 the periodic seam) to i. Prints the number of contacts, the mean overlap and
 the mean normal force at each height (the paper's Fig. 3a: 0.85, 1.9, 3.2,
 4.0 × 10⁻⁵ m and 0.45, 0.81, 1.14, 1.40 mN for kc/k2 = 1/10 at p ≈ 100 to
-400 N/m²); `--plot` draws them in the force–overlap plane with the branch
+400 N/m²), and the contacts' history at each height: the mean largest overlap δ_max,
+the mean overlap over the overlap f̄_n/k1 that first loading gives the mean force (1 if
+every contact sat on its first-loading branch; the paper's Fig. 3a gives 1.9, 2.3, 2.8, 2.9
+for k1 = 100 N/m), and the shares of the contacts on each branch of the normal law
+(first loading, un- and reloading, limit, adhesive); `--plot` draws them in the force–overlap plane with the branch
 lines of the run's contact law (`jdem.plots.contacts`).
 
 Errors (a missing or corrupt file, not a ring-cell run, bad ranges, heights
@@ -28,6 +32,7 @@ from typing import Iterable
 import numpy as np
 
 from jdem.cli.options import parse_floats
+from jdem.contact.history import NormalBranch
 from jdem.errors import ConfigError
 from jdem.runs.paths import check_output_path
 from jdem.runs.ring_run import check_time_in_run, ring_run, run_time_range
@@ -69,12 +74,16 @@ class HeightContacts:
         overlap_m: (K,) δ (m).
         normal_force_N: (K,) f_n (N), repulsive positive.
         effective_diameter_m: (K,) d_eff = 2 a_i a_j/(a_i + a_j) (m).
+        max_overlap_m: (K,) δ_max, the largest overlap the contact has had (m).
+        branch: (K,) `jdem.contact.history.NormalBranch` of the normal law the contact is on.
     """
 
     height_m: float
     overlap_m: np.ndarray
     normal_force_N: np.ndarray
     effective_diameter_m: np.ndarray
+    max_overlap_m: np.ndarray
+    branch: np.ndarray
 
     @property
     def count(self) -> int:
@@ -121,7 +130,7 @@ def select_contacts(
     heights_m: np.ndarray, thickness_m: float,
 ) -> list[HeightContacts]:
     """The contacts of `snapshots` whose contact point lies in `radius_range_m` and |z − z_k| ≤ thickness/2, per height."""
-    chosen: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = [[] for _ in heights_m]
+    chosen: list[list[tuple[np.ndarray, ...]]] = [[] for _ in heights_m]
     low, high = radius_range_m
     for snapshot in snapshots:
         contacts = snapshot.contacts
@@ -132,7 +141,8 @@ def select_contacts(
         effective = 2.0 * radius_i * radius_j / (radius_i + radius_j)
         for rows, height in zip(chosen, heights_m):
             rows_here = in_range & (np.abs(point[:, 2] - height) <= 0.5 * thickness_m)
-            rows.append((contacts.overlap_m[rows_here], contacts.normal_force_N[rows_here], effective[rows_here]))
+            rows.append((contacts.overlap_m[rows_here], contacts.normal_force_N[rows_here], effective[rows_here],
+                         contacts.max_overlap_m[rows_here], contacts.branch[rows_here]))
     return [
         HeightContacts(float(height), *(np.concatenate(columns) for columns in zip(*rows)))
         for rows, height in zip(chosen, heights_m)
@@ -183,6 +193,16 @@ def handle(args: argparse.Namespace) -> int:
         else:
             overlap = force = "-"
         print(f"{height.height_m * MILLIMETRES_PER_M:>8.4g} {height.count:>9} {overlap:>17} {force:>14}")
+    plastic_stiffness_N_per_m = float(cell.config.contact.law().spring.plastic_stiffness_N_per_m)
+    branches = (NormalBranch.LOADING, NormalBranch.UNLOADING, NormalBranch.LIMIT, NormalBranch.ADHESIVE)
+    print(f"history (k1 = {plastic_stiffness_N_per_m:.4g} N/m): mean delta / (mean f_n / k1) is 1 if every contact is on first loading")
+    print(f"{'z (mm)':>8} {'mean delta_max (m)':>19} {'delta/(f_n/k1)':>15} {'first loading / un- and reloading / limit / adhesive (%)':>57}")
+    for height in selected:
+        if not height.count:
+            continue
+        ratio = np.mean(height.overlap_m) / (np.mean(height.normal_force_N) / plastic_stiffness_N_per_m)
+        shares = " / ".join(f"{100 * np.mean(height.branch == branch):.0f}" for branch in branches)
+        print(f"{height.height_m * MILLIMETRES_PER_M:>8.4g} {np.mean(height.max_overlap_m):>19.4g} {ratio:>15.3g} {shares:>57}")
     if args.plot is not None:
         # matplotlib is imported only when a plot is asked for: it costs every other run its start-up time
         from jdem.plots.contacts import save_contact_statistics_png
