@@ -31,7 +31,6 @@ import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from jdem.analysis.coarse_graining import ToroidalFields
@@ -89,17 +88,15 @@ def analyse(run: Path, rate: float, turns: float, strain: float, density_kg_per_
     with open_run(run) as stored:
         config = ring_run(stored).config
         fill = filling_report(config, stored.snapshot(0).position_m, make_cell(config))
-    with h5py.File(run) as handle:
-        time_s = handle["time"][()]
-        moving, resting = handle["diagnostics/moving_boundary_torque"][()], handle["diagnostics/resting_boundary_torque"][()]
-        radius, fixed = handle["particles/radius"][()], handle["particles/fixed"][()]
+        time_s, radius, fixed = stored.time_s, stored.radius_m, stored.fixed
+        moving, resting = (stored.dataset(f"diagnostics/{part}_boundary_torque")[: stored.snapshot_count] for part in ("moving", "resting"))
     window = time_s >= start
     imbalance = (np.nanmean(moving[window]) + np.nanmean(resting[window])) / np.nanmean(moving[window])
     mean_radius = float(np.mean(radius[~fixed]))
     pressure, strain_rate = field["pressure_Pa"], field["strain_rate_per_s"]
     band = (strain_rate * (duration - start) >= strain) & field["strain_rate_valid"] & field["occupied"]
     surface_m = free_surface_height_m(ToroidalFields(**field))
-    margin_m = SURFACE_MARGIN_WIDTHS * stored_fields.setup.kernel_height_width_m
+    margin_m = SURFACE_MARGIN_WIDTHS * stored_fields.setup.kernel_height_scale_m
     below_surface = field["height_m"][None, :] <= surface_m[:, None] - margin_m
     inertial = strain_rate * 2 * mean_radius / np.sqrt(np.maximum(pressure, 1e-12) / density_kg_per_m3)
     by_pressure = []

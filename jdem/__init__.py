@@ -15,8 +15,8 @@ components into library calls that made a step 1.5x slower (docs/performance.md)
 And it turns on JAX's persistent compilation cache in `$XDG_CACHE_HOME/jdem/xla` (default
 `~/.cache/jdem/xla`, at most 2 GiB, least recently used entries dropped first) for programs that take
 at least 0.1 s to compile, unless `JAX_COMPILATION_CACHE_DIR` names another folder: a run, a resume
-or a calibration that compiles the same program as an earlier process loads it instead (the ring
-cell's start-up drops from about 12 s to about 3 s, docs/performance.md). A cached program is
+or a calibration that compiles the same program as an earlier process loads it instead (the
+calibration cell's start-up went from 28.7 s to 5.7 s on a loaded machine, docs/performance.md). A cached program is
 the same executable, so results are bitwise those of a fresh compile. `JAX_ENABLE_COMPILATION_CACHE=false`
 turns it off; `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` and `JAX_COMPILATION_CACHE_MAX_SIZE`
 (bytes) override the two limits.

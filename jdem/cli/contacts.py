@@ -193,7 +193,8 @@ def handle(args: argparse.Namespace) -> int:
         else:
             overlap = force = "-"
         print(f"{height.height_m * MILLIMETRES_PER_M:>8.4g} {height.count:>9} {overlap:>17} {force:>14}")
-    plastic_stiffness_N_per_m = float(cell.config.contact.law().spring.plastic_stiffness_N_per_m)
+    law = cell.config.contact.law()
+    plastic_stiffness_N_per_m = float(law.spring.plastic_stiffness_N_per_m)
     branches = (NormalBranch.LOADING, NormalBranch.UNLOADING, NormalBranch.LIMIT, NormalBranch.ADHESIVE)
     print(f"history (k1 = {plastic_stiffness_N_per_m:.4g} N/m): mean delta / (mean f_n / k1) is 1 if every contact is on first loading")
     print(f"{'z (mm)':>8} {'mean delta_max (m)':>19} {'delta/(f_n/k1)':>15} {'first loading / un- and reloading / limit / adhesive (%)':>57}")
@@ -214,11 +215,10 @@ def handle(args: argparse.Namespace) -> int:
             for h in drawn
         ]
         effective_diameter = float(np.mean(np.concatenate([height.effective_diameter_m for height in drawn])))
-        contact = cell.config.contact
         title = (
             f"{args.run.name}: {time_span(times)}, {low * MILLIMETRES_PER_M:.4g} <= r <= "
             f"{high * MILLIMETRES_PER_M:.4g} mm, mean d_eff = {effective_diameter * MILLIMETRES_PER_M:.3g} mm; large markers: means"
         )
-        save_contact_statistics_png(args.plot, clouds, contact.law(), effective_diameter, title)
+        save_contact_statistics_png(args.plot, clouds, law, effective_diameter, title)
         print(f"wrote {args.plot}")
     return 0

@@ -40,8 +40,6 @@ import contextlib
 import math
 from pathlib import Path
 
-import numpy as np
-
 from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
@@ -209,10 +207,7 @@ def _handle(args: argparse.Namespace) -> int:
     plastic, adhesive = stiffness_ratios(args, stored)
     chi = limit_adhesion_ratio(plastic, adhesive)
     setup = stored.setup
-    surface_margin_m = None
-    if args.surface_margin is not None:
-        bin_height_m = float(np.diff(setup.height_edges_m).mean())
-        surface_margin_m = args.surface_margin * (setup.kernel_height_width_m if setup.kernel == "gaussian" else bin_height_m)
+    surface_margin_m = None if args.surface_margin is None else args.surface_margin * setup.kernel_height_scale_m
     points = select_locus_points(ToroidalFields(**stored.arrays), min_rate, surface_margin_m)
     times = setup.snapshot_times_s
     print(

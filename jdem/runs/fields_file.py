@@ -119,6 +119,11 @@ class AveragingSetup:
         return float(self.snapshot_times_s[-1] - self.snapshot_times_s[0])
 
     @property
+    def kernel_height_scale_m(self) -> float:
+        """The kernel's extent in z (m): w_z for the Gaussian, the mean bin height for the bin kernel."""
+        return self.kernel_height_width_m if self.kernel == "gaussian" else float(np.diff(self.height_edges_m).mean())
+
+    @property
     def volume_m3(self) -> np.ndarray:
         """(Nr, Nz) bin volumes Φ r_b Δr Δz (m³)."""
         radial, height = self.radial_edges_m, self.height_edges_m

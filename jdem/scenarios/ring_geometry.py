@@ -30,7 +30,7 @@ import numpy as np
 import scipy.spatial
 
 from jdem.errors import ConfigError
-from jdem.simulate.space import PeriodicSector
+from jdem.simulate.space import PeriodicSector, rotation_about_z
 from jdem.simulate.walls import CylinderWall, PlaneWall
 
 
@@ -195,11 +195,7 @@ def solid_fraction(
     r = np.sqrt(rng.uniform(inner**2, outer**2, sample_count))
     phi = rng.uniform(0.0, geometry.sector_angle_rad, sample_count)
     points = np.column_stack([r * np.cos(phi), r * np.sin(phi), rng.uniform(bottom, top, sample_count)])
-    images = [position_m]
-    for turns in (-1, 1):
-        cosine, sine = math.cos(turns * geometry.sector_angle_rad), math.sin(turns * geometry.sector_angle_rad)
-        x, y = position_m[:, 0], position_m[:, 1]
-        images.append(np.column_stack([cosine * x - sine * y, sine * x + cosine * y, position_m[:, 2]]))
+    images = [position_m] + [np.asarray(rotation_about_z(position_m, turns * geometry.sector_angle_rad)) for turns in (-1, 1)]
     centres, radii = np.concatenate(images), np.tile(radius_m, 3)
     largest = float(np.max(radius_m))
     tree, neighbours = scipy.spatial.cKDTree(centres), 8
