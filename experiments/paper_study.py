@@ -2,9 +2,11 @@
 
     .venv/bin/python experiments/paper_study.py                      # kc/k2 = 0, 1/10, 1/5 on ring_study.toml
     .venv/bin/python experiments/paper_study.py --ratios 0 0.1 0.2 0.4 0.6 1 --out-dir out/study
+    .venv/bin/python experiments/paper_study.py --ratios 0 0.1 --set run.seed=2 --out-dir out/study_seed2  # a second filling
 
 For each kc/k2 it runs (or resumes, or reuses a finished) `jdem run CONFIG --set
-contact.adhesive_over_elastic=X`, then `jdem fields` over t ≥ `--from`, `jdem locus`
+contact.adhesive_over_elastic=X` (plus every `--set KEY=VALUE`; ring_study.toml fills
+without adhesion, so every X shears the one packing), then `jdem fields` over t ≥ `--from`, `jdem locus`
 (bins with γ̇ ≥ the paper's 0.08 1/s scaled by the wall speed at the split,
 `--scaled-paper-threshold`: 0.4 1/s for the study cell) and `jdem profile`, each writing its files into `--out-dir` (kc_<X>.h5,
 kc_<X>.fields.h5, kc_<X>.locus.csv/.png, kc_<X>.profile.csv). Then it draws every
@@ -12,8 +14,10 @@ locus with its Eq. 5 fit beside the paper's fitted curves (μ* = 0.15, p_f = 200
 c2 = 4, 15, 68 N/m²) in `loci.png` and writes `summary.json` and `summary.md`: per kc/k2
 the fitted μ*, c2 (p_f fixed at 200 N/m²) and χ_f c_f (p ≥ `--high-pressure-min`) with
 their standard errors and residuals against the paper's values, the volume fraction in
-the band and outside it, the band centre at the top slice, and the boundary torque
-balance over the window. Stop it at any time: a rerun continues where it stopped.
+the band and outside it, the band centre at the top slice, the boundary torque
+balance over the window, and the band by pressure class (`jdem.analysis.band_state`: ν
+from the bins 2 w_z below the free surface, mean overlap and normal force per contact,
+inertial number). Stop it at any time: a rerun continues where it stopped.
 
 The runs go `--processes` at a time (default 2: one jdem process keeps about one core busy), each
 logging to kc_<X>.log; the analysis follows. Wall time here (2-core machine, float64,
@@ -37,7 +41,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from jdem.analysis.band_state import PAPER_FIGURE_PRESSURE_CLASSES_PA, band_state_by_pressure
 from jdem.analysis.coarse_graining import ToroidalFields
+from jdem.cli.options import parse_assignment, with_overrides
 from jdem.runs.fields_file import read_fields
 from jdem.runs.run_file import open_run
 from jdem.analysis.locus import (
@@ -56,6 +62,7 @@ from jdem.scenarios.ring_cell import geometry_of
 REPOSITORY = Path(__file__).resolve().parent.parent
 PAPER_COHESION_SCALE_PA = 150.0  # c_f above p_f (Sect. 3.3)
 PAPER_COHESION_AT_ZERO_ADHESION_PA = 12.0  # Fig. 5a: tau_max + 12 N/m^2
+SURFACE_MARGIN_WIDTHS = 2.0  # ν in the band from bins at least 2 w_z below the free surface (docs/averaging.md)
 
 
 def jdem(*arguments: str, log: Path | None = None) -> None:
@@ -92,13 +99,13 @@ def simulate(config: Path, assignments: list[str], run_path: Path, duration_s: f
     jdem("run", str(config), *setting, "--out", str(run_path), "--force", **options)
 
 
-def torque_balance(run_path: Path, start_s: float) -> dict[str, float]:
-    """Mean boundary torques (N m) over the snapshots at t ≥ start_s, and their relative imbalance."""
+def torque_balance(run_path: Path, start_s: float, end_s: float = math.inf) -> dict[str, float]:
+    """Mean boundary torques (N m) over the snapshots at start_s ≤ t ≤ end_s, and their relative imbalance."""
     with open_run(run_path) as run:
         time = run.time_s
         if "diagnostics/moving_boundary_torque" not in run.dataset_names():
             return {"moving_Nm": math.nan, "resting_Nm": math.nan, "imbalance": math.nan}
-        window = time >= start_s
+        window = (time >= start_s) & (time <= end_s)
         moving = float(np.mean(run.dataset("diagnostics/moving_boundary_torque")[: time.size][window]))
         resting = float(np.mean(run.dataset("diagnostics/resting_boundary_torque")[: time.size][window]))
     return {"moving_Nm": moving, "resting_Nm": resting, "imbalance": (moving + resting) / max(abs(moving), 1e-300)}
@@ -137,6 +144,9 @@ def analyse(ratio: float, fields_path: Path, high_pressure_min_Pa: float) -> tup
     occupied = np.asarray(stored.arrays["volume_fraction"]) > 0.3
     quiet = occupied & (np.asarray(stored.arrays["strain_rate_per_s"]) < 0.1 * min_rate)
     result["static_volume_fraction"] = float(np.mean(np.asarray(stored.arrays["volume_fraction"])[quiet])) if quiet.any() else math.nan
+    margin_m = SURFACE_MARGIN_WIDTHS * stored.setup.kernel_height_scale_m
+    result["band_by_pressure"] = [state.as_dict() for state in band_state_by_pressure(
+        fields, min_rate, margin_m, 2.0 * config.particles.mean_radius_m, config.particles.density_kg_per_m3)]
     try:
         parabolic = fit_parabolic_locus(points.pressure_Pa, points.shear_stress_Pa, PAPER_PRESSURE_SCALE_PA)
         result["eq5"] = {"mu_star": parabolic.friction, "mu_star_error": parabolic.friction_error,
@@ -225,6 +235,26 @@ def markdown(results: list[dict]) -> str:
             f"{result['band_volume_fraction']:.3f} | {result['static_volume_fraction']:.3f} | {band['centre_m'] * 1e3:.1f} | "
             f"{result['torque']['imbalance']:+.3f} |"
         )
+    classes = " / ".join(f"{low:g}–{high:g}" for low, high in PAPER_FIGURE_PRESSURE_CLASSES_PA)
+    lines += [
+        "",
+        f"The band by pressure, p = {classes} Pa (bins with γ̇ ≥ γ̇_c; ν from those {SURFACE_MARGIN_WIDTHS:g} w_z below the free surface):",
+        "",
+        "| kc/k2 | ν band, below the surface | band bins (below the surface) | δ̄ per contact (µm) | f̄_n per contact (mN) | I (median) |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def joined(states: list[dict], key: str, scale: float, digits: str) -> str:
+        return " / ".join("–" if state[key] is None else format(scale * state[key], digits) for state in states)
+
+    for result in results:
+        states = result["band_by_pressure"]
+        lines.append(
+            f"| {result['kc_over_k2']:g} | {joined(states, 'volume_fraction_below_surface', 1.0, '.3f')} | "
+            + " / ".join(f"{state['bins']} ({state['bins_below_surface']})" for state in states) + " | "
+            f"{joined(states, 'mean_overlap_m', 1e6, '.1f')} | {joined(states, 'mean_normal_force_N', 1e3, '.2f')} | "
+            f"{joined(states, 'inertial_number_median', 1.0, '.1e')} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -235,24 +265,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=REPOSITORY / "out" / "study")
     parser.add_argument("--from", dest="start_s", type=float, default=None,
                         help="start of the averaging window (s); default 0.4 of the config's duration (0.4 s of ring_study's former 1 s)")
+    parser.add_argument("--to", dest="end_s", type=float, default=None, help="end of the averaging window (s); default the run's end")
     parser.add_argument("--processes", type=int, default=2,
                         help="runs side by side (one jdem process keeps about one core busy); 1: one after the other with progress bars")
     parser.add_argument("--high-pressure-min", type=float, default=200.0, help="p (Pa) above which μ* p + χ_f c_f is fitted")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                        help="passed on to every jdem run, e.g. run.seed=2 for a second filling")
     args = parser.parse_args(argv)
     for ratio in args.ratios:
         if not 0.0 <= ratio <= 10.0:
             parser.error(f"--ratios: kc/k2 = {ratio:g} is outside 0 <= kc/k2 <= 10")
-    config = parse_config(tomllib.loads(args.config.read_text()))
+    overrides = [(text, *parse_assignment(text)) for text in args.settings]
+    config = parse_config(with_overrides(tomllib.loads(args.config.read_text()), overrides))
     if args.start_s is None:
         args.start_s = 0.4 * config.run.duration_s
     if not 0.0 <= args.start_s < config.run.duration_s:
         parser.error(f"--from: {args.start_s:g} s is outside 0 <= t < duration_s = {config.run.duration_s:g} s of {args.config}")
+    if args.end_s is not None and not args.start_s < args.end_s <= config.run.duration_s:
+        parser.error(f"--to: {args.end_s:g} s is outside --from ({args.start_s:g} s) < t <= duration_s = {config.run.duration_s:g} s")
+    window = ["--from", f"{args.start_s:g}", *(() if args.end_s is None else ("--to", f"{args.end_s:g}"))]
     if args.processes < 1:
         parser.error(f"--processes: {args.processes} is not >= 1")
     args.out_dir.mkdir(parents=True, exist_ok=True)
     run_paths = {ratio: Path(f"{args.out_dir / f'kc_{ratio:g}'}.h5") for ratio in args.ratios}  # not with_suffix: "kc_0.2"
     with ThreadPoolExecutor(max_workers=args.processes) as pool:  # each thread waits on one `jdem run`
-        runs = [pool.submit(simulate, args.config, [f"contact.adhesive_over_elastic={ratio:g}"], run_paths[ratio],
+        runs = [pool.submit(simulate, args.config, [f"contact.adhesive_over_elastic={ratio:g}", *args.settings],
+                            run_paths[ratio],
                             config.run.duration_s, args.processes > 1) for ratio in args.ratios]
         for run in runs:
             run.result()
@@ -260,20 +298,20 @@ def main(argv: list[str] | None = None) -> int:
     for ratio in args.ratios:
         stem, run_path = args.out_dir / f"kc_{ratio:g}", run_paths[ratio]
         fields_path = Path(f"{stem}.fields.h5")
-        jdem("fields", str(run_path), "--from", f"{args.start_s:g}", "--out", str(fields_path), "--force", "--no-progress")
+        jdem("fields", str(run_path), *window, "--out", str(fields_path), "--force", "--no-progress")
         jdem("locus", str(fields_path), "--scaled-paper-threshold", "--fixed-friction", f"{PAPER_FRICTION:g}", "--paper-curves",
              "--out", f"{stem}.locus.csv", "--plot", f"{stem}.locus.png", "--force")
-        jdem("profile", str(run_path), "--from", f"{args.start_s:g}", "--out", f"{stem}.profile.csv",
+        jdem("profile", str(run_path), *window, "--out", f"{stem}.profile.csv",
              "--plot", f"{stem}.profile.png", "--force")
         result, locus = analyse(ratio, fields_path, args.high_pressure_min)
         result["band"] = top_band_centre(Path(f"{stem}.profile.csv"))
-        result["torque"] = torque_balance(run_path, args.start_s)
+        result["torque"] = torque_balance(run_path, args.start_s, math.inf if args.end_s is None else args.end_s)
         results.append(result)
         loci.append((ratio, result, locus))
     draw(loci, args.out_dir / "loci.png")
     table = markdown(results)
     (args.out_dir / "summary.md").write_text(table)
-    (args.out_dir / "summary.json").write_text(json.dumps({"config": str(args.config), "from_s": args.start_s,
+    (args.out_dir / "summary.json").write_text(json.dumps({"config": str(args.config), "from_s": args.start_s, "to_s": args.end_s,
                                                            "results": results}, indent=2, default=float))
     print(table)
     print(f"wrote {args.out_dir / 'loci.png'}, {args.out_dir / 'summary.md'}, {args.out_dir / 'summary.json'}")

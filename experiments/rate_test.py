@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.analysis.locus import free_surface_height_m, scaled_min_strain_rate_per_s
+from jdem.analysis.band_state import band_state_by_pressure
+from jdem.analysis.locus import scaled_min_strain_rate_per_s
 from jdem.runs.fields_file import read_fields
 from jdem.runs.ring_run import ring_run
 from jdem.runs.run_file import open_run
@@ -43,7 +44,6 @@ from jdem.scenarios.ring_cell import filling_report, geometry_of, make_cell
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 JDEM = str(Path(sys.executable).parent / "jdem")
-PRESSURE_BINS_PA = ((10, 50), (50, 100), (100, 200), (200, 400))
 LOCUS_PRESSURE_BINS_PA = ((20, 60), (60, 100), (100, 140), (140, 200))
 SURFACE_MARGIN_WIDTHS = 2.0  # the second locus leaves out bins within 2 w_z of the free surface (docs/averaging.md)
 
@@ -68,7 +68,7 @@ def locus_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
             np.array([float(point["shear_stress_Pa"]) for point in points]))
 
 
-def analyse(run: Path, rate: float, turns: float, strain: float, density_kg_per_m3: float) -> dict:
+def analyse(run: Path, rate: float, turns: float, strain: float) -> dict:
     duration = turns / rate
     start, stem = duration / 2, run.with_suffix("")
     fields = Path(f"{stem}.fields.h5")
@@ -93,23 +93,10 @@ def analyse(run: Path, rate: float, turns: float, strain: float, density_kg_per_
     window = time_s >= start
     imbalance = (np.nanmean(moving[window]) + np.nanmean(resting[window])) / np.nanmean(moving[window])
     mean_radius = float(np.mean(radius[~fixed]))
-    pressure, strain_rate = field["pressure_Pa"], field["strain_rate_per_s"]
-    band = (strain_rate * (duration - start) >= strain) & field["strain_rate_valid"] & field["occupied"]
-    surface_m = free_surface_height_m(ToroidalFields(**field))
+    band = (field["strain_rate_per_s"] * (duration - start) >= strain) & field["strain_rate_valid"] & field["occupied"]
     margin_m = SURFACE_MARGIN_WIDTHS * stored_fields.setup.kernel_height_scale_m
-    below_surface = field["height_m"][None, :] <= surface_m[:, None] - margin_m
-    inertial = strain_rate * 2 * mean_radius / np.sqrt(np.maximum(pressure, 1e-12) / density_kg_per_m3)
-    by_pressure = []
-    for low, high in PRESSURE_BINS_PA:
-        chosen = band & (pressure >= low) & (pressure < high)
-        mean = (lambda values: float(np.mean(values[chosen])) if chosen.any() else None)
-        deep = chosen & below_surface
-        by_pressure.append({"pressure_Pa": [low, high], "bins": int(chosen.sum()), "volume_fraction": mean(field["volume_fraction"]),
-                            "bins_below_surface_margin": int(deep.sum()),
-                            "volume_fraction_below_surface_margin": float(np.mean(field["volume_fraction"][deep])) if deep.any() else None,
-                            "inertial_number_median": float(np.median(inertial[chosen])) if chosen.any() else None,
-                            "mean_overlap_over_mean_radius": None if not chosen.any() else mean(field["mean_overlap_m"]) / mean_radius,
-                            "mean_normal_force_N": mean(field["mean_normal_force_N"])})
+    by_pressure = [state.as_dict() for state in band_state_by_pressure(
+        ToroidalFields(**field), strain / (duration - start), margin_m, 2.0 * mean_radius, config.particles.density_kg_per_m3)]
     p, tau = locus_points(locus_csv)
     p_below, tau_below = locus_points(below_surface_csv)
     ratios = []
@@ -136,7 +123,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--turns", type=float, default=0.06, help="rotation of every run (turns)")
     parser.add_argument("--snapshot-turns", type=float, default=0.0025, help="rotation between snapshots (turns)")
     parser.add_argument("--adhesion", type=float, default=0.0, help="kc/k2")
-    parser.add_argument("--density", type=float, default=2000.0, help="particle density for I (kg/m^3)")
     parser.add_argument("--threshold-rate", type=float, default=None,
                         help="f_o (1/s) whose scaled paper threshold sets the strain a locus bin needs; default the fastest rate")
     parser.add_argument("--processes", type=int, default=2)
@@ -152,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(args.processes) as pool:
         runs = list(pool.map(lambda rate: run_rate(args.config, args.out_dir, rate, args.turns, args.snapshot_turns, args.adhesion,
                                                    args.settings), args.rates))
-    rows = [analyse(run, rate, args.turns, strain, args.density) for run, rate in zip(runs, args.rates)]
+    rows = [analyse(run, rate, args.turns, strain) for run, rate in zip(runs, args.rates)]
     (args.out_dir / "summary.json").write_text(json.dumps(rows, indent=1))
     for row in rows:
         print(f"f_o = {row['rotation_frequency_per_s']} 1/s: |tau|/p = {row['tau_over_p_through_origin']:.3f}, "

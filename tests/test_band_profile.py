@@ -162,6 +162,11 @@ def test_profile_recovers_the_band_of_a_synthetic_run_and_writes_csv_and_plot(sy
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_profile_to_ends_the_window(synthetic_run, capsys):
+    assert main(["profile", str(synthetic_run), "--from", "0.2", "--to", "0.6"]) == 0
+    assert "5 snapshots from t = 0.2 s to 0.6 s" in capsys.readouterr().out
+
+
 def test_profile_default_heights_span_the_bed(synthetic_run, capsys):
     assert main(["profile", str(synthetic_run), "--from", "0"]) == 0
     table = capsys.readouterr().out.split("rms\n")[1].splitlines()[:5]
@@ -176,6 +181,7 @@ def test_profile_default_heights_span_the_bed(synthetic_run, capsys):
         (["--heights=-0.001,0.004"], "allowed heights (m) in (0, H]"),
         (["--heights", "two"], "invalid --heights = 'two': allowed comma-separated numbers"),
         (["--from", "7"], "invalid --from = 7.0: allowed a time within the run, 0 to 1 s (11 snapshots)"),
+        (["--from", "0.5", "--to", "0.2"], "invalid --to = 0.2: allowed >= --from (0.5 s)"),
         (["--bin-width", "0"], "invalid --bin-width = 0.0: allowed > 0 and < 0.016 m"),
         (["--slice-thickness", "1"], "invalid --slice-thickness = 1.0: allowed > 0 and <"),
         (["--out", "profile.txt"], "allowed a file name ending in .csv"),

@@ -13,7 +13,9 @@ from jdem.config import from_mapping
 from jdem.simulate.engine import initialize, run_chunk
 from jdem.errors import ConfigError
 from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, wall_particles
-from jdem.scenarios.ring_cell import RingRunConfig, _particles, _system, expected_filling_height_m, make_cell, particles_for_height
+from jdem.scenarios.ring_cell import (
+    RingRunConfig, _particles, _system, expected_filling_height_m, fill, filling_key, make_cell, particles_for_height,
+)
 
 TINY = {
     "run": {"duration_s": 0.01, "particle_count": 150, "seed": 3},
@@ -130,6 +132,43 @@ def test_a_too_narrow_sector_is_a_config_error():
 def test_split_radius_outside_the_cell_is_a_config_error():
     with pytest.raises(ConfigError, match="ring.split_radius_m"):
         tiny_config(split_radius_m=0.03)
+
+
+def filling_config(run_adhesion: float, filling_adhesion: float | None) -> RingRunConfig:
+    """The tiny cell with gravity x 10 (a 0.012 s fill lands the bed), run kc/k2 and fill kc/k2 (None: the run's)."""
+    table = {key: dict(value) for key, value in TINY.items()}
+    table["ring"]["gravity_scale"] = 10.0
+    table["contact"] = {"adhesive_over_elastic": run_adhesion}
+    table["filling"] = {"max_duration_s": 0.012, "steps_per_chunk": 1000}
+    if filling_adhesion is not None:
+        table["filling"]["adhesive_over_elastic"] = filling_adhesion
+    return from_mapping(RingRunConfig, table)
+
+
+def test_filling_adhesion_fills_with_its_own_law_and_shares_that_fills_cache():
+    """[filling] adhesive_over_elastic = 0 under an adhesive run fills exactly as the kc = 0 run does (and is cached
+    under its key), not as the run's own adhesive law does."""
+    adhesive_run_filled_without = filling_config(0.5, 0.0)
+    without_adhesion = filling_config(0.0, None)
+    with_adhesion = filling_config(0.5, None)
+    assert filling_key(adhesive_run_filled_without) == filling_key(without_adhesion) != filling_key(with_adhesion)
+    assert filling_key(filling_config(0.0, 0.0)) == filling_key(without_adhesion)
+    cell = make_cell(without_adhesion)
+    position_m, _ = fill(adhesive_run_filled_without, cell, show_progress=False)
+    np.testing.assert_array_equal(position_m, fill(without_adhesion, cell, show_progress=False)[0])
+    adhesive_position_m, _ = fill(with_adhesion, cell, show_progress=False)
+    assert np.max(np.abs(adhesive_position_m - position_m)) > 1e-5  # the fill's law matters: the test can tell
+
+
+def test_filling_adhesion_is_checked_against_the_contact_model():
+    table = {key: dict(value) for key, value in TINY.items()}
+    table["contact"] = {"model": "linear", "adhesive_over_elastic": 0.0}
+    table["filling"] = {"adhesive_over_elastic": 0.1}
+    with pytest.raises(ConfigError, match="filling.adhesive_over_elastic"):
+        from_mapping(RingRunConfig, table)
+    table["filling"] = {"adhesive_over_elastic": -0.1}
+    with pytest.raises(ConfigError, match="filling.adhesive_over_elastic"):
+        from_mapping(RingRunConfig, table)
 
 
 def sheared_lattice(config: RingRunConfig):

@@ -3,7 +3,7 @@
 For each height z_k (`--heights`, m; default five between one mean diameter and
 H minus one mean diameter, H the measured filling height), the free particles
 with |z − z_k| ≤ `--slice-thickness`/2 (default one mean diameter) in all
-snapshots from `--from` (default half the run's last time) on are binned by r
+snapshots from `--from` (default half the run's last time) to `--to` (default the end) are binned by r
 (`--bin-width`, default one mean radius, bins spanning Ri to Ro), and each bin
 averages v_φ/(Ω_o r) (each particle normalised by its own r; Ω_o from the run's
 recorded config). The fit v_φ/(Ω_o r) ≈ ½ + ½ erf((r − R_c)/W) gives the band
@@ -40,6 +40,7 @@ from jdem.errors import ConfigError
 from jdem.runs.csv_files import write_profile_csv
 from jdem.runs.paths import check_output_path
 from jdem.runs.ring_run import RingRun, check_time_in_run, ring_run, run_time_range
+from jdem.runs.run_averaging import window_indices
 from jdem.runs.run_file import RunFile, open_run
 from jdem.scenarios.ring_geometry import surface_height_m
 
@@ -61,6 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--from", dest="start_s", type=float, metavar="T0", help="average the snapshots from T0 (s) on; default half the last time"
     )
+    parser.add_argument("--to", dest="end_s", type=float, metavar="T1", help="... up to T1 (s); default the run's end")
     parser.add_argument("--heights", metavar="Z1,Z2,...", help="slice heights (m); default five from d to H - d")
     parser.add_argument("--slice-thickness", type=float, metavar="M", help="slice thickness (m); default one mean diameter")
     parser.add_argument("--bin-width", type=float, metavar="M", help="radial bin width (m), rounded to fill Ri..Ro; default a0")
@@ -93,7 +95,7 @@ def profile_request(run: RunFile, cell: RingRun, args: argparse.Namespace) -> Pr
     """Validate the options against the run; raises `ConfigError` for a start time outside it or bad heights and widths."""
     start = 0.5 * float(run.time_s[-1]) if args.start_s is None else args.start_s
     check_time_in_run("--from", run, start)
-    indices = np.flatnonzero(run.time_s >= min(start, float(run.time_s[-1])))
+    indices = window_indices(run, min(start, float(run.time_s[-1])), args.end_s)
     free = ~run.fixed
     mean_diameter = 2.0 * cell.config.particles.mean_radius_m
     geometry = cell.geometry

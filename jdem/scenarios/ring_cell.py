@@ -84,6 +84,10 @@ class FillingConfig:
     max_duration_s: float = param(2.0, low=0.0, low_open=True, doc="longest settling time (s)")
     rest_energy_over_mgd: float = param(1e-4, low=0.0, low_open=True, doc="at rest when KE per particle < this × m g d")
     steps_per_chunk: int = param(2000, low=1)
+    adhesive_over_elastic: float | None = param(
+        None, low=0.0,
+        doc="kc/k2 while filling; default [contact]'s. 0 fills without adhesion, so every kc/k2 shears one packing",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +101,16 @@ class RingRunConfig:
     contact: ContactConfig
     contact_list: ContactListConfig
     scenario: str = param("ring_cell", choices=("ring_cell",), doc="which scenario this file configures")
+
+    def check(self, prefix: str = "") -> None:
+        filling_contact(self).check(f"{prefix}.filling" if prefix else "filling")
+
+
+def filling_contact(config: RingRunConfig) -> ContactConfig:
+    """The contact law's config while filling: `[contact]` with `[filling] adhesive_over_elastic` if set."""
+    if config.filling.adhesive_over_elastic is None:
+        return config.contact
+    return dataclasses.replace(config.contact, adhesive_over_elastic=config.filling.adhesive_over_elastic)
 
 
 def expected_filling_height_m(config: RingRunConfig, volume_fraction: float = PAPER_SETTLED_VOLUME_FRACTION) -> float:
@@ -198,12 +212,12 @@ def _particles(config: RingRunConfig, cell: Cell, rotating: bool) -> Particles:
 
 
 def filling_key(config: RingRunConfig) -> str:
-    """A hash of everything the settled packing depends on."""
+    """A hash of everything the settled packing depends on (the fill's contact law, not the run's)."""
     relevant = {
         "ring": to_mapping(dataclasses.replace(config.ring, rotation_frequency_per_s=0.0)),
         "particles": to_mapping(config.particles),
-        "contact": to_mapping(config.contact),
-        "filling": to_mapping(dataclasses.replace(config.filling, file=None)),
+        "contact": to_mapping(filling_contact(config)),
+        "filling": to_mapping(dataclasses.replace(config.filling, file=None, adhesive_over_elastic=None)),
         "run": {k: v for k, v in to_mapping(config.run).items() if k in ("particle_count", "seed", "time_step_s", "precision", "skin_m")},
     }
     return hashlib.sha256(tomli_w.dumps(relevant).encode()).hexdigest()[:16]
@@ -221,7 +235,7 @@ def fill(config: RingRunConfig, cell: Cell, show_progress: bool = True) -> tuple
     top = float(np.max(cell.lattice_position_m[:, 2])) + float(np.max(cell.radius_m))
     system = _system(config, cell, rotating=False, top_m=top)
     particles = _particles(config, cell, rotating=False)
-    law = config.contact.law()
+    law = filling_contact(config).law()
     state = initialize(system, law, particles, cell.lattice_position_m, dtype=jnp.dtype(config.run.precision))
     free = ~cell.fixed
     mean_diameter = 2.0 * config.particles.mean_radius_m
