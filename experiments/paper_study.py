@@ -41,7 +41,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from jdem.analysis.band_state import PAPER_FIGURE_PRESSURE_CLASSES_PA, band_state_by_pressure
+from jdem.analysis.band_state import PAPER_FIGURE_PRESSURE_CLASSES_PA, SURFACE_MARGIN_KERNEL_WIDTHS, band_state_by_pressure
 from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.cli.options import parse_assignment, with_overrides
 from jdem.runs.fields_file import read_fields
@@ -62,7 +62,6 @@ from jdem.scenarios.ring_cell import geometry_of
 REPOSITORY = Path(__file__).resolve().parent.parent
 PAPER_COHESION_SCALE_PA = 150.0  # c_f above p_f (Sect. 3.3)
 PAPER_COHESION_AT_ZERO_ADHESION_PA = 12.0  # Fig. 5a: tau_max + 12 N/m^2
-SURFACE_MARGIN_WIDTHS = 2.0  # ν in the band from bins at least 2 w_z below the free surface (docs/averaging.md)
 
 
 def jdem(*arguments: str, log: Path | None = None) -> None:
@@ -144,7 +143,7 @@ def analyse(ratio: float, fields_path: Path, high_pressure_min_Pa: float) -> tup
     occupied = np.asarray(stored.arrays["volume_fraction"]) > 0.3
     quiet = occupied & (np.asarray(stored.arrays["strain_rate_per_s"]) < 0.1 * min_rate)
     result["static_volume_fraction"] = float(np.mean(np.asarray(stored.arrays["volume_fraction"])[quiet])) if quiet.any() else math.nan
-    margin_m = SURFACE_MARGIN_WIDTHS * stored.setup.kernel_height_scale_m
+    margin_m = SURFACE_MARGIN_KERNEL_WIDTHS * stored.setup.kernel_height_scale_m
     result["band_by_pressure"] = [state.as_dict() for state in band_state_by_pressure(
         fields, min_rate, margin_m, 2.0 * config.particles.mean_radius_m, config.particles.density_kg_per_m3)]
     try:
@@ -238,7 +237,7 @@ def markdown(results: list[dict]) -> str:
     classes = " / ".join(f"{low:g}–{high:g}" for low, high in PAPER_FIGURE_PRESSURE_CLASSES_PA)
     lines += [
         "",
-        f"The band by pressure, p = {classes} Pa (bins with γ̇ ≥ γ̇_c; ν from those {SURFACE_MARGIN_WIDTHS:g} w_z below the free surface):",
+        f"The band by pressure, p = {classes} Pa (bins with γ̇ ≥ γ̇_c; ν from those {SURFACE_MARGIN_KERNEL_WIDTHS:g} w_z below the free surface):",
         "",
         "| kc/k2 | ν band, below the surface | band bins (below the surface) | δ̄ per contact (µm) | f̄_n per contact (mN) | I (median) |",
         "|---|---|---|---|---|---|",

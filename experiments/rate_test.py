@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.analysis.band_state import band_state_by_pressure
+from jdem.analysis.band_state import SURFACE_MARGIN_KERNEL_WIDTHS, band_bins, band_state_by_pressure
 from jdem.analysis.locus import scaled_min_strain_rate_per_s
 from jdem.runs.fields_file import read_fields
 from jdem.runs.ring_run import ring_run
@@ -45,7 +45,6 @@ from jdem.scenarios.ring_cell import filling_report, geometry_of, make_cell
 REPOSITORY = Path(__file__).resolve().parent.parent
 JDEM = str(Path(sys.executable).parent / "jdem")
 LOCUS_PRESSURE_BINS_PA = ((20, 60), (60, 100), (100, 140), (140, 200))
-SURFACE_MARGIN_WIDTHS = 2.0  # the second locus leaves out bins within 2 w_z of the free surface (docs/averaging.md)
 
 
 def run_rate(config: Path, out_dir: Path, rate: float, turns: float, snapshot_turns: float, adhesion: float,
@@ -79,7 +78,7 @@ def analyse(run: Path, rate: float, turns: float, strain: float) -> dict:
     locus_text = subprocess.run([JDEM, "locus", str(fields), "--min-shear-strain", str(strain), "--out", str(locus_csv),
                                  "--plot", f"{stem}.locus.png", "--force"], check=True, capture_output=True, text=True).stdout
     below_surface_text = subprocess.run([JDEM, "locus", str(fields), "--min-shear-strain", str(strain), "--surface-margin",
-                                         str(SURFACE_MARGIN_WIDTHS), "--out", str(below_surface_csv), "--force"],
+                                         str(SURFACE_MARGIN_KERNEL_WIDTHS), "--out", str(below_surface_csv), "--force"],
                                         check=True, capture_output=True, text=True).stdout
     profile_text = subprocess.run([JDEM, "profile", str(run), "--from", str(start), "--out", f"{stem}.profile.csv", "--force"],
                                   check=True, capture_output=True, text=True).stdout
@@ -93,10 +92,10 @@ def analyse(run: Path, rate: float, turns: float, strain: float) -> dict:
     window = time_s >= start
     imbalance = (np.nanmean(moving[window]) + np.nanmean(resting[window])) / np.nanmean(moving[window])
     mean_radius = float(np.mean(radius[~fixed]))
-    band = (field["strain_rate_per_s"] * (duration - start) >= strain) & field["strain_rate_valid"] & field["occupied"]
-    margin_m = SURFACE_MARGIN_WIDTHS * stored_fields.setup.kernel_height_scale_m
+    fields_in_window, min_rate = ToroidalFields(**field), strain / (duration - start)
+    margin_m = SURFACE_MARGIN_KERNEL_WIDTHS * stored_fields.setup.kernel_height_scale_m
     by_pressure = [state.as_dict() for state in band_state_by_pressure(
-        ToroidalFields(**field), strain / (duration - start), margin_m, 2.0 * mean_radius, config.particles.density_kg_per_m3)]
+        fields_in_window, min_rate, margin_m, 2.0 * mean_radius, config.particles.density_kg_per_m3)]
     p, tau = locus_points(locus_csv)
     p_below, tau_below = locus_points(below_surface_csv)
     ratios = []
@@ -106,7 +105,7 @@ def analyse(run: Path, rate: float, turns: float, strain: float) -> dict:
         ratios.append({"pressure_Pa": [low, high], "points": int(chosen.sum()),
                        "tau_over_p": float(ratio.mean()) if chosen.any() else None,
                        "standard_error": float(ratio.std(ddof=1) / np.sqrt(chosen.sum())) if chosen.sum() > 1 else None})
-    return {"rotation_frequency_per_s": rate, "duration_s": duration, "window_from_s": start, "band_bins": int(band.sum()),
+    return {"rotation_frequency_per_s": rate, "duration_s": duration, "window_from_s": start, "band_bins": int(band_bins(fields_in_window, min_rate).sum()),
             "torque_imbalance": float(imbalance), "tau_over_p_through_origin": float(np.sum(p * tau) / np.sum(p * p)),
             "below_surface": {"points": int(p_below.size), "tau_over_p_through_origin": float(np.sum(p_below * tau_below) / np.sum(p_below**2)),
                               "locus_fit": below_surface_text.strip().splitlines()},

@@ -19,6 +19,7 @@ from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.analysis.locus import free_surface_height_m
 
 PAPER_FIGURE_PRESSURE_CLASSES_PA = ((10.0, 50.0), (50.0, 100.0), (100.0, 200.0), (200.0, 400.0))
+SURFACE_MARGIN_KERNEL_WIDTHS = 2.0  # bins 2 w_z below the surface: 98 % of a Gaussian kernel in the material (docs/averaging.md)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,12 @@ def inertial_number(fields: ToroidalFields, mean_diameter_m: float, particle_den
     return np.divide(rate, root, out=np.zeros_like(rate), where=root > 0.0)
 
 
+def band_bins(fields: ToroidalFields, min_strain_rate_per_s: float) -> np.ndarray:
+    """(Nr, Nz) bool: the occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s)."""
+    return (np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
+            & (np.asarray(fields.strain_rate_per_s) >= min_strain_rate_per_s))
+
+
 def band_state_by_pressure(
     fields: ToroidalFields,
     min_strain_rate_per_s: float,
@@ -69,8 +76,7 @@ def band_state_by_pressure(
 ) -> list[BandState]:
     """The band's state in each pressure class (one `BandState` per class, in order)."""
     pressure = np.asarray(fields.pressure_Pa)
-    band = (np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
-            & (np.asarray(fields.strain_rate_per_s) >= min_strain_rate_per_s))
+    band = band_bins(fields, min_strain_rate_per_s)
     surface_m = free_surface_height_m(fields)
     below_surface = np.asarray(fields.height_m)[None, :] <= surface_m[:, None] - surface_margin_m
     inertial = inertial_number(fields, mean_diameter_m, particle_density_kg_per_m3)
