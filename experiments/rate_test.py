@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.analysis.band_state import SURFACE_MARGIN_KERNEL_WIDTHS, band_bins, band_state_by_pressure
-from jdem.analysis.locus import scaled_min_strain_rate_per_s
+from jdem.analysis.band_state import SURFACE_MARGIN_KERNEL_WIDTHS, band_state_by_pressure
+from jdem.analysis.locus import scaled_min_strain_rate_per_s, sheared_bins
 from jdem.runs.fields_file import read_fields
 from jdem.runs.ring_run import ring_run
 from jdem.runs.run_file import open_run
@@ -105,7 +105,7 @@ def analyse(run: Path, rate: float, turns: float, strain: float) -> dict:
         ratios.append({"pressure_Pa": [low, high], "points": int(chosen.sum()),
                        "tau_over_p": float(ratio.mean()) if chosen.any() else None,
                        "standard_error": float(ratio.std(ddof=1) / np.sqrt(chosen.sum())) if chosen.sum() > 1 else None})
-    return {"rotation_frequency_per_s": rate, "duration_s": duration, "window_from_s": start, "band_bins": int(band_bins(fields_in_window, min_rate).sum()),
+    return {"rotation_frequency_per_s": rate, "duration_s": duration, "window_from_s": start, "band_bins": int(sheared_bins(fields_in_window, min_rate).sum()),
             "torque_imbalance": float(imbalance), "tau_over_p_through_origin": float(np.sum(p * tau) / np.sum(p * p)),
             "below_surface": {"points": int(p_below.size), "tau_over_p_through_origin": float(np.sum(p_below * tau_below) / np.sum(p_below**2)),
                               "locus_fit": below_surface_text.strip().splitlines()},

@@ -3,7 +3,7 @@
 The bins that shear (γ̇ ≥ γ̇_c with a valid strain rate, as on the locus) are grouped into
 pressure classes [low, high) (Pa). Per class: the bins' mean volume fraction ν, over all of them
 and over those at least `surface_margin_m` below the column's free surface (whose kernel stays
-in the material: docs/averaging.md), the median inertial number I = γ̇ d̄ / √(p/ρ_p), and the
+in the material: docs/averaging.md; the selections are `jdem.analysis.locus`'s), the median inertial number I = γ̇ d̄ / √(p/ρ_p), and the
 bins' mean overlap and mean normal force per contact (the paper's Fig. 3a quantities).
 Means are over bins, each bin weighted once. numpy, for reports.
 """
@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.analysis.locus import free_surface_height_m
+from jdem.analysis.locus import below_surface_bins, sheared_bins
 
 PAPER_FIGURE_PRESSURE_CLASSES_PA = ((10.0, 50.0), (50.0, 100.0), (100.0, 200.0), (200.0, 400.0))
 SURFACE_MARGIN_KERNEL_WIDTHS = 2.0  # bins 2 w_z below the surface: 98 % of a Gaussian kernel in the material (docs/averaging.md)
@@ -60,12 +60,6 @@ def inertial_number(fields: ToroidalFields, mean_diameter_m: float, particle_den
     return np.divide(rate, root, out=np.zeros_like(rate), where=root > 0.0)
 
 
-def band_bins(fields: ToroidalFields, min_strain_rate_per_s: float) -> np.ndarray:
-    """(Nr, Nz) bool: the occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s)."""
-    return (np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
-            & (np.asarray(fields.strain_rate_per_s) >= min_strain_rate_per_s))
-
-
 def band_state_by_pressure(
     fields: ToroidalFields,
     min_strain_rate_per_s: float,
@@ -76,9 +70,8 @@ def band_state_by_pressure(
 ) -> list[BandState]:
     """The band's state in each pressure class (one `BandState` per class, in order)."""
     pressure = np.asarray(fields.pressure_Pa)
-    band = band_bins(fields, min_strain_rate_per_s)
-    surface_m = free_surface_height_m(fields)
-    below_surface = np.asarray(fields.height_m)[None, :] <= surface_m[:, None] - surface_margin_m
+    band = sheared_bins(fields, min_strain_rate_per_s)
+    below_surface = below_surface_bins(fields, surface_margin_m)
     inertial = inertial_number(fields, mean_diameter_m, particle_density_kg_per_m3)
     fraction, overlap, force = (np.asarray(values) for values in
                                 (fields.volume_fraction, fields.mean_overlap_m, fields.mean_normal_force_N))

@@ -126,21 +126,33 @@ def free_surface_height_m(fields: ToroidalFields) -> np.ndarray:
     return surface
 
 
+def sheared_bins(fields: ToroidalFields, min_strain_rate_per_s: float) -> np.ndarray:
+    """(Nr, Nz) bool: the occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s)."""
+    valid = np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
+    return valid & (np.asarray(fields.strain_rate_per_s) >= min_strain_rate_per_s)
+
+
+def below_surface_bins(fields: ToroidalFields, surface_margin_m: float) -> np.ndarray:
+    """(Nr, Nz) bool: the bins whose centre lies at least `surface_margin_m` (m) below the column's free surface.
+
+    `free_surface_height_m`; an empty column (NaN surface) has none.
+    """
+    with np.errstate(invalid="ignore"):
+        return np.asarray(fields.height_m)[None, :] <= free_surface_height_m(fields)[:, None] - surface_margin_m
+
+
 def select_locus_points(fields: ToroidalFields, min_strain_rate_per_s: float, surface_margin_m: float | None = None) -> LocusPoints:
     """The occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s), in grid order.
 
     With `surface_margin_m`, only bins whose centre lies at least that far (m) below the column's free
-    surface (`free_surface_height_m`): near the surface the kernel averages material and air, which
+    surface (`below_surface_bins`): near the surface the kernel averages material and air, which
     scales p and |τ| alike but the cohesion only by the filled share (docs/averaging.md).
     """
     valid = np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
     rate = np.asarray(fields.strain_rate_per_s)
-    chosen = valid & (rate >= min_strain_rate_per_s)
+    chosen = sheared_bins(fields, min_strain_rate_per_s)
     radius, height = np.meshgrid(np.asarray(fields.radius_m), np.asarray(fields.height_m), indexing="ij")
-    below_surface = np.ones_like(chosen)
-    if surface_margin_m is not None:
-        with np.errstate(invalid="ignore"):  # an empty column's NaN surface keeps none of it
-            below_surface = height <= free_surface_height_m(fields)[:, None] - surface_margin_m
+    below_surface = np.ones_like(chosen) if surface_margin_m is None else below_surface_bins(fields, surface_margin_m)
     kept = chosen & below_surface
     return LocusPoints(
         pressure_Pa=np.asarray(fields.pressure_Pa)[kept],
