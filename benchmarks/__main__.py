@@ -3,6 +3,8 @@
     python -m benchmarks                       # settled bed, N = 2,000 / 8,000 / 32,000, float64 and float32, peers
     python -m benchmarks --counts 2000 --steps 10000 --repetitions 3 --json out.json
     python -m benchmarks --no-peers            # jdem alone
+    python -m benchmarks --contact-implementations native jax   # the native contact kernels and the JAX law, side by side
+    python -m benchmarks --jdem-cores 0 1      # jdem as it runs, and pinned to one core (taskset)
     python -m benchmarks --install-peers       # apt-get install the missing peers first
 
 Particle-steps per second are the median of the timed repetitions after a
@@ -22,12 +24,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import itertools
 import json
 import os
 import platform
 import subprocess
 import sys
 from pathlib import Path
+
+from jdem.simulate.pair_pass import CONTACT_IMPLEMENTATIONS
 
 from benchmarks.peers import WORK
 from benchmarks.same_work import TOLERANCE, flagged
@@ -48,15 +53,27 @@ def run_json(command: list[str], label: dict) -> dict:
     return {**json.loads(completed.stdout.strip().splitlines()[-1]), "load_average_1min": load_average()}
 
 
-def run_case(model: str, count: int, precision: str, steps: int, repetitions: int, export: Path | None) -> dict:
+def run_case(
+    model: str,
+    count: int,
+    precision: str,
+    implementation: str,
+    cores: int | None,
+    steps: int,
+    repetitions: int,
+    export: Path | None,
+) -> dict:
+    """One jdem case in its own process; `cores`: pinned to the first `cores` CPUs (`taskset`), None: not pinned."""
+    pinning = [] if cores is None else ["taskset", "-c", f"0-{cores - 1}"]
     command = [
-        sys.executable, "-m", "benchmarks.settled_bed",
-        "--model", model, "--count", str(count), "--precision", precision,
+        *pinning, sys.executable, "-m", "benchmarks.settled_bed",
+        "--model", model, "--count", str(count), "--precision", precision, "--contact-implementation", implementation,
         "--steps", str(steps), "--repetitions", str(repetitions),
     ]
     if export is not None:
         command += ["--export", str(export)]
-    return run_json(command, {"model": model, "count": count, "precision": precision})
+    label = {"model": model, "count": count, "precision": precision, "contact_implementation": implementation}
+    return {**run_json(command, label), "pinned_cores": cores}
 
 
 def run_peer(peer: str, option: str, parallel: int, bed: Path, steps: int, repetitions: int, count: int) -> dict:
@@ -95,9 +112,14 @@ def _pair(ours, theirs, digits: str) -> str:
     return f"{ours:{digits}}/{theirs:{digits}}{mark}"
 
 
+CASE_WIDTH = 26  # "bed/linear (jax, 1 core)" and the like
+
+
 def table_rows(result: dict, peers: list[dict]) -> list[str]:
-    case = f"bed/{result['model']}"
-    head = f"{case:<12}{result['count']:>7}{result['precision']:>10}"
+    notes = [] if result["contact_implementation"] == "native" else [result["contact_implementation"]]
+    notes += [] if result.get("pinned_cores") is None else [f"{result['pinned_cores']} core{'s' if result['pinned_cores'] > 1 else ''}"]
+    case = f"bed/{result['model']}" + (f" ({', '.join(notes)})" if notes else "")
+    head = f"{case:<{CASE_WIDTH}}{result['count']:>7}{result['precision']:>10}"
     if "error" in result:
         return [f"{head}  failed: {result['error']}"]
     jdem_rate = result["particle_steps_per_s"]
@@ -124,7 +146,7 @@ def table_rows(result: dict, peers: list[dict]) -> list[str]:
 
 def format_table(results: list[dict], peers: dict[tuple[str, int], list[dict]]) -> str:
     header = (
-        f"{'case':<12}{'N':>7}{'precision':>10}{'jdem p-s/s':>11}{'peer':>16}{'peer p-s/s':>11}{'ratio':>7}"
+        f"{'case':<{CASE_WIDTH}}{'N':>7}{'precision':>10}{'jdem p-s/s':>11}{'peer':>16}{'peer p-s/s':>11}{'ratio':>7}"
         f"{'coord. j/p':>15}{'p_wall Pa j/p':>14}{'peak MiB':>10}{'load j/p':>10}"
     )
     lines = [header, "-" * len(header)]
@@ -145,23 +167,35 @@ def main(argv: list[str] | None = None) -> int:
         "--peers", action=argparse.BooleanOptionalAction, default=True,
         help="run LIGGGHTS (linear) and Yade (luding) on the same beds (default: on)",
     )
+    parser.add_argument(
+        "--contact-implementations", nargs="+", default=["native"], choices=CONTACT_IMPLEMENTATIONS,
+        help="jdem's contact evaluation(s) to time (jdem.simulate.pair_pass): native (the fused kernels, default) and/or jax",
+    )
+    parser.add_argument(
+        "--jdem-cores", nargs="+", type=int, default=[0],
+        help="also time jdem pinned to this many cores with taskset (0: not pinned, the default), e.g. 0 1",
+    )
     parser.add_argument("--install-peers", action="store_true", help="apt-get install the peers that are missing")
     parser.add_argument(
         "--peer-parallel", nargs="+", type=int, default=[1, 2],
         help="MPI processes (LIGGGHTS) / OpenMP threads (Yade) per peer run (default: 1 2)",
     )
     args = parser.parse_args(argv)
+    if any(not 0 <= cores <= (os.cpu_count() or 1) for cores in args.jdem_cores):
+        parser.error(f"--jdem-cores {args.jdem_cores}: each value must be in [0, {os.cpu_count()}] (0: not pinned)")
     peer_of = available_peers(args.models, args.install_peers) if args.peers else {}
     results: list[dict] = []
     peers: dict[tuple[str, int], list[dict]] = {}
     start_load = os.getloadavg()
     for model in args.models:
         for count in args.counts:
-            for precision in args.precisions:
+            cases = itertools.product(args.precisions, args.contact_implementations, args.jdem_cores)
+            for precision, implementation, cores in cases:
                 key = (model, count)
-                # the peers run once per bed, from the first precision's export (float64 by default)
+                # the peers run once per bed, from the first case's export (float64, native by default)
                 bed = WORK / f"bed_{model}_{count}.npz" if model in peer_of and key not in peers else None
-                result = run_case(model, count, precision, args.steps, args.repetitions, bed)
+                pinned = cores or None
+                result = run_case(model, count, precision, implementation, pinned, args.steps, args.repetitions, bed)
                 results.append(result)
                 if bed is not None and "error" not in result:
                     peer, option = PEERS[model]

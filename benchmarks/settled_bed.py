@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw, linear_law, luding_law
+from jdem.simulate.pair_pass import CONTACT_IMPLEMENTATIONS, ContactImplementation
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import System, compiled_chunk, initialize, run_chunk, wall_forces
 from jdem.scenarios.packing import loose_lattice
@@ -131,6 +132,7 @@ class BedResult:
     model: str
     count: int
     precision: str
+    contact_implementation: str
     steps: int
     compile_s: float
     seconds: list[float]
@@ -164,7 +166,13 @@ def export_bed(path: Path, radius: np.ndarray, position: np.ndarray, side: float
 
 
 def run_case(
-    model: str, count: int, precision: str, steps: int, repetitions: int, export: Path | None = None
+    model: str,
+    count: int,
+    precision: str,
+    steps: int,
+    repetitions: int,
+    export: Path | None = None,
+    contact_implementation: ContactImplementation = "native",
 ) -> BedResult:
     dtype = jnp.float32 if precision == "float32" else jnp.float64
     radius, position, side = tiled_bed(count)
@@ -173,6 +181,7 @@ def run_case(
     particles = make_particles(radius, DENSITY_KG_PER_M3, dtype=dtype)
     system = bed_system(side, height, float(radius.max()), count)
     system, state, _ = settle(system, law, particles, position, max_steps=4_000)  # re-settle the tiles briefly
+    system = dataclasses.replace(system, contact_implementation=contact_implementation)  # settled with the default
     state = initialize(system, law, particles, state.motion.position_m, dtype=dtype)
     if export is not None:
         export_bed(export, radius, np.asarray(state.motion.position_m), side, height, model)
@@ -192,6 +201,7 @@ def run_case(
         model=model,
         count=count,
         precision=precision,
+        contact_implementation=contact_implementation,
         steps=steps,
         compile_s=compile_s,
         seconds=seconds,
@@ -214,8 +224,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=10_000)
     parser.add_argument("--repetitions", type=int, default=3)
     parser.add_argument("--export", type=Path, default=None, help="write the start bed here (.npz) for the peers")
+    parser.add_argument("--contact-implementation", choices=CONTACT_IMPLEMENTATIONS, default="native",
+                        help="how the timed steps evaluate pairs (jdem.simulate.pair_pass; the bed settles with the default)")
     args = parser.parse_args(argv)
-    result = run_case(args.model, args.count, args.precision, args.steps, args.repetitions, args.export)
+    result = run_case(
+        args.model, args.count, args.precision, args.steps, args.repetitions, args.export, args.contact_implementation
+    )
     print(json.dumps(dataclasses.asdict(result)))
     return 0
 

@@ -32,12 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jdem.contact.geometry import contact_torque, sphere_sphere_kinematics, sphere_wall_kinematics
-from jdem.contact.history import ContactHistory, ContactKinematics
+from jdem.contact.history import ContactHistory
 from jdem.contact.law import ContactLaw
 from jdem.simulate.contact_list import ContactList, ContactListSpec, build, clear_overflow, maybe_rebuild
 from jdem.errors import SimulationError
 from jdem.simulate.integrator import Motion, velocity_verlet_step
+from jdem.simulate.pair_pass import ContactImplementation, pair_pass, wall_pass
 from jdem.simulate.particles import Particles
 from jdem.pytree import pytree_dataclass, replace
 from jdem.simulate.space import Space
@@ -54,6 +54,9 @@ class System:
         gravity_m_per_s2: gravitational acceleration vector (m/s²).
         time_step_s: dt (s).
         contact_list: sizes of the contact list.
+        contact_implementation: how pair slots and wall contacts are evaluated, ``"native"`` (the fused
+            kernels where they apply, default) or ``"jax"`` (the JAX law only); same physics to round-off
+            (`jdem.simulate.pair_pass`).
     """
 
     space: Space
@@ -61,6 +64,7 @@ class System:
     gravity_m_per_s2: tuple[float, float, float]
     time_step_s: float
     contact_list: ContactListSpec
+    contact_implementation: ContactImplementation = "native"
 
 
 @pytree_dataclass
@@ -159,10 +163,6 @@ def axial_moment_Nm(position_m: Array, force_N: Array, torque_Nm: Array) -> Arra
     return position_m[:, 0] * force_N[:, 1] - position_m[:, 1] * force_N[:, 0] + torque_Nm[:, 2]
 
 
-def _mask_contact(kinematics: ContactKinematics, active: Array) -> ContactKinematics:
-    return replace(kinematics, overlap_m=jnp.where(active, kinematics.overlap_m, -1.0))
-
-
 def pair_forces(
     space: Space,
     law: ContactLaw,
@@ -170,37 +170,32 @@ def pair_forces(
     motion: Motion,
     contacts: ContactList,
     time_step_s: float,
+    implementation: ContactImplementation = "native",
 ) -> tuple[Array, Array, ContactList, ContactNetwork]:
-    """Forces and torques (N, 3) from all pairs, the updated list, and the network."""
-    count = particles.count
-    valid = contacts.valid
-    i = jnp.minimum(contacts.pairs[:, 0], count - 1)
-    j = jnp.minimum(contacts.pairs[:, 1], count - 1)
-    x, v, w = motion.position_m, motion.velocity_m_per_s, motion.angular_velocity_rad_per_s
-    image_j, turns = space.image(x[i], x[j])
-    radius_i, radius_j = particles.radius_m[i], particles.radius_m[j]
-    kinematics = sphere_sphere_kinematics(
-        x[i] - image_j, radius_i, radius_j, v[i], space.rotate(v[j], turns), w[i], space.rotate(w[j], turns)
+    """Forces and torques (N, 3) from all pairs, the updated list, and the network.
+
+    `implementation` chooses how the slots are evaluated (`jdem.simulate.pair_pass`)."""
+    forces = pair_pass(
+        space,
+        law,
+        particles.radius_m,
+        motion.position_m,
+        motion.velocity_m_per_s,
+        motion.angular_velocity_rad_per_s,
+        contacts.pairs,
+        contacts.history,
+        time_step_s,
+        implementation,
     )
-    kinematics = _mask_contact(kinematics, valid)
-    forces = law.evaluate(kinematics, contacts.history, time_step_s)
-    force_i = forces.force_on_i_N(kinematics.normal)
-    torque_i = contact_torque(radius_i, kinematics.overlap_m, kinematics.normal, force_i)
-    torque_j = contact_torque(radius_j, kinematics.overlap_m, kinematics.normal, force_i)
-    first, second = contacts.pairs[:, 0], contacts.pairs[:, 1]
-    force = jnp.zeros_like(x).at[first].add(force_i, mode="drop")
-    force = force.at[second].add(space.rotate(-force_i, -turns), mode="drop")
-    torque = jnp.zeros_like(x).at[first].add(torque_i, mode="drop")
-    torque = torque.at[second].add(space.rotate(torque_j, -turns), mode="drop")
     network = ContactNetwork(
         pairs=contacts.pairs,
-        overlap_m=kinematics.overlap_m,
+        overlap_m=forces.overlap_m,
         normal_force_N=forces.normal_force_N,
         tangential_force_N=forces.tangential_force_N,
         branch=forces.branch,
         max_overlap_m=forces.history.max_overlap_m,
     )
-    return force, torque, replace(contacts, history=forces.history), network
+    return forces.force_N, forces.torque_Nm, replace(contacts, history=forces.history), network
 
 
 @pytree_dataclass
@@ -232,8 +227,11 @@ def wall_forces(
     motion: Motion,
     wall_history: tuple[ContactHistory, ...],
     time_step_s: float,
+    implementation: ContactImplementation = "native",
 ) -> WallContactForces:
-    """The forces, torques and new histories of the walls' contacts with the free particles (see `WallContactForces`)."""
+    """The forces, torques and new histories of the walls' contacts with the free particles (see `WallContactForces`).
+
+    `implementation` chooses how the contacts are evaluated (`jdem.simulate.pair_pass.wall_pass`)."""
     force = jnp.zeros_like(motion.position_m)
     torque = jnp.zeros_like(motion.position_m)
     histories = []
@@ -243,18 +241,25 @@ def wall_forces(
     moving_torque = resting_torque = jnp.zeros((), motion.position_m.dtype)
     for wall, history in zip(walls, wall_history):
         distance, normal, surface_velocity = wall.contact(motion.position_m)
-        kinematics = sphere_wall_kinematics(
-            distance, normal, particles.radius_m, motion.velocity_m_per_s, motion.angular_velocity_rad_per_s, surface_velocity
+        contact = wall_pass(
+            law,
+            particles.radius_m,
+            motion.velocity_m_per_s,
+            motion.angular_velocity_rad_per_s,
+            distance,
+            normal,
+            surface_velocity,
+            ~particles.fixed,
+            history,
+            time_step_s,
+            implementation,
         )
-        kinematics = _mask_contact(kinematics, ~particles.fixed)
-        forces = law.evaluate(kinematics, history, time_step_s)
-        wall_force = forces.force_on_i_N(normal)
-        wall_torque = contact_torque(particles.radius_m, kinematics.overlap_m, normal, wall_force)
+        wall_force, wall_torque = contact.force_N, contact.torque_Nm
         force = force + wall_force
         torque = torque + wall_torque
-        histories.append(forces.history)
-        touching = touching + jnp.sum(kinematics.overlap_m > 0.0, dtype=jnp.int32)
-        largest_overlap = jnp.maximum(largest_overlap, jnp.max(kinematics.overlap_m))
+        histories.append(contact.history)
+        touching = touching + jnp.sum(contact.overlap_m > 0.0, dtype=jnp.int32)
+        largest_overlap = jnp.maximum(largest_overlap, jnp.max(contact.overlap_m))
         wall_totals.append(jnp.sum(wall_force, axis=0))
         moment = axial_moment_Nm(motion.position_m, wall_force, wall_torque)
         moving = jnp.any(surface_velocity != 0.0, axis=-1)
@@ -315,8 +320,10 @@ def _evaluate(
     time_step_s: float,
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...], ContactNetwork, _StepStatistics]:
     """Forces at the current positions; returns the motion with new accelerations."""
-    force, torque, contacts, network = pair_forces(system.space, law, particles, motion, contacts, time_step_s)
-    walls = wall_forces(system.walls, law, particles, motion, wall_history, time_step_s)
+    force, torque, contacts, network = pair_forces(
+        system.space, law, particles, motion, contacts, time_step_s, system.contact_implementation
+    )
+    walls = wall_forces(system.walls, law, particles, motion, wall_history, time_step_s, system.contact_implementation)
     wall_history = walls.history
     boundary = _layer_load(particles, motion, force, torque, walls.load)
     force, torque = force + walls.force_N, torque + walls.torque_Nm

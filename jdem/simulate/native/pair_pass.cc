@@ -1,0 +1,799 @@
+// One fused pass over the pair slots: gathers, nearest image, kinematics, contact law, torques and the
+// scatter of forces and torques onto the particles, for sphere-sphere contacts (JdemPairPass); and
+// the same law for every particle against one analytic wall (JdemWallPass, at the end).
+//
+// The XLA FFI CPU kernel behind jdem.simulate.pair_pass.pair_pass (see that module). Per slot it does
+// what the JAX reference there does (the space's image and rotations of j's vectors,
+// jdem.contact.geometry.sphere_sphere_kinematics, jdem.contact.law.ContactLaw.evaluate,
+// jdem.contact.geometry.contact_torque, then the scatter-adds onto i and j), operation for operation
+// in the same order. Built with -ffp-contract=fast, as XLA's own code is, it agrees with the
+// reference to round-off, not bitwise: the two compilers fuse different products into FMAs, and the
+// scatter sums each particle's contacts in another order. XLA would write each of the law's ~40
+// intermediates to memory and read it back, and gather and scatter in passes of their own; here a
+// tile of slots stays in registers and L1, and its law is evaluated in SIMD lanes.
+//
+// Operands (B = product of the leading batch axes, C slots and N particles per batch member):
+//   parameters (B, 9): k1, k2, phi_f, kc, gamma_n, kt, gamma_t, mu, dt (linear spring: k1 = k2 = kn)
+//   space (B, 8): box size x, y, z, periodic x, y, z (1 or 0), cos and sin of the sector angle
+//   pairs (B, C, 2) int32 (sentinel N in empty slots), active (B, C) bool,
+//   radius (B, N), position, velocity, angular_velocity (B, N, 3),
+//   max_overlap (B, C), tangential_spring (B, C, 3)
+// Results: force (B, N, 3), torque (B, N, 3) on the particles; per slot overlap (B, C),
+//   normal_force (B, C), tangential_force (B, C, 3), max_overlap (B, C), tangential_spring (B, C, 3),
+//   branch (B, C) int8.
+// Attributes: space_kind (0 free, 1 periodic box, 2 periodic sector), linear_spring (0: Luding's
+//   hysteretic spring, 1: linear), absolute_normal (0: the Coulomb limit refers to the repulsive part,
+//   1: to |f_n|).
+//
+// Threads: a member's slots are cut into blocks of kBlockSlots; block b belongs to participant
+// b mod P (P = min(kParticipants, blocks)), which adds its forces into its own accumulator; the
+// accumulators are summed in participant order at the end. Which thread runs a participant does not
+// matter, so results are the same bits on every call, whatever the number of threads.
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <memory>
+#include <thread>
+#include <utility>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kParameterCount = 9;
+constexpr int kSpaceParameterCount = 8;
+constexpr int64_t kBlockSlots = 4096;
+constexpr int64_t kTileSlots = 32;
+constexpr int64_t kParticipants = 4;
+
+enum Branch : int8_t { kNoContact = 0, kLoading = 1, kUnloading = 2, kLimit = 3, kAdhesive = 4 };
+enum SpaceKind : int64_t { kFreeSpace = 0, kPeriodicBox = 1, kPeriodicSector = 2 };
+
+template <typename T>
+struct Operands {
+  const T* parameters;
+  const T* space;
+  const int32_t* pairs;
+  const bool* active;
+  const T* radius;
+  const T* position;
+  const T* velocity;
+  const T* angular_velocity;
+  const T* max_overlap;
+  const T* spring;
+  T* force;
+  T* torque;
+  T* overlap;
+  T* normal_force;
+  T* tangential_force;
+  T* new_max_overlap;
+  T* new_spring;
+  int8_t* branch;
+  int64_t members;
+  int64_t slots_per_member;
+  int64_t particles_per_member;
+  int64_t space_kind;
+  bool linear_spring;
+  bool absolute_normal;
+};
+
+template <typename T>
+inline T dot(const T* a, const T* b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+template <typename T>
+inline void cross(const T* a, const T* b, T* out) {
+  out[0] = a[1] * b[2] - a[2] * b[1];
+  out[1] = a[2] * b[0] - a[0] * b[2];
+  out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+// jdem.safe_math.safe_norm
+template <typename T>
+inline T safe_norm(const T* v) {
+  const T squared = dot(v, v);
+  const bool is_zero = squared == T(0);
+  const T root = std::sqrt(is_zero ? T(1) : squared);
+  return is_zero ? T(0) : root;
+}
+
+// jdem.safe_math.safe_divide
+template <typename T>
+inline T safe_divide(T numerator, T denominator, T fallback) {
+  const bool is_zero = denominator == T(0);
+  const T quotient = numerator / (is_zero ? T(1) : denominator);
+  return is_zero ? fallback : quotient;
+}
+
+// Vectors (3) rotated about z by `turns` in {-1, 0, 1} sector angles (PeriodicSector.rotate): the
+// identity for turns = 0, as in every other space.
+template <typename T>
+inline void rotate(const T* v, int turns, T cosine, T sine, T* out) {
+  if (turns == 0) {
+    out[0] = v[0], out[1] = v[1], out[2] = v[2];
+    return;
+  }
+  const T s = T(turns) * sine;
+  out[0] = cosine * v[0] - s * v[1];
+  out[1] = s * v[0] + cosine * v[1];
+  out[2] = v[2];
+}
+
+// A tile of kTileSlots slots in structure-of-arrays form: the compute loop over it is straight-line
+// arithmetic with selects, which the compiler vectorises across slots (SIMD lanes).
+template <typename T>
+struct Tile {
+  // inputs, gathered and seen from i (j's nearest image and frame)
+  T separation[3][kTileSlots], velocity_i[3][kTileSlots], velocity_j[3][kTileSlots];
+  T angular_velocity_i[3][kTileSlots], angular_velocity_j[3][kTileSlots], spring[3][kTileSlots];
+  T radius_i[kTileSlots], radius_j[kTileSlots], active[kTileSlots], max_overlap[kTileSlots];
+  int64_t first[kTileSlots], second[kTileSlots];
+  int turns[kTileSlots];
+  // results
+  T force_on_i[3][kTileSlots], torque_on_i[3][kTileSlots], torque_on_j[3][kTileSlots];
+  T tangential_force[3][kTileSlots], new_spring[3][kTileSlots];
+  T overlap[kTileSlots], normal_force[kTileSlots], new_max_overlap[kTileSlots], branch[kTileSlots];
+};
+
+// The image of j nearest to i (the space's `image`), and the turns applied to j to get it.
+template <typename T>
+inline int nearest_image(const Operands<T>& o, const T* space, const T* xi, const T* xj, T* image) {
+  if (o.space_kind == kPeriodicBox) {
+    for (int k = 0; k < 3; ++k) {
+      const T size = space[k];
+      image[k] = xj[k] + space[3 + k] * size * std::nearbyint((xi[k] - xj[k]) / size);
+    }
+    return 0;
+  }
+  if (o.space_kind == kPeriodicSector) {
+    const T cosine = space[6], sine = space[7];
+    T candidates[3][3];
+    T distance2[3];
+    for (int c = 0; c < 3; ++c) {
+      rotate(xj, c - 1, cosine, sine, candidates[c]);
+      T sum = T(0);
+      for (int k = 0; k < 3; ++k) sum += (xi[k] - candidates[c][k]) * (xi[k] - candidates[c][k]);
+      distance2[c] = sum;
+    }
+    const bool minus_nearer = distance2[0] < std::min(distance2[1], distance2[2]);
+    const bool plus_nearer = distance2[2] < std::min(distance2[0], distance2[1]);
+    const int turns = minus_nearer ? -1 : (plus_nearer ? 1 : 0);
+    for (int k = 0; k < 3; ++k) image[k] = candidates[turns + 1][k];
+    return turns;
+  }
+  for (int k = 0; k < 3; ++k) image[k] = xj[k];
+  return 0;
+}
+
+template <typename T>
+void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t count, Tile<T>& t) {
+  const int64_t n = o.particles_per_member, base = member * n;
+  const T* space = o.space + member * kSpaceParameterCount;
+  const T cosine = space[6], sine = space[7];
+  for (int64_t l = 0; l < kTileSlots; ++l) {
+    const bool used = l < count;
+    const int64_t slot = used ? begin + l : begin;
+    const int64_t first = o.pairs[2 * slot], second = o.pairs[2 * slot + 1];
+    t.first[l] = used ? first : n;
+    t.second[l] = used ? second : n;
+    const int64_t i = base + std::min(first, n - 1), j = base + std::min(second, n - 1);
+    const T* xi = o.position + 3 * i;
+    T image[3];
+    const int turns = nearest_image(o, space, xi, o.position + 3 * j, image);
+    t.turns[l] = turns;
+    T vj[3], wj[3];
+    rotate(o.velocity + 3 * j, turns, cosine, sine, vj);
+    rotate(o.angular_velocity + 3 * j, turns, cosine, sine, wj);
+    for (int k = 0; k < 3; ++k) {
+      t.separation[k][l] = xi[k] - image[k];
+      t.velocity_i[k][l] = o.velocity[3 * i + k];
+      t.velocity_j[k][l] = vj[k];
+      t.angular_velocity_i[k][l] = o.angular_velocity[3 * i + k];
+      t.angular_velocity_j[k][l] = wj[k];
+      t.spring[k][l] = used ? o.spring[3 * slot + k] : T(0);
+    }
+    t.radius_i[l] = o.radius[i];
+    t.radius_j[l] = o.radius[j];
+    t.active[l] = used && o.active[slot] ? T(1) : T(0);
+    t.max_overlap[l] = used ? o.max_overlap[slot] : T(0);
+  }
+}
+
+// The slots' results, and their forces and torques added onto i and j (j's rotated back into j's
+// frame) in `force` and `torque`, (N, 3) accumulators of this member.
+template <typename T>
+void store_tile(const Tile<T>& t, const Operands<T>& o, const T* space, int64_t begin, int64_t count, T* force,
+                T* torque) {
+  const int64_t n = o.particles_per_member;
+  const T cosine = space[6], sine = space[7];
+  for (int64_t l = 0; l < count; ++l) {
+    const int64_t slot = begin + l;
+    T force_i[3], torque_i[3], torque_j[3];
+    for (int k = 0; k < 3; ++k) {
+      o.tangential_force[3 * slot + k] = t.tangential_force[k][l];
+      o.new_spring[3 * slot + k] = t.new_spring[k][l];
+      force_i[k] = t.force_on_i[k][l];
+      torque_i[k] = t.torque_on_i[k][l];
+      torque_j[k] = t.torque_on_j[k][l];
+    }
+    o.overlap[slot] = t.overlap[l];
+    o.normal_force[slot] = t.normal_force[l];
+    o.new_max_overlap[slot] = t.new_max_overlap[l];
+    o.branch[slot] = static_cast<int8_t>(t.branch[l]);
+    const int64_t i = t.first[l], j = t.second[l];
+    if (i < n) {  // scatter-add with mode="drop": the sentinel N of an empty slot adds nothing
+      for (int k = 0; k < 3; ++k) force[3 * i + k] += force_i[k], torque[3 * i + k] += torque_i[k];
+    }
+    if (j < n) {
+      const T minus_force[3] = {-force_i[0], -force_i[1], -force_i[2]};
+      T force_j[3], torque_j_frame[3];
+      rotate(minus_force, -t.turns[l], cosine, sine, force_j);
+      rotate(torque_j, -t.turns[l], cosine, sine, torque_j_frame);
+      for (int k = 0; k < 3; ++k) force[3 * j + k] += force_j[k], torque[3 * j + k] += torque_j_frame[k];
+    }
+  }
+}
+
+// What the contact law gives one contact (ContactLaw.evaluate): all zero where not in contact.
+template <typename T>
+struct LawResult {
+  T force_on_i[3], tangential_force[3], spring[3];
+  T normal_force, max_overlap, branch;
+};
+
+// ContactLaw.evaluate for one contact from its kinematics (jdem.contact.history.ContactKinematics:
+// overlap, unit normal n, effective diameter, normal and tangential relative velocity) and history.
+template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
+[[gnu::always_inline]] inline void contact_law(const T* p, T overlap, const T* n, T effective_diameter,
+                                               T normal_velocity, const T* tangential_velocity, T old_max_overlap,
+                                               const T* old_spring, LawResult<T>& r) {
+  const T k1 = p[0], k2 = p[1], phi_f = p[2], kc = p[3], gamma_n = p[4], kt = p[5], gamma_t = p[6],
+          mu = p[7], dt = p[8];
+  const bool in_contact = overlap > T(0);
+  // Normal spring (HystereticSpring.respond or LinearSpring.respond).
+  T force, k_star, max_overlap, branch;
+  if constexpr (kLinearSpring) {
+    k_star = k1;
+    force = k1 * overlap;
+    max_overlap = overlap > old_max_overlap ? overlap : old_max_overlap;
+    branch = T(kLimit);
+  } else {
+    const T delta_f = phi_f * effective_diameter;
+    const T delta_star = safe_divide(k2 * delta_f, k2 - k1, std::numeric_limits<T>::infinity());
+    const bool is_new_maximum = overlap > old_max_overlap;
+    max_overlap = is_new_maximum ? (overlap < delta_star ? overlap : delta_star) : old_max_overlap;
+    const bool on_limit = max_overlap >= delta_star;
+    k_star = on_limit ? k2 : k1 + (k2 - k1) * (k2 - k1) * max_overlap / (k2 * delta_f);
+    const T force_free_overlap = (k_star - k1) / k_star * max_overlap;
+    force = k_star * (overlap - force_free_overlap);
+    branch = on_limit ? T(kLimit) : (is_new_maximum ? T(kLoading) : T(kUnloading));
+  }
+  // Adhesive floor (LinearAdhesion.clamp).
+  const T floor = -kc * overlap;
+  const bool on_floor = force < floor;
+  max_overlap = on_floor ? safe_divide((k_star + kc) * overlap, k_star - k1, max_overlap) : max_overlap;
+  force = on_floor ? floor : force;
+  branch = on_floor ? T(kAdhesive) : branch;
+  // Dashpot, then the normal force the Coulomb limit refers to.
+  const T normal_force = force + -gamma_n * normal_velocity;
+  const T repulsive_part = normal_force - -kc * overlap;
+  const T friction_normal_force =
+      kAbsoluteNormal ? std::fabs(normal_force) : (repulsive_part > T(0) ? repulsive_part : T(0));
+
+  // Tangential spring (TangentialSpring.respond): project the old spring onto the tangent plane
+  // keeping its length, advance it, and cap the force at the Coulomb limit.
+  const T along_normal = dot(old_spring, n);
+  T projected[3];
+  #pragma GCC unroll 3
+  for (int k = 0; k < 3; ++k) projected[k] = old_spring[k] - along_normal * n[k];
+  const T rescale = safe_divide(safe_norm(old_spring), safe_norm(projected), T(0));
+  T spring[3], trial[3];
+  #pragma GCC unroll 3
+  for (int k = 0; k < 3; ++k) {
+    spring[k] = projected[k] * rescale + tangential_velocity[k] * dt;
+    trial[k] = -kt * spring[k] - gamma_t * tangential_velocity[k];
+  }
+  const T coulomb_limit = mu * friction_normal_force;
+  const T trial_magnitude = safe_norm(trial);
+  const bool sliding = trial_magnitude > coulomb_limit;
+  const T unit_scale = safe_divide(T(1), trial_magnitude, T(0));
+  const T inverse_kt = safe_divide(T(1), kt, T(0));
+
+  // Results, zero where not in contact.
+  r.normal_force = in_contact ? normal_force : T(0);
+  #pragma GCC unroll 3
+  for (int k = 0; k < 3; ++k) {
+    const T sliding_force = coulomb_limit * (trial[k] * unit_scale);
+    const T tangential_force = in_contact ? (sliding ? sliding_force : trial[k]) : T(0);
+    const T sliding_spring = -(sliding_force + gamma_t * tangential_velocity[k]) * inverse_kt;
+    r.tangential_force[k] = tangential_force;
+    r.spring[k] = in_contact ? (sliding ? sliding_spring : spring[k]) : T(0);
+    r.force_on_i[k] = r.normal_force * n[k] + tangential_force;
+  }
+  r.max_overlap = in_contact ? max_overlap : T(0);
+  r.branch = in_contact ? branch : T(kNoContact);
+}
+
+template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
+void compute_tile(const T* p, Tile<T>& t) {
+  for (int64_t l = 0; l < kTileSlots; ++l) {
+    const T a_i = t.radius_i[l], a_j = t.radius_j[l];
+    // Kinematics (sphere_sphere_kinematics): the unit normal from j to i, the overlap, the relative
+    // velocity at the contact point split into normal and tangential parts.
+    const T s[3] = {t.separation[0][l], t.separation[1][l], t.separation[2][l]};
+    const T distance = safe_norm(s);
+    const T inverse_distance = safe_divide(T(1), distance, T(0));
+    const T n[3] = {s[0] * inverse_distance, s[1] * inverse_distance, s[2] * inverse_distance};
+    const T touching_overlap = a_i + a_j - distance;
+    const T effective_diameter = T(2) * a_i * a_j / (a_i + a_j);
+    const T lever_i = a_i - T(0.5) * touching_overlap, lever_j = a_j - T(0.5) * touching_overlap;
+    const T wi[3] = {t.angular_velocity_i[0][l], t.angular_velocity_i[1][l], t.angular_velocity_i[2][l]};
+    const T wj[3] = {t.angular_velocity_j[0][l], t.angular_velocity_j[1][l], t.angular_velocity_j[2][l]};
+    T spin_i[3], spin_j[3];
+    cross(wi, n, spin_i);
+    cross(wj, n, spin_j);
+    T relative[3];
+    #pragma GCC unroll 3
+    for (int k = 0; k < 3; ++k) {
+      relative[k] = t.velocity_i[k][l] - t.velocity_j[k][l] - lever_i * spin_i[k] - lever_j * spin_j[k];
+    }
+    const T normal_velocity = dot(relative, n);
+    T tangential_velocity[3];
+    #pragma GCC unroll 3
+    for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
+    // engine._mask_contact: an empty slot has no overlap.
+    const T overlap = t.active[l] != T(0) ? touching_overlap : T(-1);
+    const T old_spring[3] = {t.spring[0][l], t.spring[1][l], t.spring[2][l]};
+    LawResult<T> r;
+    contact_law<T, kLinearSpring, kAbsoluteNormal>(p, overlap, n, effective_diameter, normal_velocity,
+                                                   tangential_velocity, t.max_overlap[l], old_spring, r);
+    // The torques (contact_torque).
+    T moment[3];
+    cross(n, r.force_on_i, moment);
+    const T arm_i = -(a_i - T(0.5) * overlap), arm_j = -(a_j - T(0.5) * overlap);
+    #pragma GCC unroll 3
+    for (int k = 0; k < 3; ++k) {
+      t.tangential_force[k][l] = r.tangential_force[k];
+      t.new_spring[k][l] = r.spring[k];
+      t.force_on_i[k][l] = r.force_on_i[k];
+      t.torque_on_i[k][l] = arm_i * moment[k];
+      t.torque_on_j[k][l] = arm_j * moment[k];
+    }
+    t.overlap[l] = overlap;
+    t.normal_force[l] = r.normal_force;
+    t.new_max_overlap[l] = r.max_overlap;
+    t.branch[l] = r.branch;
+  }
+}
+
+// The blocks of one participant of one member: blocks p, p + P, p + 2P, ... of the member's slots.
+template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
+void run_participant_as(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
+                        T* torque) {
+  const int64_t per_member = o.slots_per_member;
+  const int64_t blocks = (per_member + kBlockSlots - 1) / kBlockSlots;
+  const T* parameters = o.parameters + member * kParameterCount;
+  const T* space = o.space + member * kSpaceParameterCount;
+  Tile<T> tile;
+  for (int64_t block = participant; block < blocks; block += participants) {
+    const int64_t begin = member * per_member + block * kBlockSlots;
+    const int64_t end = std::min((member + 1) * per_member, begin + kBlockSlots);
+    for (int64_t first = begin; first < end; first += kTileSlots) {
+      const int64_t count = std::min(kTileSlots, end - first);
+      load_tile(o, member, first, count, tile);
+      compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
+      store_tile(tile, o, space, first, count, force, torque);
+    }
+  }
+}
+
+template <typename T>
+void run_participant(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
+                     T* torque) {
+  if (o.linear_spring) {
+    o.absolute_normal ? run_participant_as<T, true, true>(o, member, participant, participants, force, torque)
+                      : run_participant_as<T, true, false>(o, member, participant, participants, force, torque);
+  } else {
+    o.absolute_normal ? run_participant_as<T, false, true>(o, member, participant, participants, force, torque)
+                      : run_participant_as<T, false, false>(o, member, participant, participants, force, torque);
+  }
+}
+
+// Runs run_item(0 .. items - 1) on the calling thread and on tasks of the pool. Items are claimed
+// from a shared counter; the caller waits only for tasks that claimed one, so a task the pool starts
+// late (or never) cannot block it, and a late task touches nothing but the shared queue.
+struct WorkQueue {
+  std::atomic<int64_t> next{0};
+  std::atomic<int64_t> busy{0};
+};
+
+template <typename RunItem>
+void run_items(ffi::ThreadPool& pool, int64_t items, const RunItem& run_item) {
+  if (items == 1) {
+    run_item(0);
+    return;
+  }
+  auto queue = std::make_shared<WorkQueue>();
+  auto work = [queue, items, &run_item]() {
+    for (;;) {
+      queue->busy.fetch_add(1);
+      const int64_t item = queue->next.fetch_add(1);
+      if (item >= items) {
+        queue->busy.fetch_sub(1);
+        return;
+      }
+      run_item(item);
+      queue->busy.fetch_sub(1);
+    }
+  };
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), items) - 1;
+  for (int64_t h = 0; h < helpers; ++h) {
+    // `work` refers to the caller's run_item: a task only calls it after claiming an item, and the
+    // caller does not return before every claimed item is done.
+    pool.Schedule([queue, items, work]() {
+      if (queue->next.load() < items) work();
+    });
+  }
+  work();
+  while (queue->busy.load() != 0) std::this_thread::yield();
+}
+
+// Work items (member, participant); participant p > 0 accumulates into its own zeroed buffer.
+template <typename T>
+void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
+  const int64_t n3 = 3 * o.particles_per_member;
+  const int64_t blocks = (o.slots_per_member + kBlockSlots - 1) / kBlockSlots;
+  const int64_t participants = std::max<int64_t>(1, std::min(kParticipants, blocks));
+  std::fill(o.force, o.force + o.members * n3, T(0));
+  std::fill(o.torque, o.torque + o.members * n3, T(0));
+  // accumulators of participants 1 .. P-1 of every member: (members, P - 1, 2, N, 3)
+  std::vector<T> partial(static_cast<size_t>(o.members * (participants - 1) * 2 * n3), T(0));
+  auto accumulators = [&o, &partial, participants, n3](int64_t member, int64_t participant) {
+    if (participant == 0) return std::make_pair(o.force + member * n3, o.torque + member * n3);
+    T* base = partial.data() + ((member * (participants - 1) + participant - 1) * 2) * n3;
+    return std::make_pair(base, base + n3);
+  };
+  run_items(pool, o.members * participants, [&o, participants, &accumulators](int64_t item) {
+    const int64_t member = item / participants, participant = item % participants;
+    auto [force, torque] = accumulators(member, participant);
+    run_participant(o, member, participant, participants, force, torque);
+  });
+  for (int64_t member = 0; member < o.members; ++member) {
+    for (int64_t participant = 1; participant < participants; ++participant) {
+      auto [force, torque] = accumulators(member, participant);
+      T* total_force = o.force + member * n3;
+      T* total_torque = o.torque + member * n3;
+      for (int64_t k = 0; k < n3; ++k) total_force[k] += force[k], total_torque[k] += torque[k];
+    }
+  }
+}
+
+template <typename T>
+ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
+               ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
+               ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring,
+               ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+               ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> normal_force,
+               ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
+               ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch, int64_t space_kind,
+               int64_t linear_spring, int64_t absolute_normal) {
+  const int64_t members = parameters.element_count() / kParameterCount;
+  const int64_t slots = active.element_count(), particles = radius.element_count();
+  const bool consistent = parameters.element_count() == members * kParameterCount && members > 0 &&
+                          space.element_count() == members * kSpaceParameterCount && slots % members == 0 &&
+                          particles % members == 0 && particles > 0 && pairs.element_count() == 2 * slots &&
+                          position.element_count() == 3 * particles && spring.element_count() == 3 * slots &&
+                          pairs.element_type() == ffi::DataType::S32 && active.element_type() == ffi::DataType::PRED &&
+                          branch->element_type() == ffi::DataType::S8 && space_kind >= 0 && space_kind <= 2;
+  if (!consistent) return ffi::Error::InvalidArgument("jdem pair pass: inconsistent operand shapes or types");
+  Operands<T> o{parameters.typed_data<T>(),
+                space.typed_data<T>(),
+                pairs.typed_data<int32_t>(),
+                active.typed_data<bool>(),
+                radius.typed_data<T>(),
+                position.typed_data<T>(),
+                velocity.typed_data<T>(),
+                angular_velocity.typed_data<T>(),
+                max_overlap.typed_data<T>(),
+                spring.typed_data<T>(),
+                force->typed_data<T>(),
+                torque->typed_data<T>(),
+                overlap->typed_data<T>(),
+                normal_force->typed_data<T>(),
+                tangential_force->typed_data<T>(),
+                new_max_overlap->typed_data<T>(),
+                new_spring->typed_data<T>(),
+                branch->typed_data<int8_t>(),
+                members,
+                slots / members,
+                particles / members,
+                space_kind,
+                linear_spring != 0,
+                absolute_normal != 0};
+  evaluate_all(pool, o);
+  return ffi::Error::Success();
+}
+
+ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
+                    ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
+                    ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring,
+                    ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+                    ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> normal_force,
+                    ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
+                    ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch, int64_t space_kind,
+                    int64_t linear_spring, int64_t absolute_normal) {
+  switch (parameters.element_type()) {
+    case ffi::DataType::F64:
+      return run<double>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
+                         max_overlap, spring, force, torque, overlap, normal_force, tangential_force,
+                         new_max_overlap, new_spring, branch, space_kind, linear_spring, absolute_normal);
+    case ffi::DataType::F32:
+      return run<float>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
+                        max_overlap, spring, force, torque, overlap, normal_force, tangential_force,
+                        new_max_overlap, new_spring, branch, space_kind, linear_spring, absolute_normal);
+    default:
+      return ffi::Error::InvalidArgument("jdem pair pass: float32 or float64 operands only");
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Sphere-wall contacts: the same law for every particle against one wall, from the wall's distance,
+// normal and surface velocity at the particle (Wall.contact, evaluated in JAX). What
+// jdem.simulate.pair_pass.reference_wall_pass does: sphere_wall_kinematics, the mask of fixed
+// particles, ContactLaw.evaluate and contact_torque.
+//
+// Operands (B members of N particles): parameters (B, 9) as above, active (B, N) bool, radius
+//   (B, N), velocity, angular_velocity (B, N, 3), distance (B, N), normal, surface_velocity (B, N, 3),
+//   max_overlap (B, N), tangential_spring (B, N, 3).
+// Results: force, torque (B, N, 3) on the particles, overlap (B, N) (-1 where inactive),
+//   max_overlap (B, N), tangential_spring (B, N, 3).
+// Threads: blocks of kBlockSlots particles; each particle's results are its own, so the bits do not
+// depend on the threads.
+
+template <typename T>
+struct WallOperands {
+  const T* parameters;
+  const bool* active;
+  const T* radius;
+  const T* velocity;
+  const T* angular_velocity;
+  const T* distance;
+  const T* normal;
+  const T* surface_velocity;
+  const T* max_overlap;
+  const T* spring;
+  T* force;
+  T* torque;
+  T* overlap;
+  T* new_max_overlap;
+  T* new_spring;
+  int64_t members;
+  int64_t particles_per_member;
+  bool linear_spring;
+  bool absolute_normal;
+};
+
+template <typename T>
+struct WallTile {
+  T velocity[3][kTileSlots], angular_velocity[3][kTileSlots], normal[3][kTileSlots];
+  T surface_velocity[3][kTileSlots], spring[3][kTileSlots];
+  T radius[kTileSlots], distance[kTileSlots], active[kTileSlots], max_overlap[kTileSlots];
+  T force[3][kTileSlots], torque[3][kTileSlots], new_spring[3][kTileSlots];
+  T overlap[kTileSlots], new_max_overlap[kTileSlots];
+};
+
+template <typename T>
+void load_wall_tile(const WallOperands<T>& o, int64_t begin, int64_t count, WallTile<T>& t) {
+  for (int64_t l = 0; l < kTileSlots; ++l) {
+    const bool used = l < count;
+    const int64_t i = used ? begin + l : begin;
+    for (int k = 0; k < 3; ++k) {
+      t.velocity[k][l] = o.velocity[3 * i + k];
+      t.angular_velocity[k][l] = o.angular_velocity[3 * i + k];
+      t.normal[k][l] = o.normal[3 * i + k];
+      t.surface_velocity[k][l] = o.surface_velocity[3 * i + k];
+      t.spring[k][l] = o.spring[3 * i + k];
+    }
+    t.radius[l] = o.radius[i];
+    t.distance[l] = o.distance[i];
+    t.active[l] = used && o.active[i] ? T(1) : T(0);
+    t.max_overlap[l] = o.max_overlap[i];
+  }
+}
+
+template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
+void compute_wall_tile(const T* p, WallTile<T>& t) {
+  for (int64_t l = 0; l < kTileSlots; ++l) {
+    // Kinematics (sphere_wall_kinematics): the wall's normal, the overlap a - d, the relative
+    // velocity at the contact point (lever a - overlap/2) split into normal and tangential parts.
+    const T a = t.radius[l];
+    const T n[3] = {t.normal[0][l], t.normal[1][l], t.normal[2][l]};
+    const T touching_overlap = a - t.distance[l];
+    const T lever = a - T(0.5) * touching_overlap;
+    const T w[3] = {t.angular_velocity[0][l], t.angular_velocity[1][l], t.angular_velocity[2][l]};
+    T spin[3];
+    cross(w, n, spin);
+    T relative[3];
+    #pragma GCC unroll 3
+    for (int k = 0; k < 3; ++k) relative[k] = t.velocity[k][l] - lever * spin[k] - t.surface_velocity[k][l];
+    const T normal_velocity = dot(relative, n);
+    T tangential_velocity[3];
+    #pragma GCC unroll 3
+    for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
+    // engine._mask_contact: a fixed particle has no wall contact.
+    const T overlap = t.active[l] != T(0) ? touching_overlap : T(-1);
+    const T old_spring[3] = {t.spring[0][l], t.spring[1][l], t.spring[2][l]};
+    LawResult<T> r;
+    contact_law<T, kLinearSpring, kAbsoluteNormal>(p, overlap, n, T(2) * a, normal_velocity, tangential_velocity,
+                                                   t.max_overlap[l], old_spring, r);
+    T moment[3];
+    cross(n, r.force_on_i, moment);
+    const T arm = -(a - T(0.5) * overlap);
+    #pragma GCC unroll 3
+    for (int k = 0; k < 3; ++k) {
+      t.force[k][l] = r.force_on_i[k];
+      t.torque[k][l] = arm * moment[k];
+      t.new_spring[k][l] = r.spring[k];
+    }
+    t.overlap[l] = overlap;
+    t.new_max_overlap[l] = r.max_overlap;
+  }
+}
+
+template <typename T>
+void store_wall_tile(const WallTile<T>& t, const WallOperands<T>& o, int64_t begin, int64_t count) {
+  for (int64_t l = 0; l < count; ++l) {
+    const int64_t i = begin + l;
+    for (int k = 0; k < 3; ++k) {
+      o.force[3 * i + k] = t.force[k][l];
+      o.torque[3 * i + k] = t.torque[k][l];
+      o.new_spring[3 * i + k] = t.new_spring[k][l];
+    }
+    o.overlap[i] = t.overlap[l];
+    o.new_max_overlap[i] = t.new_max_overlap[l];
+  }
+}
+
+// Particles [begin, end) of one member.
+template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
+void run_wall_block_as(const WallOperands<T>& o, const T* parameters, int64_t begin, int64_t end) {
+  WallTile<T> tile;
+  for (int64_t first = begin; first < end; first += kTileSlots) {
+    const int64_t count = std::min(kTileSlots, end - first);
+    load_wall_tile(o, first, count, tile);
+    compute_wall_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
+    store_wall_tile(tile, o, first, count);
+  }
+}
+
+template <typename T>
+void run_wall_block(const WallOperands<T>& o, const T* parameters, int64_t begin, int64_t end) {
+  if (o.linear_spring) {
+    o.absolute_normal ? run_wall_block_as<T, true, true>(o, parameters, begin, end)
+                      : run_wall_block_as<T, true, false>(o, parameters, begin, end);
+  } else {
+    o.absolute_normal ? run_wall_block_as<T, false, true>(o, parameters, begin, end)
+                      : run_wall_block_as<T, false, false>(o, parameters, begin, end);
+  }
+}
+
+template <typename T>
+ffi::Error run_wall(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer active, ffi::AnyBuffer radius,
+                    ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::AnyBuffer distance,
+                    ffi::AnyBuffer normal, ffi::AnyBuffer surface_velocity, ffi::AnyBuffer max_overlap,
+                    ffi::AnyBuffer spring, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+                    ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> new_max_overlap,
+                    ffi::Result<ffi::AnyBuffer> new_spring, int64_t linear_spring, int64_t absolute_normal) {
+  const int64_t members = parameters.element_count() / kParameterCount;
+  const int64_t particles = radius.element_count();
+  const bool consistent = parameters.element_count() == members * kParameterCount && members > 0 &&
+                          particles % members == 0 && particles > 0 && active.element_count() == particles &&
+                          distance.element_count() == particles && max_overlap.element_count() == particles &&
+                          velocity.element_count() == 3 * particles && normal.element_count() == 3 * particles &&
+                          surface_velocity.element_count() == 3 * particles &&
+                          spring.element_count() == 3 * particles && active.element_type() == ffi::DataType::PRED;
+  if (!consistent) return ffi::Error::InvalidArgument("jdem wall pass: inconsistent operand shapes or types");
+  const WallOperands<T> o{parameters.typed_data<T>(),
+                          active.typed_data<bool>(),
+                          radius.typed_data<T>(),
+                          velocity.typed_data<T>(),
+                          angular_velocity.typed_data<T>(),
+                          distance.typed_data<T>(),
+                          normal.typed_data<T>(),
+                          surface_velocity.typed_data<T>(),
+                          max_overlap.typed_data<T>(),
+                          spring.typed_data<T>(),
+                          force->typed_data<T>(),
+                          torque->typed_data<T>(),
+                          overlap->typed_data<T>(),
+                          new_max_overlap->typed_data<T>(),
+                          new_spring->typed_data<T>(),
+                          members,
+                          particles / members,
+                          linear_spring != 0,
+                          absolute_normal != 0};
+  const int64_t per_member = o.particles_per_member;
+  const int64_t blocks = (per_member + kBlockSlots - 1) / kBlockSlots;
+  run_items(pool, members * blocks, [&o, per_member, blocks](int64_t item) {
+    const int64_t member = item / blocks, block = item % blocks;
+    const int64_t begin = member * per_member + block * kBlockSlots;
+    const int64_t end = std::min((member + 1) * per_member, begin + kBlockSlots);
+    run_wall_block(o, o.parameters + member * kParameterCount, begin, end);
+  });
+  return ffi::Error::Success();
+}
+
+ffi::Error dispatch_wall(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer active, ffi::AnyBuffer radius,
+                         ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::AnyBuffer distance,
+                         ffi::AnyBuffer normal, ffi::AnyBuffer surface_velocity, ffi::AnyBuffer max_overlap,
+                         ffi::AnyBuffer spring, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+                         ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> new_max_overlap,
+                         ffi::Result<ffi::AnyBuffer> new_spring, int64_t linear_spring, int64_t absolute_normal) {
+  switch (parameters.element_type()) {
+    case ffi::DataType::F64:
+      return run_wall<double>(pool, parameters, active, radius, velocity, angular_velocity, distance, normal,
+                              surface_velocity, max_overlap, spring, force, torque, overlap, new_max_overlap,
+                              new_spring, linear_spring, absolute_normal);
+    case ffi::DataType::F32:
+      return run_wall<float>(pool, parameters, active, radius, velocity, angular_velocity, distance, normal,
+                             surface_velocity, max_overlap, spring, force, torque, overlap, new_max_overlap,
+                             new_spring, linear_spring, absolute_normal);
+    default:
+      return ffi::Error::InvalidArgument("jdem wall pass: float32 or float64 operands only");
+  }
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::AnyBuffer>()  // parameters
+                                  .Arg<ffi::AnyBuffer>()  // space
+                                  .Arg<ffi::AnyBuffer>()  // pairs
+                                  .Arg<ffi::AnyBuffer>()  // active
+                                  .Arg<ffi::AnyBuffer>()  // radius
+                                  .Arg<ffi::AnyBuffer>()  // position
+                                  .Arg<ffi::AnyBuffer>()  // velocity
+                                  .Arg<ffi::AnyBuffer>()  // angular_velocity
+                                  .Arg<ffi::AnyBuffer>()  // max_overlap
+                                  .Arg<ffi::AnyBuffer>()  // tangential_spring
+                                  .Ret<ffi::AnyBuffer>()  // force
+                                  .Ret<ffi::AnyBuffer>()  // torque
+                                  .Ret<ffi::AnyBuffer>()  // overlap
+                                  .Ret<ffi::AnyBuffer>()  // normal_force
+                                  .Ret<ffi::AnyBuffer>()  // tangential_force
+                                  .Ret<ffi::AnyBuffer>()  // max_overlap
+                                  .Ret<ffi::AnyBuffer>()  // tangential_spring
+                                  .Ret<ffi::AnyBuffer>()  // branch
+                                  .Attr<int64_t>("space_kind")
+                                  .Attr<int64_t>("linear_spring")
+                                  .Attr<int64_t>("absolute_normal"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallPass, dispatch_wall,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::AnyBuffer>()  // parameters
+                                  .Arg<ffi::AnyBuffer>()  // active
+                                  .Arg<ffi::AnyBuffer>()  // radius
+                                  .Arg<ffi::AnyBuffer>()  // velocity
+                                  .Arg<ffi::AnyBuffer>()  // angular_velocity
+                                  .Arg<ffi::AnyBuffer>()  // distance
+                                  .Arg<ffi::AnyBuffer>()  // normal
+                                  .Arg<ffi::AnyBuffer>()  // surface_velocity
+                                  .Arg<ffi::AnyBuffer>()  // max_overlap
+                                  .Arg<ffi::AnyBuffer>()  // tangential_spring
+                                  .Ret<ffi::AnyBuffer>()  // force
+                                  .Ret<ffi::AnyBuffer>()  // torque
+                                  .Ret<ffi::AnyBuffer>()  // overlap
+                                  .Ret<ffi::AnyBuffer>()  // max_overlap
+                                  .Ret<ffi::AnyBuffer>()  // tangential_spring
+                                  .Attr<int64_t>("linear_spring")
+                                  .Attr<int64_t>("absolute_normal"));

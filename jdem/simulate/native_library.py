@@ -1,0 +1,123 @@
+"""The native contact kernels' shared library: built on first use, cached, loaded and registered with XLA.
+
+`jdem/simulate/native/pair_pass.cc` (the fused pair pass and the wall pass of `jdem.simulate.pair_pass`) is compiled with
+the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers that jaxlib ships
+(`jax.ffi.include_dir()`), into `$XDG_CACHE_HOME/jdem/native/<key>/libjdem_pair_pass.so` (default
+`~/.cache/jdem/native`). The key hashes the source, the compiler's version, the flags and the CPU's
+feature flags (the build uses `-march=native`), so a changed kernel, compiler or machine builds
+anew; a file lock lets parallel processes (pytest workers, a sweep beside a run) build it once.
+The first build takes 10-20 s.
+
+`kernel_targets()` returns the names of the registered XLA custom-call targets, or None where
+the kernels cannot be had (no compiler, a failed build: the reason is logged once as a warning, and
+the engine then evaluates contacts with the JAX reference, which gives the same physics more slowly).
+`JDEM_NATIVE_KERNEL=0` turns the kernel off on purpose (a JAX-only comparison).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import shlex
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+from filelock import FileLock
+
+SOURCE = Path(__file__).with_name("native") / "pair_pass.cc"
+PAIR_HANDLER_SYMBOL = "JdemPairPass"
+WALL_HANDLER_SYMBOL = "JdemWallPass"
+LIBRARY_NAME = "libjdem_pair_pass.so"
+COMPILER_FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-std=c++17", "-fPIC", "-shared")
+DISABLE_VARIABLE = "JDEM_NATIVE_KERNEL"
+
+_log = logging.getLogger(__name__)
+
+
+class NativeBuildError(RuntimeError):
+    """The native kernel could not be compiled or loaded (the message says why)."""
+
+
+def cache_directory() -> Path:
+    """Where built libraries live: `$XDG_CACHE_HOME/jdem/native` (default `~/.cache/jdem/native`)."""
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    return Path(root) / "jdem" / "native"
+
+
+def _compiler() -> list[str]:
+    return shlex.split(os.environ.get("CXX", "c++"))
+
+
+def _cpu_features() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return os.uname().machine
+    return next((line for line in lines if line.startswith(("flags", "Features"))), os.uname().machine)
+
+
+def build_key() -> str:
+    """Hash of everything the library's bytes depend on."""
+    compiler = _compiler()
+    try:
+        version = subprocess.run([*compiler, "--version"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as error:
+        raise NativeBuildError(f"no C++ compiler ({' '.join(compiler)}, set $CXX): {error}") from error
+    digest = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), version.encode(), " ".join(COMPILER_FLAGS).encode(), _cpu_features().encode(),
+                 jax.ffi.include_dir().encode()):
+        digest.update(part)
+        digest.update(b"\0")
+    return digest.hexdigest()[:16]
+
+
+def build_library(key: str) -> Path:
+    """The library for `key`, compiled now unless cached. Raises `NativeBuildError`."""
+    directory = cache_directory() / key
+    library = directory / LIBRARY_NAME
+    if library.exists():
+        return library
+    directory.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(directory / "build.lock")):
+        if library.exists():
+            return library
+        with tempfile.TemporaryDirectory(dir=directory) as scratch:
+            partial = Path(scratch) / LIBRARY_NAME
+            command = [*_compiler(), *COMPILER_FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", str(partial)]
+            result = subprocess.run(command, capture_output=True, text=True)
+            if result.returncode != 0:
+                raise NativeBuildError(f"{' '.join(command)} failed:\n{result.stderr[-4000:]}")
+            os.replace(partial, library)
+    return library
+
+
+@dataclass(frozen=True)
+class KernelTargets:
+    """Names of the registered custom-call targets (CPU): the pair pass and the wall pass."""
+
+    pair: str
+    wall: str
+
+
+@functools.lru_cache(maxsize=1)
+def kernel_targets() -> KernelTargets | None:
+    """The registered custom-call targets of the contact kernels (CPU), or None if they are off or unavailable."""
+    if os.environ.get(DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    try:
+        key = build_key()
+        library = ctypes.CDLL(str(build_library(key)))
+        handlers = {name: getattr(library, symbol) for name, symbol in (("pair", PAIR_HANDLER_SYMBOL), ("wall", WALL_HANDLER_SYMBOL))}
+    except (NativeBuildError, OSError, AttributeError) as error:
+        _log.warning("jdem: the native contact kernels are not available, contacts use the JAX law (slower): %s", error)
+        return None
+    targets = KernelTargets(pair=f"jdem_pair_pass_{key}", wall=f"jdem_wall_pass_{key}")
+    for name, handler in handlers.items():
+        jax.ffi.register_ffi_target(getattr(targets, name), jax.ffi.pycapsule(handler), platform="cpu")
+    return targets

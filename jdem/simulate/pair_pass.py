@@ -1,0 +1,401 @@
+"""All pair slots of a step in one pass (gathers, nearest images, the contact law, the scatter onto
+particles), and every particle's contact with one wall in another.
+
+`reference_pair_pass` is the JAX composition, and the definition: gather both particles of each
+slot, take j's nearest image and its velocities in i's frame (`space.image`, `space.rotate`),
+evaluate `jdem.contact.pair.sphere_pair_response`, and add each slot's force and torques onto i and
+(rotated back) onto j with scatter-adds.
+
+`pair_pass` gives the same result from the native kernel where it can (`jdem/simulate/native/
+pair_pass.cc`, built by `jdem.simulate.native_library`): on CPU, in a `FreeSpace`, `PeriodicBox`
+or `PeriodicSector`, for a law of the parts it knows (`HystereticSpring` or `LinearSpring`,
+`LinearAdhesion`, `NormalDashpot`, `TangentialSpring`) with scalar parameters. XLA runs the JAX
+composition as about 60 kernels a step, each a pass over the slots with its intermediates written
+to memory (docs/performance.md, "What limits jdem now"); the native kernel is one pass in tiles of
+32 slots that stay in L1, with the law evaluated in SIMD lanes, over XLA:CPU's threads. It agrees
+with the reference to round-off, not bitwise (other fused multiply-adds, another summation order
+in the scatter), and gives the same bits on every call whatever the number of threads
+(tests/test_pair_pass.py).
+
+`reference_wall_pass` is the same for sphere–wall contacts: from a wall's distance, normal and
+surface velocity at each particle (`Wall.contact`), `sphere_wall_kinematics`, the law and the
+torque, per particle (fixed particles have no wall contact). `wall_pass` runs it in the same
+library's wall kernel under the same conditions.
+
+Derivatives are the reference's: the native pass is a `jax.custom_jvp` whose rule is `jax.jvp` of
+`reference_pair_pass`, so forward mode (`jax.jvp`, `jacfwd`) and reverse mode (`jax.grad`, through
+the rule's linearisation) see exactly the JAX law with its safe norms, and a differentiated run
+follows the JAX law's trajectory (the wall pass likewise). Under `vmap` the kernel takes the batch axes as leading axes of
+every operand (one call for all members). On other platforms (GPU: `jax.lax.platform_dependent`),
+for other spaces or laws, without a compiler, or with `implementation="jax"`, `pair_pass` and
+`wall_pass` are the references.
+
+Shapes: N particles, C pair slots.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jdem.contact.adhesion import LinearAdhesion
+from jdem.contact.geometry import contact_torque, sphere_wall_kinematics
+from jdem.contact.history import ContactHistory
+from jdem.contact.law import ContactLaw
+from jdem.contact.normal import HystereticSpring, LinearSpring, NormalDashpot
+from jdem.contact.pair import PairSlots, sphere_pair_response
+from jdem.contact.tangential import TangentialSpring
+from jdem.pytree import pytree_dataclass, replace
+from jdem.simulate.native_library import kernel_targets
+from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, Space
+
+ContactImplementation = Literal["native", "jax"]
+CONTACT_IMPLEMENTATIONS: tuple[str, ...] = ("native", "jax")
+
+
+@pytree_dataclass
+class PairPass:
+    """What all pair slots do in one step.
+
+    Attributes:
+        force_N: (N, 3) total pair force on each particle (N).
+        torque_Nm: (N, 3) total pair torque on each particle about its centre (N m).
+        overlap_m: (C,) δ (m), −1 for an empty slot.
+        normal_force_N: (C,) f_n (N), 0 where not touching.
+        tangential_force_N: (C, 3) f_t on the first particle (N), in its frame.
+        history: the slots' updated `ContactHistory`, (C,) and (C, 3).
+        branch: (C,) int8 `NormalBranch`.
+    """
+
+    force_N: Array
+    torque_Nm: Array
+    overlap_m: Array
+    normal_force_N: Array
+    tangential_force_N: Array
+    history: ContactHistory
+    branch: Array
+
+
+@pytree_dataclass
+class WallPass:
+    """What one wall does to every particle in one step.
+
+    Attributes:
+        force_N: (N, 3) the wall's force on each particle (N), zero where not touching.
+        torque_Nm: (N, 3) its torque about the particle's centre (N m).
+        overlap_m: (N,) δ = a − d (m), −1 on fixed particles.
+        history: the contacts' updated `ContactHistory`, (N,) and (N, 3).
+    """
+
+    force_N: Array
+    torque_Nm: Array
+    overlap_m: Array
+    history: ContactHistory
+
+
+def reference_pair_pass(
+    space: Space,
+    law: ContactLaw,
+    radius_m: Array,
+    position_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    pairs: Array,
+    history: ContactHistory,
+    time_step_s: Array | float,
+) -> PairPass:
+    """The pair pass in JAX (the definition). `pairs` (C, 2) int32 holds the sentinel N in empty slots."""
+    count = radius_m.shape[0]
+    first, second = pairs[:, 0], pairs[:, 1]
+    i, j = jnp.minimum(first, count - 1), jnp.minimum(second, count - 1)
+    x, v, w = position_m, velocity_m_per_s, angular_velocity_rad_per_s
+    image_j, turns = space.image(x[i], x[j])
+    slots = PairSlots(
+        separation_m=x[i] - image_j,
+        radius_i_m=radius_m[i],
+        radius_j_m=radius_m[j],
+        velocity_i_m_per_s=v[i],
+        velocity_j_m_per_s=space.rotate(v[j], turns),
+        angular_velocity_i_rad_per_s=w[i],
+        angular_velocity_j_rad_per_s=space.rotate(w[j], turns),
+        active=first < count,
+        history=history,
+    )
+    response = sphere_pair_response(law, slots, time_step_s)
+    force_i = response.force_on_i_N
+    force = jnp.zeros_like(x).at[first].add(force_i, mode="drop")
+    force = force.at[second].add(space.rotate(-force_i, -turns), mode="drop")
+    torque = jnp.zeros_like(x).at[first].add(response.torque_on_i_Nm, mode="drop")
+    torque = torque.at[second].add(space.rotate(response.torque_on_j_Nm, -turns), mode="drop")
+    return PairPass(
+        force_N=force,
+        torque_Nm=torque,
+        overlap_m=response.overlap_m,
+        normal_force_N=response.normal_force_N,
+        tangential_force_N=response.tangential_force_N,
+        history=response.history,
+        branch=response.branch,
+    )
+
+
+def pair_pass(
+    space: Space,
+    law: ContactLaw,
+    radius_m: Array,
+    position_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    pairs: Array,
+    history: ContactHistory,
+    time_step_s: Array | float,
+    implementation: ContactImplementation = "native",
+) -> PairPass:
+    """The pair pass: the native kernel where it applies (see the module doc), else `reference_pair_pass`."""
+    arguments = (radius_m, position_m, velocity_m_per_s, angular_velocity_rad_per_s, pairs, history)
+    law_structure = _native_law_structure(law, implementation)
+    if law_structure is None or type(space) not in _SPACE_KINDS:
+        return reference_pair_pass(space, law, *arguments, time_step_s)
+    targets = kernel_targets()
+    if targets is None:
+        return reference_pair_pass(space, law, *arguments, time_step_s)
+    kernel = functools.partial(_call_pair_kernel, targets.pair, space, law_structure)
+    reference = functools.partial(_reference_pair_from_parameters, space, law_structure)
+    return _native_pass(kernel, reference, _parameters(law, time_step_s, position_m.dtype), *arguments)
+
+
+def reference_wall_pass(
+    law: ContactLaw,
+    radius_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    distance_m: Array,
+    wall_normal: Array,
+    surface_velocity_m_per_s: Array,
+    active: Array,
+    history: ContactHistory,
+    time_step_s: Array | float,
+) -> WallPass:
+    """The wall pass in JAX (the definition): every particle against one wall.
+
+    `distance_m` (N,), `wall_normal` and `surface_velocity_m_per_s` (N, 3) are the wall's
+    `contact` at the particles; `active` (N,) bool is False for the particles that take no wall
+    force (the fixed ones)."""
+    kinematics = sphere_wall_kinematics(
+        distance_m, wall_normal, radius_m, velocity_m_per_s, angular_velocity_rad_per_s, surface_velocity_m_per_s
+    )
+    kinematics = replace(kinematics, overlap_m=jnp.where(active, kinematics.overlap_m, -1.0))
+    forces = law.evaluate(kinematics, history, time_step_s)
+    force = forces.force_on_i_N(wall_normal)
+    return WallPass(
+        force_N=force,
+        torque_Nm=contact_torque(radius_m, kinematics.overlap_m, wall_normal, force),
+        overlap_m=kinematics.overlap_m,
+        history=forces.history,
+    )
+
+
+def wall_pass(
+    law: ContactLaw,
+    radius_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    distance_m: Array,
+    wall_normal: Array,
+    surface_velocity_m_per_s: Array,
+    active: Array,
+    history: ContactHistory,
+    time_step_s: Array | float,
+    implementation: ContactImplementation = "native",
+) -> WallPass:
+    """The wall pass: the native kernel where it applies (see the module doc), else `reference_wall_pass`."""
+    arguments = (
+        radius_m, velocity_m_per_s, angular_velocity_rad_per_s, distance_m, wall_normal, surface_velocity_m_per_s,
+        active, history,
+    )
+    law_structure = _native_law_structure(law, implementation)
+    targets = kernel_targets() if law_structure is not None else None
+    if targets is None:
+        return reference_wall_pass(law, *arguments, time_step_s)
+    kernel = functools.partial(_call_wall_kernel, targets.wall, law_structure)
+    reference = functools.partial(_reference_wall_from_parameters, law_structure)
+    return _native_pass(kernel, reference, _parameters(law, time_step_s, radius_m.dtype), *arguments)
+
+
+_SPACE_KINDS = {FreeSpace: 0, PeriodicBox: 1, PeriodicSector: 2}
+
+
+def _native_law_structure(law: ContactLaw, implementation: ContactImplementation) -> tuple[bool, bool] | None:
+    """(linear spring, Coulomb limit on |f_n|) if the native kernels are asked for and implement `law`, else None."""
+    if implementation not in CONTACT_IMPLEMENTATIONS:
+        raise ValueError(
+            f"implementation = {implementation!r} is not allowed; allowed values: {', '.join(CONTACT_IMPLEMENTATIONS)}"
+        )
+    parts_known = (
+        type(law.spring) in (HystereticSpring, LinearSpring)
+        and type(law.adhesion) is LinearAdhesion
+        and type(law.dashpot) is NormalDashpot
+        and type(law.tangential) is TangentialSpring
+    )
+    if implementation != "native" or not parts_known or any(jnp.ndim(value) != 0 for value in _law_parameters(law)):
+        return None
+    return isinstance(law.spring, LinearSpring), law.coulomb_reference == "absolute_normal"
+
+
+def _parameters(law: ContactLaw, time_step_s: Array | float, dtype: jnp.dtype) -> Array:
+    """The kernels' parameter operand (9,): the law's parameters and dt."""
+    return jnp.stack([jnp.asarray(value, dtype) for value in (*_law_parameters(law), time_step_s)])
+
+
+def _space_parameters(space: Space, dtype: jnp.dtype) -> Array:
+    """The kernel's space operand: box size (3), periodic flags (3), cos and sin of the sector angle."""
+    if isinstance(space, PeriodicBox):
+        size, periodic = [u - l for u, l in zip(space.upper, space.lower)], [float(p) for p in space.periodic]
+    else:
+        size, periodic = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
+    angle = space.angle_rad if isinstance(space, PeriodicSector) else 0.0
+    return jnp.asarray([*size, *periodic, math.cos(angle), math.sin(angle)], dtype)
+
+
+def _law_parameters(law: ContactLaw) -> tuple:
+    """The law's parameters in the kernel's order (a linear spring passes its stiffness as k1 = k2, φ_f unused)."""
+    if isinstance(law.spring, LinearSpring):
+        k1 = k2 = law.spring.stiffness_N_per_m
+        plastic_depth_ratio = 0.0
+    else:
+        k1, k2 = law.spring.plastic_stiffness_N_per_m, law.spring.elastic_stiffness_N_per_m
+        plastic_depth_ratio = law.spring.plastic_depth_ratio
+    tangential = law.tangential
+    return (
+        k1,
+        k2,
+        plastic_depth_ratio,
+        law.adhesion.adhesive_stiffness_N_per_m,
+        law.dashpot.viscosity_kg_per_s,
+        tangential.stiffness_N_per_m,
+        tangential.viscosity_kg_per_s,
+        tangential.friction_coefficient,
+    )
+
+
+def _law_from_parameters(law_structure: tuple[bool, bool], parameters: Array) -> ContactLaw:
+    """The `ContactLaw` whose `_law_parameters` are `parameters[:8]` (inverse of the packing)."""
+    linear_spring, absolute_normal = law_structure
+    k1, k2, plastic_depth_ratio, kc, gamma_n, kt, gamma_t, mu = (parameters[index] for index in range(8))
+    spring = LinearSpring(stiffness_N_per_m=k1) if linear_spring else HystereticSpring(k1, k2, plastic_depth_ratio)
+    return ContactLaw(
+        spring=spring,
+        adhesion=LinearAdhesion(adhesive_stiffness_N_per_m=kc),
+        dashpot=NormalDashpot(viscosity_kg_per_s=gamma_n),
+        tangential=TangentialSpring(stiffness_N_per_m=kt, viscosity_kg_per_s=gamma_t, friction_coefficient=mu),
+        coulomb_reference="absolute_normal" if absolute_normal else "repulsive_part",
+    )
+
+
+def _reference_pair_from_parameters(space: Space, law_structure, parameters: Array, *arguments) -> PairPass:
+    return reference_pair_pass(space, _law_from_parameters(law_structure, parameters), *arguments, parameters[8])
+
+
+def _reference_wall_from_parameters(law_structure, parameters: Array, *arguments) -> WallPass:
+    return reference_wall_pass(_law_from_parameters(law_structure, parameters), *arguments, parameters[8])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _native_pass(kernel: Callable, reference: Callable, parameters: Array, *arguments):
+    """`kernel(parameters, *arguments)` on CPU, `reference(...)` elsewhere; derivatives are `reference`'s."""
+    return jax.lax.platform_dependent(parameters, *arguments, cpu=kernel, default=reference)
+
+
+@_native_pass.defjvp
+def _native_pass_jvp(kernel, reference, primals, tangents):
+    del kernel
+    return jax.jvp(reference, primals, tangents)
+
+
+def _call_pair_kernel(
+    target: str,
+    space: Space,
+    law_structure: tuple[bool, bool],
+    parameters: Array,
+    radius_m: Array,
+    position_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    pairs: Array,
+    history: ContactHistory,
+) -> PairPass:
+    dtype = position_m.dtype
+    slots = pairs.shape[:-1]
+    scalar, vector = jax.ShapeDtypeStruct(slots, dtype), jax.ShapeDtypeStruct((*slots, 3), dtype)
+    particle_vector = jax.ShapeDtypeStruct(position_m.shape, dtype)
+    result_shapes = (particle_vector, particle_vector, scalar, scalar, vector, scalar, vector, jax.ShapeDtypeStruct(slots, jnp.int8))
+    call = jax.ffi.ffi_call(target, result_shapes, vmap_method="broadcast_all")
+    linear_spring, absolute_normal = law_structure
+    force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch = call(
+        parameters,
+        _space_parameters(space, dtype),
+        pairs.astype(jnp.int32),
+        pairs[:, 0] < radius_m.shape[0],
+        radius_m.astype(dtype),
+        position_m,
+        velocity_m_per_s.astype(dtype),
+        angular_velocity_rad_per_s.astype(dtype),
+        history.max_overlap_m.astype(dtype),
+        history.tangential_spring_m.astype(dtype),
+        space_kind=_SPACE_KINDS[type(space)],
+        linear_spring=int(linear_spring),
+        absolute_normal=int(absolute_normal),
+    )
+    return PairPass(
+        force_N=force,
+        torque_Nm=torque,
+        overlap_m=overlap,
+        normal_force_N=normal_force,
+        tangential_force_N=tangential_force,
+        history=ContactHistory(max_overlap_m=max_overlap, tangential_spring_m=spring),
+        branch=branch,
+    )
+
+
+def _call_wall_kernel(
+    target: str,
+    law_structure: tuple[bool, bool],
+    parameters: Array,
+    radius_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    distance_m: Array,
+    wall_normal: Array,
+    surface_velocity_m_per_s: Array,
+    active: Array,
+    history: ContactHistory,
+) -> WallPass:
+    dtype = velocity_m_per_s.dtype
+    scalar, vector = jax.ShapeDtypeStruct(radius_m.shape, dtype), jax.ShapeDtypeStruct(velocity_m_per_s.shape, dtype)
+    call = jax.ffi.ffi_call(target, (vector, vector, scalar, scalar, vector), vmap_method="broadcast_all")
+    linear_spring, absolute_normal = law_structure
+    force, torque, overlap, max_overlap, spring = call(
+        parameters,
+        active.astype(bool),
+        radius_m.astype(dtype),
+        velocity_m_per_s,
+        angular_velocity_rad_per_s.astype(dtype),
+        distance_m.astype(dtype),
+        wall_normal.astype(dtype),
+        jnp.broadcast_to(surface_velocity_m_per_s, velocity_m_per_s.shape).astype(dtype),
+        history.max_overlap_m.astype(dtype),
+        history.tangential_spring_m.astype(dtype),
+        linear_spring=int(linear_spring),
+        absolute_normal=int(absolute_normal),
+    )
+    return WallPass(
+        force_N=force,
+        torque_Nm=torque,
+        overlap_m=overlap,
+        history=ContactHistory(max_overlap_m=max_overlap, tangential_spring_m=spring),
+    )

@@ -1,0 +1,370 @@
+"""The native pair and wall passes (`jdem.simulate.pair_pass`, `jdem/simulate/native/pair_pass.cc`) against the JAX references.
+
+- one pass: 12,000 particles in pairs near contact (wrapped across the periodic faces of a box and a
+  30° sector, and in free space), one slot each, 4,000 further slots between random particles (so
+  that forces add up over several slots per particle) and 2,000 empty slots; the slots cover every
+  branch of the normal law (no contact, loading, un/reloading, limit, adhesive), sliding and
+  sticking, zero separations and zero springs; for Luding's law, a cohesionless one with high
+  friction and the linear law (Coulomb limit on |f_n|): every output, per slot and per particle,
+  agrees to round-off (float64: 1e-12 of the output's largest value; float32: 1e-4), the branch
+  codes exactly; the slots are split over threads, and two calls agree bitwise;
+- the wall pass: 12,000 particles against a wall (distances from overlapping to apart, random
+  normals, moving and resting surfaces, spins, histories, a tenth of the particles fixed), for the
+  same three laws and both precisions: every output agrees to the same round-off;
+- under `vmap` over laws (one call for all members) it matches the reference member by member;
+- derivatives are the reference's: `jax.jvp` and `jax.grad` through the native paths (pairs and
+  walls) equal those of the references;
+- the engine: the 200-sphere scene of tests/test_engine_reference.py (compressed, with random
+  velocities, adhesion and a wall), 1,000 steps with `contact_implementation="native"` and `"jax"`:
+  positions agree to 1e-12 of the box width, the contacts are the same;
+- without the kernel (`JDEM_NATIVE_KERNEL=0`, or no compiler) the reference runs, with a warning
+  when the build fails.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from engine_helpers import GRAVITY_M_PER_S2, LawParameters, make_scene, polydisperse_radii_m, random_packing_m, random_velocities, run_chunks
+from jdem.contact.history import ContactHistory, NormalBranch
+from jdem.contact.law import linear_law, luding_law
+from jdem.simulate.native_library import kernel_targets
+from jdem.simulate.pair_pass import pair_pass, reference_pair_pass, reference_wall_pass, wall_pass
+from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector
+from jdem.simulate.walls import PlaneWall
+
+PAIR_COUNT = 6_000  # particles 2k and 2k + 1 near contact, one slot each
+EXTRA_SLOTS = 4_000  # random further pairs (mostly apart): several slots per particle to add up
+EMPTY_SLOTS = 2_000  # sentinel slots at the end
+TIME_STEP_S = 1e-5
+LAWS = {
+    "luding": luding_law(),
+    "cohesionless, mu 0.5": luding_law(adhesive_over_elastic=0.0, friction_coefficient=0.5),
+    "linear, absolute normal": linear_law(1e3, 300.0, 0.01, 0.003, 0.4),
+}
+SPACES = {
+    "free": FreeSpace((0.0, 0.0, 0.0), (0.02, 0.02, 0.02)),
+    "periodic box": PeriodicBox((0.0, 0.0, 0.0), (0.02, 0.02, 0.02), (True, True, False)),
+    "periodic sector": PeriodicSector(math.pi / 6.0, 0.01, 0.03, 0.0, 0.02),
+}
+SLOT_FIELDS = ("overlap_m", "normal_force_N", "tangential_force_N", "branch")
+PARTICLE_FIELDS = ("force_N", "torque_Nm")
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Particles and pair slots for one call of the pair pass."""
+
+    radius_m: jax.Array
+    position_m: jax.Array
+    velocity_m_per_s: jax.Array
+    angular_velocity_rad_per_s: jax.Array
+    pairs: jax.Array
+    history: ContactHistory
+
+    def arguments(self) -> tuple:
+        return (self.radius_m, self.position_m, self.velocity_m_per_s, self.angular_velocity_rad_per_s, self.pairs, self.history)
+
+
+def random_scene(space, seed: int, dtype=jnp.float64, pair_count: int = PAIR_COUNT) -> Scene:
+    """Particle 2k + 1 at 0.9-1.02 contact distances from 2k, in a random direction, wrapped into the
+    cell (so that many slots reach across its periodic faces); 0.1 % at zero separation; random
+    velocities, spins and histories (the first slots without a spring)."""
+    rng = np.random.default_rng(seed)
+    count = 2 * pair_count
+    radius = rng.uniform(0.5e-3, 1e-3, count)
+    if isinstance(space, PeriodicSector):
+        r, phi = rng.uniform(0.012, 0.028, pair_count), rng.uniform(0.0, space.angle_rad, pair_count)
+        first = np.stack([r * np.cos(phi), r * np.sin(phi), rng.uniform(0.002, 0.018, pair_count)], axis=1)
+    else:
+        first = rng.uniform(0.0, 0.02, (pair_count, 3))
+    direction = rng.normal(size=(pair_count, 3))
+    distance = (radius[0::2] + radius[1::2]) * rng.uniform(0.9, 1.02, pair_count)
+    distance[: pair_count // 1000] = 0.0
+    second = first + direction / np.linalg.norm(direction, axis=1)[:, None] * distance[:, None]
+    second = np.asarray(space.wrap(jnp.asarray(second))[0])
+    position = np.empty((count, 3))
+    position[0::2], position[1::2] = first, second
+    near = np.stack([np.arange(0, count, 2), np.arange(1, count, 2)], axis=1)
+    extra = np.sort(rng.choice(count, size=(EXTRA_SLOTS, 2)), axis=1)
+    extra = extra[extra[:, 0] != extra[:, 1]]
+    pairs = np.concatenate([near, extra, np.full((EMPTY_SLOTS, 2), count)]).astype(np.int32)
+    slots = pairs.shape[0]
+    spring = rng.normal(size=(slots, 3)) * 1e-5
+    spring[:100] = 0.0
+    as_array = lambda value: jnp.asarray(value, dtype)  # noqa: E731
+    return Scene(
+        radius_m=as_array(radius),
+        position_m=as_array(position),
+        velocity_m_per_s=as_array(rng.normal(size=(count, 3)) * 0.01),
+        angular_velocity_rad_per_s=as_array(rng.normal(size=(count, 3)) * 10.0),
+        pairs=jnp.asarray(pairs),
+        history=ContactHistory(as_array(rng.uniform(0.0, 3e-5, slots)), as_array(spring)),
+    )
+
+
+def outputs(result) -> dict[str, np.ndarray]:
+    values = {name: np.asarray(getattr(result, name)) for name in (*SLOT_FIELDS, *PARTICLE_FIELDS)}
+    values["max_overlap_m"] = np.asarray(result.history.max_overlap_m)
+    values["tangential_spring_m"] = np.asarray(result.history.tangential_spring_m)
+    return values
+
+
+def assert_close(native: dict, reference: dict, tolerance: float, where: str = "") -> None:
+    np.testing.assert_array_equal(native["branch"], reference["branch"])
+    for field, value in reference.items():
+        assert native[field].dtype == value.dtype, field
+        error, scale = np.max(np.abs(native[field] - value)), np.max(np.abs(value))
+        assert error <= tolerance * scale, f"{where}{field}: {error:.3g} against {tolerance * scale:.3g}"
+
+
+@functools.lru_cache(maxsize=None)
+def passes(space):
+    native = jax.jit(lambda law, *arguments: pair_pass(space, law, *arguments, TIME_STEP_S))
+    reference = jax.jit(lambda law, *arguments: reference_pair_pass(space, law, *arguments, TIME_STEP_S))
+    return native, reference
+
+
+def test_the_kernels_build_here():
+    assert kernel_targets() is not None, "the native contact kernels did not build (see the warning logged above)"
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)], ids=["float64", "float32"])
+@pytest.mark.parametrize("law_name", list(LAWS))
+@pytest.mark.parametrize("space_name", list(SPACES))
+def test_kernel_matches_the_reference(space_name, law_name, dtype, tolerance):
+    space, law = SPACES[space_name], LAWS[law_name]
+    scene = random_scene(space, seed=2, dtype=dtype)
+    native_pass, reference_pass = passes(space)
+    native, reference = outputs(native_pass(law, *scene.arguments())), outputs(reference_pass(law, *scene.arguments()))
+    branches = np.bincount(reference["branch"], minlength=5)
+    if law_name.startswith("linear"):
+        assert branches[NormalBranch.LIMIT] > 1000 and branches[NormalBranch.NO_CONTACT] > 1000
+    else:  # every branch of Luding's law is exercised
+        assert np.all(branches > 100), branches
+    touching = reference["overlap_m"] > 0
+    limit = np.asarray(law.tangential.friction_coefficient) * np.abs(reference["normal_force_N"])
+    sliding = np.linalg.norm(reference["tangential_force_N"], axis=1) >= 0.999 * limit
+    assert 0 < np.sum(sliding & touching) < np.sum(touching)  # sliding and sticking contacts
+    assert_close(native, reference, tolerance)
+    again = outputs(native_pass(law, *scene.arguments()))
+    for field, value in native.items():
+        np.testing.assert_array_equal(again[field], value)  # the threads' split does not change a bit
+
+
+WALL_PARTICLES = 12_000
+
+
+def random_wall_scene(seed: int, dtype=jnp.float64, count: int = WALL_PARTICLES) -> tuple:
+    """The wall pass's arguments: centres 0.5-1.3 radii from the wall (most touching), random unit
+    normals and spins, a surface moving at half the particles, random histories (the first without
+    a spring), one particle in ten fixed."""
+    rng = np.random.default_rng(seed)
+    radius = rng.uniform(0.5e-3, 1e-3, count)
+    normal = rng.normal(size=(count, 3))
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    surface_velocity = rng.normal(size=(count, 3)) * 0.02 * (rng.uniform(size=count) < 0.5)[:, None]
+    spring = rng.normal(size=(count, 3)) * 1e-5
+    spring[:100] = 0.0
+    as_array = lambda value: jnp.asarray(value, dtype)  # noqa: E731
+    return (
+        as_array(radius),
+        as_array(rng.normal(size=(count, 3)) * 0.01),
+        as_array(rng.normal(size=(count, 3)) * 10.0),
+        as_array(radius * rng.uniform(0.5, 1.3, count)),
+        as_array(normal),
+        as_array(surface_velocity),
+        jnp.asarray(rng.uniform(size=count) > 0.1),
+        ContactHistory(as_array(rng.uniform(0.0, 3e-5, count)), as_array(spring)),
+    )
+
+
+def wall_outputs(result) -> dict[str, np.ndarray]:
+    return {
+        "force_N": np.asarray(result.force_N),
+        "torque_Nm": np.asarray(result.torque_Nm),
+        "overlap_m": np.asarray(result.overlap_m),
+        "max_overlap_m": np.asarray(result.history.max_overlap_m),
+        "tangential_spring_m": np.asarray(result.history.tangential_spring_m),
+    }
+
+
+def assert_wall_close(native: dict, reference: dict, tolerance: float, where: str = "") -> None:
+    for field, value in reference.items():
+        assert native[field].dtype == value.dtype, field
+        error, scale = np.max(np.abs(native[field] - value)), np.max(np.abs(value))
+        assert error <= tolerance * scale, f"{where}{field}: {error:.3g} against {tolerance * scale:.3g}"
+
+
+native_wall_pass = jax.jit(lambda law, *arguments: wall_pass(law, *arguments, TIME_STEP_S))
+jax_wall_pass = jax.jit(lambda law, *arguments: reference_wall_pass(law, *arguments, TIME_STEP_S))
+
+
+@pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)], ids=["float64", "float32"])
+@pytest.mark.parametrize("law_name", list(LAWS))
+def test_wall_kernel_matches_the_reference(law_name, dtype, tolerance):
+    law, arguments = LAWS[law_name], random_wall_scene(seed=7, dtype=dtype)
+    native, reference = wall_outputs(native_wall_pass(law, *arguments)), wall_outputs(jax_wall_pass(law, *arguments))
+    active = np.asarray(arguments[6])
+    touching = reference["overlap_m"] > 0
+    assert np.all(reference["overlap_m"][~active] == -1.0) and np.all(reference["force_N"][~active] == 0.0)
+    assert 0.5 * WALL_PARTICLES < np.sum(touching) < 0.9 * WALL_PARTICLES
+    assert np.any(reference["max_overlap_m"][touching] != np.asarray(arguments[7].max_overlap_m)[touching])
+    assert_wall_close(native, reference, tolerance)
+    again = wall_outputs(native_wall_pass(law, *arguments))
+    for field, value in native.items():
+        np.testing.assert_array_equal(again[field], value)
+
+
+def test_wall_kernel_under_vmap_matches_each_member():
+    laws = [luding_law(adhesive_over_elastic=kc, friction_coefficient=mu) for kc, mu in ((0.0, 0.01), (0.2, 0.3), (1.0, 0.5))]
+    stacked = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(leaf) for leaf in leaves]), *laws)
+    arguments = random_wall_scene(seed=8, count=3000)
+    batched = jax.jit(jax.vmap(lambda law: wall_pass(law, *arguments, TIME_STEP_S)))(stacked)
+    for member, law in enumerate(laws):
+        member_result = jax.tree.map(lambda leaf: leaf[member], batched)
+        assert_wall_close(wall_outputs(member_result), wall_outputs(jax_wall_pass(law, *arguments)), 1e-12, f"member {member}: ")
+
+
+def test_wall_derivatives_are_the_references():
+    law, arguments = luding_law(), random_wall_scene(seed=9, count=2000)
+
+    def loss(implementation):
+        def of(kc, mu, velocity):
+            result = implementation(law.with_adhesion_and_friction(kc, mu), arguments[0], velocity, *arguments[2:], TIME_STEP_S)
+            return jnp.sum(result.force_N**2) + jnp.sum(result.torque_Nm) * 1e3 + jnp.sum(result.history.tangential_spring_m)
+
+        return of
+
+    primals = (jnp.asarray(100.0), jnp.asarray(0.2), arguments[1])
+    tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(arguments[1]) * 1e-3)
+    native_value, native_tangent = jax.jit(lambda *a: jax.jvp(loss(wall_pass), a, tangents))(*primals)
+    jax_value, jax_tangent = jax.jit(lambda *a: jax.jvp(loss(reference_wall_pass), a, tangents))(*primals)
+    np.testing.assert_allclose(native_value, jax_value, rtol=1e-13)
+    np.testing.assert_allclose(native_tangent, jax_tangent, rtol=1e-12)
+    native_gradient = jax.jit(jax.grad(loss(wall_pass), argnums=(0, 1, 2)))(*primals)
+    jax_gradient = jax.jit(jax.grad(loss(reference_wall_pass), argnums=(0, 1, 2)))(*primals)
+    for native, reference in zip(native_gradient, jax_gradient):
+        assert np.all(np.isfinite(native))
+        np.testing.assert_allclose(native, reference, rtol=1e-12, atol=1e-12 * np.max(np.abs(reference)))
+
+
+def test_slots_across_periodic_faces_see_the_nearest_image():
+    space = SPACES["periodic sector"]
+    scene = random_scene(space, seed=3)
+    _, reference_pass = passes(space)
+    overlap = np.asarray(reference_pass(LAWS["luding"], *scene.arguments()).overlap_m)[:PAIR_COUNT]
+    first = np.asarray(scene.position_m)[0::2]
+    second = np.asarray(scene.position_m)[1::2]
+    apart_in_the_cell = np.linalg.norm(first - second, axis=1) > 0.005
+    assert np.sum(apart_in_the_cell) > 100  # wrapped across φ = 0 or φ = Φ
+    assert np.all(overlap[apart_in_the_cell] > -0.1 * 2e-3)  # yet near contact through the image
+
+
+def test_kernel_under_vmap_matches_each_member():
+    laws = [luding_law(adhesive_over_elastic=kc, friction_coefficient=mu) for kc, mu in ((0.0, 0.01), (0.2, 0.3), (1.0, 0.5))]
+    stacked = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(leaf) for leaf in leaves]), *laws)
+    space = SPACES["periodic box"]
+    scene = random_scene(space, seed=4, pair_count=1500)
+    batched = jax.jit(jax.vmap(lambda law: pair_pass(space, law, *scene.arguments(), TIME_STEP_S)))(stacked)
+    _, reference_pass = passes(space)
+    for member, law in enumerate(laws):
+        member_result = jax.tree.map(lambda leaf: leaf[member], batched)
+        assert_close(outputs(member_result), outputs(reference_pass(law, *scene.arguments())), 1e-12, f"member {member}: ")
+
+
+def test_derivatives_are_the_references():
+    space, law = SPACES["periodic sector"], luding_law()
+    scene = random_scene(space, seed=6, pair_count=1000)
+
+    def loss(implementation):
+        def of(kc, mu, position):
+            arguments = (scene.radius_m, position, *scene.arguments()[2:])
+            result = implementation(space, law.with_adhesion_and_friction(kc, mu), *arguments, TIME_STEP_S)
+            return jnp.sum(result.force_N**2) + jnp.sum(result.torque_Nm) * 1e3 + jnp.sum(result.history.tangential_spring_m)
+
+        return of
+
+    arguments = (jnp.asarray(100.0), jnp.asarray(0.2), scene.position_m)
+    tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(scene.position_m) * 1e-6)
+    native_value, native_tangent = jax.jit(lambda *a: jax.jvp(loss(pair_pass), a, tangents))(*arguments)
+    jax_value, jax_tangent = jax.jit(lambda *a: jax.jvp(loss(reference_pair_pass), a, tangents))(*arguments)
+    np.testing.assert_allclose(native_value, jax_value, rtol=1e-13)
+    np.testing.assert_allclose(native_tangent, jax_tangent, rtol=1e-12)
+    native_gradient = jax.jit(jax.grad(loss(pair_pass), argnums=(0, 1, 2)))(*arguments)
+    jax_gradient = jax.jit(jax.grad(loss(reference_pair_pass), argnums=(0, 1, 2)))(*arguments)
+    for native, reference in zip(native_gradient, jax_gradient):
+        assert np.all(np.isfinite(native))
+        np.testing.assert_allclose(native, reference, rtol=1e-12, atol=1e-12 * np.max(np.abs(reference)))
+
+
+def test_engine_with_the_kernel_follows_the_jax_law():
+    count, box_m, height_m = 200, 10e-3, 25e-3
+    radius = polydisperse_radii_m(count, seed=3)
+    periodic = (True, True, False)
+    position = random_packing_m(radius, (0.0, 0.0, 0.0), (box_m, box_m, height_m), periodic, seed=1, shrink=0.04)
+    velocity, angular_velocity = random_velocities(count, 0.01, seed=5)
+    scene = make_scene(
+        PeriodicBox((0.0, 0.0, -1e-3), (box_m, box_m, height_m + 2e-3), periodic),
+        (PlaneWall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),),
+        GRAVITY_M_PER_S2,
+        LawParameters.paper(kc_over_k2=1.0 / 5.0),
+        radius,
+        position,
+        velocity,
+        angular_velocity,
+        skin_m=5e-5,
+    )
+    assert scene.system.contact_implementation == "native"
+    _, native = run_chunks(scene, 4, 250)
+    jax_scene = dataclasses.replace(scene, system=dataclasses.replace(scene.system, contact_implementation="jax"))
+    _, reference = run_chunks(jax_scene, 4, 250)
+    difference = np.asarray(native.motion.position_m) - np.asarray(reference.motion.position_m)
+    difference -= np.where(periodic, box_m * np.round(difference / box_m), 0.0)
+    assert np.max(np.abs(difference)) <= 1e-12 * box_m
+    assert int(native.step) == int(reference.step) == 1000
+    touching = lambda state: {tuple(pair) for pair, overlap in zip(np.asarray(state.contacts.pairs), np.asarray(state.contacts.history.max_overlap_m)) if overlap > 0}  # noqa: E731
+    assert touching(native) == touching(reference) and len(touching(native)) > 300
+
+
+def _target_in_subprocess(environment: dict[str, str]) -> subprocess.CompletedProcess:
+    code = (
+        "import jax.numpy as jnp\n"
+        "from jdem.simulate.native_library import kernel_targets\n"
+        "from jdem.contact.law import luding_law\n"
+        "from jdem.simulate.pair_pass import pair_pass\n"
+        "import test_pair_pass as t\n"
+        "print('target', kernel_targets())\n"
+        "space = t.SPACES['periodic box']\n"
+        "result = pair_pass(space, luding_law(), *t.random_scene(space, 1, pair_count=100).arguments(), 1e-5)\n"
+        "print('finite', bool(jnp.all(jnp.isfinite(result.force_N))))\n"
+    )
+    tests = os.path.dirname(__file__)
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, **environment, "PYTHONPATH": tests},
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tests,
+    )
+
+
+def test_without_the_kernel_the_reference_runs(tmp_path):
+    switched_off = _target_in_subprocess({"JDEM_NATIVE_KERNEL": "0"})
+    assert switched_off.returncode == 0, switched_off.stderr
+    assert "target None" in switched_off.stdout and "finite True" in switched_off.stdout
+    no_compiler = _target_in_subprocess({"CXX": str(tmp_path / "no-such-compiler"), "XDG_CACHE_HOME": str(tmp_path)})
+    assert no_compiler.returncode == 0, no_compiler.stderr
+    assert "target None" in no_compiler.stdout and "finite True" in no_compiler.stdout
+    assert "native contact kernels are not available" in no_compiler.stderr and "no-such-compiler" in no_compiler.stderr
