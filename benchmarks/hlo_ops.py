@@ -33,7 +33,8 @@ from benchmarks.settled_bed import contact_law
 DEMO_CONFIG = Path(__file__).resolve().parents[1] / "jdem" / "presets" / "demo.toml"
 BOOKKEEPING = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast"}
 REDUCERS = {"add", "maximum", "minimum", "and", "or", "multiply"}
-OPERATION = re.compile(r"=\s*(\S+)\s+([a-z][\w-]*)\(")
+# "%name = shape opcode(": the shape is one token or a tuple "(f64[...], s8[...])" (multi-output fusions, custom calls)
+OPERATION = re.compile(r"=\s*(\([^()]*\)|\S+)\s+([a-z][\w-]*)\(")
 
 
 def operation_counts(compiled_text: str) -> tuple[collections.Counter, collections.Counter, list[str]]:

@@ -136,7 +136,9 @@ def passes(space):
 
 
 def test_the_kernels_build_here():
-    assert kernel_targets() is not None, "the native contact kernels did not build (see the warning logged above)"
+    assert kernel_targets() is not None, (
+        "the native contact kernels did not build: they need a C++ compiler ($CXX, default c++); see the warning logged above"
+    )
 
 
 @pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)], ids=["float64", "float32"])
