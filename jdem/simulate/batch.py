@@ -39,7 +39,11 @@ Sharding (`MemberSharding`): the member axis can be split over the devices of a
 1-D `jax.sharding.Mesh` (axis `MEMBER_AXIS`): the chunk is jitted with
 `in_shardings` (state and laws split along the members, particles replicated)
 and `out_shardings` (split along the members); XLA inserts the all-reduce of the
-shared rebuild predicate. B must be a multiple of the device count.
+shared rebuild predicate. B must be a multiple of the device count. Split so, the members
+run the JAX law (`System.contact_implementation = "jax"`): the native kernels have no
+partitioning rule, and XLA would gather the whole batch onto each device to call them
+(measured: the compiled program all-gathers the members). Unsplit, one kernel call takes all
+members and spreads them over the host's threads.
 
 Shapes (B members, N particles, C pair slots, W walls): a batched
 `SimulationState` holds motion arrays (B, N, 3), contact pairs (B, C, 2), keys
@@ -178,6 +182,11 @@ def batch_chunk(
     if key in _compiled:
         return BatchChunk(_compiled[key], 0.0)
     start = time.perf_counter()
+    if sharding is not None:
+        # The native contact kernels are custom calls without a partitioning rule: XLA would gather the
+        # whole batch onto every device and evaluate all members' contacts on each. Split over devices,
+        # the members run the JAX law, which XLA partitions along the member axis.
+        system = dataclasses.replace(system, contact_implementation="jax")
     chunk = compiled_chunk(system, num_steps, MEMBER_AXIS)
     batched = jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS)
     if sharding is None:
