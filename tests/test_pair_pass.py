@@ -121,7 +121,9 @@ def outputs(result) -> dict[str, np.ndarray]:
 
 
 def assert_close(native: dict, reference: dict, tolerance: float, where: str = "") -> None:
-    np.testing.assert_array_equal(native["branch"], reference["branch"])
+    """Every output within `tolerance` of the reference's largest |value|; the branch codes, where given, exactly."""
+    if "branch" in reference:
+        np.testing.assert_array_equal(native["branch"], reference["branch"])
     for field, value in reference.items():
         assert native[field].dtype == value.dtype, field
         error, scale = np.max(np.abs(native[field] - value)), np.max(np.abs(value))
@@ -201,13 +203,6 @@ def wall_outputs(result) -> dict[str, np.ndarray]:
     }
 
 
-def assert_wall_close(native: dict, reference: dict, tolerance: float, where: str = "") -> None:
-    for field, value in reference.items():
-        assert native[field].dtype == value.dtype, field
-        error, scale = np.max(np.abs(native[field] - value)), np.max(np.abs(value))
-        assert error <= tolerance * scale, f"{where}{field}: {error:.3g} against {tolerance * scale:.3g}"
-
-
 native_wall_pass = jax.jit(lambda law, *arguments: wall_pass(law, *arguments, TIME_STEP_S))
 jax_wall_pass = jax.jit(lambda law, *arguments: reference_wall_pass(law, *arguments, TIME_STEP_S))
 
@@ -222,7 +217,7 @@ def test_wall_kernel_matches_the_reference(law_name, dtype, tolerance):
     assert np.all(reference["overlap_m"][~active] == -1.0) and np.all(reference["force_N"][~active] == 0.0)
     assert 0.5 * WALL_PARTICLES < np.sum(touching) < 0.9 * WALL_PARTICLES
     assert np.any(reference["max_overlap_m"][touching] != np.asarray(arguments[7].max_overlap_m)[touching])
-    assert_wall_close(native, reference, tolerance)
+    assert_close(native, reference, tolerance)
     again = wall_outputs(native_wall_pass(law, *arguments))
     for field, value in native.items():
         np.testing.assert_array_equal(again[field], value)
@@ -235,7 +230,7 @@ def test_wall_kernel_under_vmap_matches_each_member():
     batched = jax.jit(jax.vmap(lambda law: wall_pass(law, *arguments, TIME_STEP_S)))(stacked)
     for member, law in enumerate(laws):
         member_result = jax.tree.map(lambda leaf: leaf[member], batched)
-        assert_wall_close(wall_outputs(member_result), wall_outputs(jax_wall_pass(law, *arguments)), 1e-12, f"member {member}: ")
+        assert_close(wall_outputs(member_result), wall_outputs(jax_wall_pass(law, *arguments)), 1e-12, f"member {member}: ")
 
 
 def test_wall_derivatives_are_the_references():

@@ -36,7 +36,9 @@
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <string>
 #include <thread>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -321,6 +323,17 @@ template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
   r.branch = in_contact ? branch : T(kNoContact);
 }
 
+// Calls body(std::bool_constant<linear_spring>, std::bool_constant<absolute_normal>): the law's two
+// switches become template constants, so each of the four variants is compiled without branches on them.
+template <typename Body>
+void with_law_variant(bool linear_spring, bool absolute_normal, const Body& body) {
+  if (linear_spring) {
+    absolute_normal ? body(std::true_type{}, std::true_type{}) : body(std::true_type{}, std::false_type{});
+  } else {
+    absolute_normal ? body(std::false_type{}, std::true_type{}) : body(std::false_type{}, std::false_type{});
+  }
+}
+
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
 void compute_tile(const T* p, Tile<T>& t) {
   for (int64_t l = 0; l < kTileSlots; ++l) {
@@ -397,13 +410,10 @@ void run_participant_as(const Operands<T>& o, int64_t member, int64_t participan
 template <typename T>
 void run_participant(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
                      T* torque) {
-  if (o.linear_spring) {
-    o.absolute_normal ? run_participant_as<T, true, true>(o, member, participant, participants, force, torque)
-                      : run_participant_as<T, true, false>(o, member, participant, participants, force, torque);
-  } else {
-    o.absolute_normal ? run_participant_as<T, false, true>(o, member, participant, participants, force, torque)
-                      : run_participant_as<T, false, false>(o, member, participant, participants, force, torque);
-  }
+  with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
+    run_participant_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(
+        o, member, participant, participants, force, torque);
+  });
 }
 
 // Runs run_item(0 .. items - 1) on the calling thread and on tasks of the pool. Items are claimed
@@ -521,6 +531,19 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
   return ffi::Error::Success();
 }
 
+// body(T{}) for the operands' floating type T (double or float); any other type is an error.
+template <typename Body>
+ffi::Error with_float_type(ffi::DataType type, const char* pass, const Body& body) {
+  switch (type) {
+    case ffi::DataType::F64:
+      return body(double{});
+    case ffi::DataType::F32:
+      return body(float{});
+    default:
+      return ffi::Error::InvalidArgument(std::string(pass) + ": float32 or float64 operands only");
+  }
+}
+
 ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
                     ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
                     ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring,
@@ -529,18 +552,11 @@ ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuf
                     ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
                     ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch, int64_t space_kind,
                     int64_t linear_spring, int64_t absolute_normal) {
-  switch (parameters.element_type()) {
-    case ffi::DataType::F64:
-      return run<double>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
-                         max_overlap, spring, force, torque, overlap, normal_force, tangential_force,
-                         new_max_overlap, new_spring, branch, space_kind, linear_spring, absolute_normal);
-    case ffi::DataType::F32:
-      return run<float>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
-                        max_overlap, spring, force, torque, overlap, normal_force, tangential_force,
-                        new_max_overlap, new_spring, branch, space_kind, linear_spring, absolute_normal);
-    default:
-      return ffi::Error::InvalidArgument("jdem pair pass: float32 or float64 operands only");
-  }
+  return with_float_type(parameters.element_type(), "jdem pair pass", [&](auto zero) {
+    return run<decltype(zero)>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
+                               max_overlap, spring, force, torque, overlap, normal_force, tangential_force,
+                               new_max_overlap, new_spring, branch, space_kind, linear_spring, absolute_normal);
+  });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -675,13 +691,9 @@ void run_wall_block_as(const WallOperands<T>& o, const T* parameters, int64_t be
 
 template <typename T>
 void run_wall_block(const WallOperands<T>& o, const T* parameters, int64_t begin, int64_t end) {
-  if (o.linear_spring) {
-    o.absolute_normal ? run_wall_block_as<T, true, true>(o, parameters, begin, end)
-                      : run_wall_block_as<T, true, false>(o, parameters, begin, end);
-  } else {
-    o.absolute_normal ? run_wall_block_as<T, false, true>(o, parameters, begin, end)
-                      : run_wall_block_as<T, false, false>(o, parameters, begin, end);
-  }
+  with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
+    run_wall_block_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(o, parameters, begin, end);
+  });
 }
 
 template <typename T>
@@ -736,18 +748,11 @@ ffi::Error dispatch_wall(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::A
                          ffi::AnyBuffer spring, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
                          ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> new_max_overlap,
                          ffi::Result<ffi::AnyBuffer> new_spring, int64_t linear_spring, int64_t absolute_normal) {
-  switch (parameters.element_type()) {
-    case ffi::DataType::F64:
-      return run_wall<double>(pool, parameters, active, radius, velocity, angular_velocity, distance, normal,
-                              surface_velocity, max_overlap, spring, force, torque, overlap, new_max_overlap,
-                              new_spring, linear_spring, absolute_normal);
-    case ffi::DataType::F32:
-      return run_wall<float>(pool, parameters, active, radius, velocity, angular_velocity, distance, normal,
-                             surface_velocity, max_overlap, spring, force, torque, overlap, new_max_overlap,
-                             new_spring, linear_spring, absolute_normal);
-    default:
-      return ffi::Error::InvalidArgument("jdem wall pass: float32 or float64 operands only");
-  }
+  return with_float_type(parameters.element_type(), "jdem wall pass", [&](auto zero) {
+    return run_wall<decltype(zero)>(pool, parameters, active, radius, velocity, angular_velocity, distance, normal,
+                                    surface_velocity, max_overlap, spring, force, torque, overlap, new_max_overlap,
+                                    new_spring, linear_spring, absolute_normal);
+  });
 }
 
 }  // namespace
