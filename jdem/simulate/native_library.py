@@ -6,7 +6,7 @@ the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers th
 `~/.cache/jdem/native`). The key hashes the source, the compiler's version, the flags and the CPU's
 feature flags (the build uses `-march=native`), so a changed kernel, compiler or machine builds
 anew; a file lock lets parallel processes (pytest workers, a sweep beside a run) build it once.
-The first build takes 10-20 s.
+The first build takes about 10 s (7 s on the 2-core development machine).
 
 `kernel_targets()` returns the names of the registered XLA custom-call targets, or None where
 the kernels cannot be had (no compiler, a failed build: the reason is logged once as a warning, and
