@@ -4,7 +4,8 @@
   `ContactLaw` and the brute-force `reference_dem.ReferenceLaw`;
 - `polydisperse_radii_m`, `random_packing_m`: spec §1 radii and a random
   non-overlapping (or, with `shrink`, compressed) packing made in plain numpy;
-- `Scene`: a system, particles, law and initial state ready to run;
+- `Scene`: a system, particles, law and initial state ready to run; `compressed_box_scene`, the
+  engine tests' compressed 200-sphere box;
 - `run_chunks`: chunks through `jdem.simulate.engine.run_chunk` (overflow growth included);
 - measurements on a state: touching-pair history, momenta, elastic energy.
 """
@@ -22,9 +23,9 @@ from jdem.contact.law import ContactLaw
 from jdem.simulate.contact_list import ContactList, ContactListSpec
 from jdem.simulate.engine import ChunkDiagnostics, ContactNetwork, SimulationState, System, initialize, run_chunk
 from jdem.simulate.particles import Particles, make_particles, sample_radii_m
-from jdem.simulate.space import Space
+from jdem.simulate.space import PeriodicBox, Space
 from jdem.contact.timestep import collision_time_s
-from jdem.simulate.walls import Wall
+from jdem.simulate.walls import PlaneWall, Wall
 from reference_dem import ReferenceLaw
 
 DENSITY_KG_PER_M3 = 2000.0  # spec §1
@@ -199,6 +200,32 @@ def make_scene(
     initial = initialize(system, law, particles, position_m, velocity, angular)
     return Scene(system, particles, law, parameters, initial, np.asarray(position_m, float), velocity, angular)
 
+
+COMPRESSED_BOX_WIDTH_M = 10e-3  # periodic in x and y: 3 cells of the 2.98 mm cutoff
+COMPRESSED_PACKING_HEIGHT_M = 25e-3
+COMPRESSED_PERIODIC = (True, True, False)
+
+
+def compressed_box_scene(count: int = 200, compression: float = 0.04, speed_m_per_s: float = 0.01, skin_m: float = 5e-5) -> Scene:
+    """The engine tests' 200-sphere scene: a random packing compressed by `compression` (overlap-free
+    for radii a (1 − compression)) in a 10 × 10 mm box periodic in x and y, random velocities and
+    spins, gravity, a bottom plane wall, the paper's law with kc/k2 = 1/5."""
+    radius = polydisperse_radii_m(count, seed=3)
+    upper = (COMPRESSED_BOX_WIDTH_M, COMPRESSED_BOX_WIDTH_M, COMPRESSED_PACKING_HEIGHT_M)
+    position = random_packing_m(radius, (0.0, 0.0, 0.0), upper, COMPRESSED_PERIODIC, seed=1, shrink=compression)
+    velocity, angular_velocity = random_velocities(count, speed_m_per_s, seed=5)
+    box_upper = (COMPRESSED_BOX_WIDTH_M, COMPRESSED_BOX_WIDTH_M, COMPRESSED_PACKING_HEIGHT_M + 2e-3)
+    return make_scene(
+        PeriodicBox((0.0, 0.0, -1e-3), box_upper, COMPRESSED_PERIODIC),
+        (PlaneWall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),),
+        GRAVITY_M_PER_S2,
+        LawParameters.paper(kc_over_k2=1.0 / 5.0),
+        radius,
+        position,
+        velocity,
+        angular_velocity,
+        skin_m=skin_m,
+    )
 
 Observer = Callable[[System, SimulationState, ContactNetwork, ChunkDiagnostics], None]
 

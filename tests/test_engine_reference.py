@@ -33,25 +33,19 @@ import numpy as np
 import pytest
 
 from engine_helpers import (
+    COMPRESSED_BOX_WIDTH_M,
     GRAVITY_M_PER_S2,
-    LawParameters,
     Scene,
+    compressed_box_scene,
     history_errors,
-    make_scene,
-    polydisperse_radii_m,
-    random_packing_m,
-    random_velocities,
     run_chunks,
     touching_pair_history,
     wall_history_dict,
 )
-from jdem.simulate.space import PeriodicBox
-from jdem.simulate.walls import PlaneWall
 from reference_dem import ReferencePlane, ReferenceSimulation
 
 PARTICLE_COUNT = 200
-BOX_WIDTH_M = 10e-3  # periodic in x and y: 3 cells of the 2.98 mm cutoff
-PACKING_HEIGHT_M = 25e-3
+BOX_WIDTH_M = COMPRESSED_BOX_WIDTH_M
 COMPRESSION = 0.04  # the packing is overlap-free for radii a (1 − 0.04)
 SPEED_M_PER_S = 0.01
 SKIN_M = 5e-5
@@ -94,22 +88,9 @@ def _relative_max(difference: np.ndarray, scale: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def comparison() -> Comparison:
-    radius = polydisperse_radii_m(PARTICLE_COUNT, seed=3)
-    lower, upper, periodic = (0.0, 0.0, 0.0), (BOX_WIDTH_M, BOX_WIDTH_M, PACKING_HEIGHT_M), (True, True, False)
-    position = random_packing_m(radius, lower, upper, periodic, seed=1, shrink=COMPRESSION)
-    velocity, angular_velocity = random_velocities(PARTICLE_COUNT, SPEED_M_PER_S, seed=5)
-    box_lower, box_upper = (0.0, 0.0, -1e-3), (BOX_WIDTH_M, BOX_WIDTH_M, PACKING_HEIGHT_M + 2e-3)
-    scene = make_scene(
-        PeriodicBox(box_lower, box_upper, periodic),
-        (PlaneWall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),),
-        GRAVITY_M_PER_S2,
-        LawParameters.paper(kc_over_k2=1.0 / 5.0),
-        radius,
-        position,
-        velocity,
-        angular_velocity,
-        skin_m=SKIN_M,
-    )
+    scene = compressed_box_scene(PARTICLE_COUNT, COMPRESSION, SPEED_M_PER_S, SKIN_M)
+    position, velocity, angular_velocity = scene.position_m, scene.velocity_m_per_s, scene.angular_velocity_rad_per_s
+    box_lower, box_upper, periodic = scene.system.space.lower, scene.system.space.upper, scene.system.space.periodic
     reference = ReferenceSimulation(
         scene.radius_m,
         scene.mass_kg,

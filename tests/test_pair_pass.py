@@ -35,13 +35,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from engine_helpers import GRAVITY_M_PER_S2, LawParameters, make_scene, polydisperse_radii_m, random_packing_m, random_velocities, run_chunks
+from engine_helpers import COMPRESSED_BOX_WIDTH_M, COMPRESSED_PERIODIC, compressed_box_scene, run_chunks
 from jdem.contact.history import ContactHistory, NormalBranch
 from jdem.contact.law import linear_law, luding_law
 from jdem.simulate.native_library import kernel_targets
 from jdem.simulate.pair_pass import pair_pass, reference_pair_pass, reference_wall_pass, wall_pass
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector
-from jdem.simulate.walls import PlaneWall
 
 PAIR_COUNT = 6_000  # particles 2k and 2k + 1 near contact, one slot each
 EXTRA_SLOTS = 4_000  # random further pairs (mostly apart): several slots per particle to add up
@@ -128,6 +127,20 @@ def assert_close(native: dict, reference: dict, tolerance: float, where: str = "
         assert native[field].dtype == value.dtype, field
         error, scale = np.max(np.abs(native[field] - value)), np.max(np.abs(value))
         assert error <= tolerance * scale, f"{where}{field}: {error:.3g} against {tolerance * scale:.3g}"
+
+
+def assert_derivatives_agree(native_loss, reference_loss, primals: tuple, tangents: tuple) -> None:
+    """`jax.jvp` and `jax.grad` (all arguments) of the native path's loss equal the reference's, and are finite."""
+    native_value, native_tangent = jax.jit(lambda *a: jax.jvp(native_loss, a, tangents))(*primals)
+    jax_value, jax_tangent = jax.jit(lambda *a: jax.jvp(reference_loss, a, tangents))(*primals)
+    np.testing.assert_allclose(native_value, jax_value, rtol=1e-13)
+    np.testing.assert_allclose(native_tangent, jax_tangent, rtol=1e-12)
+    argnums = tuple(range(len(primals)))
+    native_gradient = jax.jit(jax.grad(native_loss, argnums=argnums))(*primals)
+    jax_gradient = jax.jit(jax.grad(reference_loss, argnums=argnums))(*primals)
+    for native, reference in zip(native_gradient, jax_gradient):
+        assert np.all(np.isfinite(native))
+        np.testing.assert_allclose(native, reference, rtol=1e-12, atol=1e-12 * np.max(np.abs(reference)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -245,15 +258,7 @@ def test_wall_derivatives_are_the_references():
 
     primals = (jnp.asarray(100.0), jnp.asarray(0.2), arguments[1])
     tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(arguments[1]) * 1e-3)
-    native_value, native_tangent = jax.jit(lambda *a: jax.jvp(loss(wall_pass), a, tangents))(*primals)
-    jax_value, jax_tangent = jax.jit(lambda *a: jax.jvp(loss(reference_wall_pass), a, tangents))(*primals)
-    np.testing.assert_allclose(native_value, jax_value, rtol=1e-13)
-    np.testing.assert_allclose(native_tangent, jax_tangent, rtol=1e-12)
-    native_gradient = jax.jit(jax.grad(loss(wall_pass), argnums=(0, 1, 2)))(*primals)
-    jax_gradient = jax.jit(jax.grad(loss(reference_wall_pass), argnums=(0, 1, 2)))(*primals)
-    for native, reference in zip(native_gradient, jax_gradient):
-        assert np.all(np.isfinite(native))
-        np.testing.assert_allclose(native, reference, rtol=1e-12, atol=1e-12 * np.max(np.abs(reference)))
+    assert_derivatives_agree(loss(wall_pass), loss(reference_wall_pass), primals, tangents)
 
 
 def test_slots_across_periodic_faces_see_the_nearest_image():
@@ -292,36 +297,14 @@ def test_derivatives_are_the_references():
 
         return of
 
-    arguments = (jnp.asarray(100.0), jnp.asarray(0.2), scene.position_m)
+    primals = (jnp.asarray(100.0), jnp.asarray(0.2), scene.position_m)
     tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(scene.position_m) * 1e-6)
-    native_value, native_tangent = jax.jit(lambda *a: jax.jvp(loss(pair_pass), a, tangents))(*arguments)
-    jax_value, jax_tangent = jax.jit(lambda *a: jax.jvp(loss(reference_pair_pass), a, tangents))(*arguments)
-    np.testing.assert_allclose(native_value, jax_value, rtol=1e-13)
-    np.testing.assert_allclose(native_tangent, jax_tangent, rtol=1e-12)
-    native_gradient = jax.jit(jax.grad(loss(pair_pass), argnums=(0, 1, 2)))(*arguments)
-    jax_gradient = jax.jit(jax.grad(loss(reference_pair_pass), argnums=(0, 1, 2)))(*arguments)
-    for native, reference in zip(native_gradient, jax_gradient):
-        assert np.all(np.isfinite(native))
-        np.testing.assert_allclose(native, reference, rtol=1e-12, atol=1e-12 * np.max(np.abs(reference)))
+    assert_derivatives_agree(loss(pair_pass), loss(reference_pair_pass), primals, tangents)
 
 
 def test_engine_with_the_kernel_follows_the_jax_law():
-    count, box_m, height_m = 200, 10e-3, 25e-3
-    radius = polydisperse_radii_m(count, seed=3)
-    periodic = (True, True, False)
-    position = random_packing_m(radius, (0.0, 0.0, 0.0), (box_m, box_m, height_m), periodic, seed=1, shrink=0.04)
-    velocity, angular_velocity = random_velocities(count, 0.01, seed=5)
-    scene = make_scene(
-        PeriodicBox((0.0, 0.0, -1e-3), (box_m, box_m, height_m + 2e-3), periodic),
-        (PlaneWall((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),),
-        GRAVITY_M_PER_S2,
-        LawParameters.paper(kc_over_k2=1.0 / 5.0),
-        radius,
-        position,
-        velocity,
-        angular_velocity,
-        skin_m=5e-5,
-    )
+    scene = compressed_box_scene()
+    box_m, periodic = COMPRESSED_BOX_WIDTH_M, COMPRESSED_PERIODIC
     assert scene.system.contact_implementation == "native"
     _, native = run_chunks(scene, 4, 250)
     jax_scene = dataclasses.replace(scene, system=dataclasses.replace(scene.system, contact_implementation="jax"))

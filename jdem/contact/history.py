@@ -11,7 +11,7 @@ import enum
 import jax.numpy as jnp
 from jax import Array
 
-from jdem.pytree import pytree_dataclass
+from jdem.pytree import pytree_dataclass, replace
 
 
 @pytree_dataclass
@@ -53,6 +53,11 @@ class ContactKinematics:
     effective_diameter_m: Array
     normal_velocity_m_per_s: Array
     tangential_velocity_m_per_s: Array
+
+    def only_where(self, active: Array) -> ContactKinematics:
+        """These kinematics with δ = −1 (no contact) where `active` (...,) bool is False: an empty pair
+        slot, a fixed particle against a wall."""
+        return replace(self, overlap_m=jnp.where(active, self.overlap_m, -1.0))
 
 
 class NormalBranch(enum.IntEnum):

@@ -10,13 +10,12 @@ Shapes: C pair slots, any leading batch axes `...` on every field.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 from jax import Array
 
 from jdem.contact.geometry import contact_torque, sphere_sphere_kinematics
 from jdem.contact.history import ContactHistory
 from jdem.contact.law import ContactLaw
-from jdem.pytree import pytree_dataclass, replace
+from jdem.pytree import pytree_dataclass
 
 
 @pytree_dataclass
@@ -77,8 +76,7 @@ def sphere_pair_response(law: ContactLaw, slots: PairSlots, time_step_s: Array |
         slots.velocity_j_m_per_s,
         slots.angular_velocity_i_rad_per_s,
         slots.angular_velocity_j_rad_per_s,
-    )
-    kinematics = replace(kinematics, overlap_m=jnp.where(slots.active, kinematics.overlap_m, -1.0))
+    ).only_where(slots.active)
     forces = law.evaluate(kinematics, slots.history, time_step_s)
     force_i = forces.force_on_i_N(kinematics.normal)
     return PairResponse(

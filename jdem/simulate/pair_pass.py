@@ -51,7 +51,7 @@ from jdem.contact.law import ContactLaw
 from jdem.contact.normal import HystereticSpring, LinearSpring, NormalDashpot
 from jdem.contact.pair import PairSlots, sphere_pair_response
 from jdem.contact.tangential import TangentialSpring
-from jdem.pytree import pytree_dataclass, replace
+from jdem.pytree import pytree_dataclass
 from jdem.simulate.native_library import kernel_targets
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, Space
 
@@ -188,8 +188,7 @@ def reference_wall_pass(
     force (the fixed ones)."""
     kinematics = sphere_wall_kinematics(
         distance_m, wall_normal, radius_m, velocity_m_per_s, angular_velocity_rad_per_s, surface_velocity_m_per_s
-    )
-    kinematics = replace(kinematics, overlap_m=jnp.where(active, kinematics.overlap_m, -1.0))
+    ).only_where(active)
     forces = law.evaluate(kinematics, history, time_step_s)
     force = forces.force_on_i_N(wall_normal)
     return WallPass(

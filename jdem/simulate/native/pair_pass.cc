@@ -361,7 +361,7 @@ void compute_tile(const T* p, Tile<T>& t) {
     T tangential_velocity[3];
     #pragma GCC unroll 3
     for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
-    // engine._mask_contact: an empty slot has no overlap.
+    // ContactKinematics.only_where: an empty slot has no overlap.
     const T overlap = t.active[l] != T(0) ? touching_overlap : T(-1);
     const T old_spring[3] = {t.spring[0][l], t.spring[1][l], t.spring[2][l]};
     LawResult<T> r;
@@ -643,7 +643,7 @@ void compute_wall_tile(const T* p, WallTile<T>& t) {
     T tangential_velocity[3];
     #pragma GCC unroll 3
     for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
-    // engine._mask_contact: a fixed particle has no wall contact.
+    // ContactKinematics.only_where: a fixed particle has no wall contact.
     const T overlap = t.active[l] != T(0) ? touching_overlap : T(-1);
     const T old_spring[3] = {t.spring[0][l], t.spring[1][l], t.spring[2][l]};
     LawResult<T> r;
