@@ -7,7 +7,8 @@ call) at the state after one chunk of `--chunk` steps:
 - ``list build (fresh)``: `jdem.simulate.contact_list.build` without a previous list;
 - ``list build (re-key)``: the same with the previous list (its history
   re-keyed), what a rebuild inside a step does; and its two halves,
-  ``find_candidates`` and ``rekey``;
+  ``find_candidates`` (the native search where the kernels are on) and ``rekey``; and
+  ``find_candidates (JAX)``, `reference_candidates`, the JAX search, in the same process;
 - ``pair forces``: `jdem.simulate.engine.pair_forces`;
 - ``wall forces``: `jdem.simulate.engine.wall_forces` (the bed's one bottom wall);
 - ``step``: `jdem.simulate.engine.make_step(system)` (the list's `cond` not taken);
@@ -53,7 +54,7 @@ import jax
 
 from jdem.contact.law import luding_law
 from jdem.simulate.batch import MEMBER_AXIS, initialize_batch, run_batch_chunk, stack
-from jdem.simulate.contact_list import build, find_candidates, rekey
+from jdem.simulate.contact_list import build, find_candidates, reference_candidates, rekey
 from jdem.simulate.engine import make_step, pair_forces, run_chunk, wall_forces
 from jdem.pytree import replace
 
@@ -102,6 +103,9 @@ def profile(count: int, chunk: int, calls: int, chunk_repetitions: int, batch_me
         "list build (fresh)": median_time(jit_build, space, spec, x, radius, fixed, calls=calls),
         "list build (re-key)": median_time(jit_build, space, spec, x, radius, fixed, contacts, calls=calls),
         "  find_candidates": median_time(jit_candidates, space, spec, x, radius, fixed, calls=calls),
+        "  find_candidates (JAX)": median_time(
+            jax.jit(reference_candidates, static_argnums=(0, 1)), space, spec, x, radius, fixed, calls=calls
+        ),
         "  rekey": median_time(jit_rekey, contacts.history, contacts.keys, new_keys, calls=calls),
         "pair forces": median_time(jax.jit(pair_forces, static_argnums=(0, 5)), space, law, particles, motion, contacts, dt, calls=calls),
         "wall forces": median_time(

@@ -29,8 +29,8 @@ from jdem.simulate.engine import initialize, make_step, pair_forces
 
 from benchmarks.prepared import settled
 from benchmarks.settled_bed import contact_law
+from benchmarks.small_cell import DEMO_CONFIG
 
-DEMO_CONFIG = Path(__file__).resolve().parents[1] / "jdem" / "presets" / "demo.toml"
 BOOKKEEPING = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast"}
 REDUCERS = {"add", "maximum", "minimum", "and", "or", "multiply"}
 # "%name = shape opcode(": the shape is one token or a tuple "(f64[...], s8[...])" (multi-output fusions, custom calls)

@@ -9,6 +9,13 @@ ones included, as the engine moves them).
 
     python -m benchmarks.small_cell                       # native and jax, 2,000-step chunks, 5 repetitions
     python -m benchmarks.small_cell --implementations native --steps 5000
+    git worktree add /tmp/before f5fc08d                  # the engine when issue 13 was filed
+    python -m benchmarks.small_cell --baseline-tree /tmp/before
+
+`--baseline-tree PATH` also times, in a subprocess with that source tree's `jdem` first on the path
+(a checkout of an earlier commit), the same demo config with that tree's default engine, between
+this tree's implementations: the before and after of a change in one command. Only APIs that
+every version has are used there (`parse_config`, `build_scenario`, `initialize`, `run_chunk`).
 """
 
 from __future__ import annotations
@@ -18,23 +25,31 @@ import dataclasses
 import json
 import os
 import statistics
+import subprocess
+import sys
 import time
 import tomllib
+from pathlib import Path
 
 import jdem  # noqa: F401  (enables float64)
 import jax
 
 from jdem.scenarios import build_scenario, parse_config
 from jdem.simulate.engine import initialize, run_chunk
-from jdem.simulate.pair_pass import CONTACT_IMPLEMENTATIONS
 
-from benchmarks.hlo_ops import DEMO_CONFIG
+# This file also runs as a script under an older source tree (--baseline-tree), whose `benchmarks`
+# and `jdem` may lack what this version has: only the APIs above are imported at the top.
+DEMO_CONFIG = Path(__file__).resolve().parents[1] / "jdem" / "presets" / "demo.toml"
+IMPLEMENTATIONS = ("native", "jax")
 
 
-def time_implementation(implementation: str, steps: int, repetitions: int) -> dict:
-    """ms per step of the demo cell with `implementation` (the median chunk), and its rate."""
+def time_implementation(implementation: str | None, steps: int, repetitions: int) -> dict:
+    """ms per step of the demo cell with `implementation` (the median chunk), and its rate; None: the
+    engine's default (an older tree's engine, which may have no choice)."""
     demo = build_scenario(parse_config(tomllib.loads(DEMO_CONFIG.read_text())))
-    system = dataclasses.replace(demo.system, contact_implementation=implementation)
+    system = demo.system
+    if implementation is not None:
+        system = dataclasses.replace(system, contact_implementation=implementation)
     state = initialize(system, demo.law, demo.particles, demo.initial_position_m, dtype=demo.dtype)
     system, state, _, _ = run_chunk(system, state, demo.law, demo.particles, steps)  # compile, warm up
     jax.block_until_ready(state)
@@ -46,7 +61,7 @@ def time_implementation(implementation: str, steps: int, repetitions: int) -> di
         seconds.append(time.perf_counter() - start)
     step_s = statistics.median(seconds) / steps
     return {
-        "implementation": implementation,
+        "implementation": implementation or "default",
         "particles": demo.particles.count,
         "pair_slots": int(state.contacts.pairs.shape[0]),
         "steps": steps,
@@ -56,15 +71,37 @@ def time_implementation(implementation: str, steps: int, repetitions: int) -> di
     }
 
 
+def time_tree(tree: Path, steps: int, repetitions: int) -> dict:
+    """`time_implementation(None, ...)` in a subprocess whose `jdem` is the one of source tree `tree`."""
+    command = [sys.executable, str(Path(__file__).resolve()), "--worker", "--steps", str(steps),
+               "--repetitions", str(repetitions)]
+    environment = {**os.environ, "PYTHONPATH": str(tree)}
+    done = subprocess.run(command, cwd=tree, env=environment, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"the baseline tree {tree} failed:\n{done.stderr[-3000:]}")
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    return {**result, "implementation": f"{tree}"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.small_cell", description=__doc__.splitlines()[0])
-    parser.add_argument("--implementations", nargs="+", default=list(CONTACT_IMPLEMENTATIONS), choices=CONTACT_IMPLEMENTATIONS)
+    parser.add_argument("--implementations", nargs="+", default=list(IMPLEMENTATIONS), choices=IMPLEMENTATIONS)
+    parser.add_argument("--baseline-tree", type=Path, help="also time the demo with the jdem of this source tree")
     parser.add_argument("--steps", type=int, default=2_000)
     parser.add_argument("--repetitions", type=int, default=5)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repetitions < 1:
         parser.error(f"--steps {args.steps} and --repetitions {args.repetitions} must be >= 1")
-    results = [time_implementation(implementation, args.steps, args.repetitions) for implementation in args.implementations]
+    if args.worker:
+        print(json.dumps(time_implementation(None, args.steps, args.repetitions)))
+        return 0
+    if args.baseline_tree is not None and not (args.baseline_tree / "jdem" / "__init__.py").is_file():
+        parser.error(f"--baseline-tree {args.baseline_tree}: not a jdem source tree (no jdem/__init__.py)")
+    results = [time_implementation(implementation, args.steps, args.repetitions) for implementation in args.implementations[:1]]
+    if args.baseline_tree is not None:
+        results.append(time_tree(args.baseline_tree.resolve(), args.steps, args.repetitions))
+    results += [time_implementation(implementation, args.steps, args.repetitions) for implementation in args.implementations[1:]]
     for result in results:
         print(
             f"demo cell ({result['particles']} particles, {result['pair_slots']} slots), {result['implementation']:>6}: "

@@ -50,8 +50,8 @@ from engine_helpers import (
     touching_pair_history,
 )
 from jdem.contact.history import ContactHistory
-from jdem.simulate.cells import RegularGrid, SectorGrid, half_neighbours
-from jdem.simulate.contact_list import ContactListSpec, build, rekey
+from jdem.simulate.cells import RegularGrid, SectorGrid, half_neighbours, symmetric_neighbours
+from jdem.simulate.contact_list import ContactListSpec, build, find_candidates, reference_candidates, rekey
 from jdem.errors import ConfigError
 from jdem.simulate.engine import System, grow_until_fits
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, rotation_about_z
@@ -61,7 +61,8 @@ from jdem.simulate.walls import PlaneWall
 # candidates against brute force
 
 SKIN_M = 4e-4  # large, so that many non-touching pairs are candidates
-_build = jax.jit(build, static_argnums=(0, 1))  # compiles faster than running op by op
+_build = jax.jit(build, static_argnums=(0, 1), static_argnames=("implementation",))  # compiles faster than op by op
+IMPLEMENTATIONS = ["native", "jax"]  # the native candidate search (CPU kernel) and the JAX one
 
 
 def _brute_force_candidates(separation: np.ndarray, radius: np.ndarray, fixed: np.ndarray, skin_m: float) -> set:
@@ -85,10 +86,12 @@ def _sector_separations(position: np.ndarray, angle_rad: float) -> np.ndarray:
     return np.take_along_axis(separations, shortest[None, :, :, None], axis=0)[0]
 
 
-def _listed_pairs(space, position: np.ndarray, radius: np.ndarray, fixed: np.ndarray, pair_capacity: int = 4000):
+def _listed_pairs(space, position: np.ndarray, radius: np.ndarray, fixed: np.ndarray, implementation: str):
     """A contact list built with skin SKIN_M and ample capacities, and the set of its pairs."""
-    spec = ContactListSpec(SKIN_M, float(radius.max()), pair_capacity, cell_capacity=64)
-    contacts = _build(space, spec, jnp.asarray(position), jnp.asarray(radius), jnp.asarray(fixed))
+    spec = ContactListSpec(SKIN_M, float(radius.max()), pair_capacity=4000, cell_capacity=64)
+    contacts = _build(
+        space, spec, jnp.asarray(position), jnp.asarray(radius), jnp.asarray(fixed), implementation=implementation
+    )
     return contacts, {(int(i), int(j)) for i, j in np.asarray(contacts.pairs)[np.asarray(contacts.valid)]}
 
 
@@ -120,26 +123,28 @@ def _assert_well_formed(contacts, count: int, expected: set) -> None:
     assert not bool(contacts.overflow)
 
 
-def test_free_space_candidates_equal_brute_force() -> None:
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_free_space_candidates_equal_brute_force(implementation: str) -> None:
     """FreeSpace, with 70 % of the particles outside the grid bounds along some axis (binned into edge cells)."""
     radius, fixed = _random_particles(150, seed=11)
     position = np.random.default_rng(12).uniform(-3e-3, 15e-3, (150, 3))
     space = FreeSpace((0.0, 0.0, 0.0), (12e-3, 12e-3, 12e-3))
-    contacts, listed = _listed_pairs(space, position, radius, fixed)
+    contacts, listed = _listed_pairs(space, position, radius, fixed, implementation)
     expected = _brute_force_candidates(_box_separations(position, np.ones(3), np.zeros(3, bool)), radius, fixed, SKIN_M)
     assert len(expected) > 100
     assert listed == expected
     _assert_well_formed(contacts, 150, expected)
 
 
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 @pytest.mark.parametrize("periodic", [(True, True, True), (True, False, True), (False, True, False)])
-def test_periodic_box_candidates_equal_brute_force(periodic: tuple[bool, bool, bool]) -> None:
+def test_periodic_box_candidates_equal_brute_force(periodic: tuple[bool, bool, bool], implementation: str) -> None:
     """PeriodicBox periodic along all or some axes (minimum image there), with a lower corner ≠ 0."""
     radius, fixed = _random_particles(150, seed=13)
     lower, size = np.array([-2e-3, 1e-3, 0.5e-3]), np.array([10.5e-3, 12e-3, 11e-3])
     position = lower + np.random.default_rng(14).uniform(0.0, 1.0, (150, 3)) * size
     space = PeriodicBox(tuple(lower), tuple(lower + size), periodic)
-    contacts, listed = _listed_pairs(space, position, radius, fixed)
+    contacts, listed = _listed_pairs(space, position, radius, fixed, implementation)
     expected = _brute_force_candidates(_box_separations(position, size, np.asarray(periodic)), radius, fixed, SKIN_M)
     across = [(i, j) for i, j in expected if np.any(np.abs(position[i] - position[j]) > 0.5 * size)]
     assert len(expected) > 100 and len(across) > 5  # pairs through the periodic boundaries
@@ -147,13 +152,14 @@ def test_periodic_box_candidates_equal_brute_force(periodic: tuple[bool, bool, b
     _assert_well_formed(contacts, 150, expected)
 
 
-def test_periodic_sector_candidates_equal_brute_force() -> None:
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_periodic_sector_candidates_equal_brute_force(implementation: str) -> None:
     """PeriodicSector (Φ = 30°): pairs across the seam φ = 0 / φ = Φ are found through the rotated image."""
     angle = math.radians(30.0)
     radius, fixed = _random_particles(150, seed=15)
     position = _sector_positions(150, angle, seed=16)
     space = PeriodicSector(angle, 15e-3, 35e-3, -5e-3, 5e-3)
-    contacts, listed = _listed_pairs(space, position, radius, fixed)
+    contacts, listed = _listed_pairs(space, position, radius, fixed, implementation)
     expected = _brute_force_candidates(_sector_separations(position, angle), radius, fixed, SKIN_M)
     phi = np.arctan2(position[:, 1], position[:, 0])
     across = [(i, j) for i, j in expected if abs(phi[i] - phi[j]) > 0.5 * angle]
@@ -229,17 +235,22 @@ def _crowded_box() -> tuple[PeriodicBox, np.ndarray, np.ndarray]:
     return PeriodicBox((0.0, 0.0, 0.0), (10.5e-3, 10.5e-3, 10.5e-3)), position, radius
 
 
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 @pytest.mark.parametrize(
     "pair_capacity, cell_capacity, overflows",
     [(1000, 32, False), (40, 32, True), (1000, 2, True)],
     ids=["ample", "too-few-pair-slots", "too-few-cell-slots"],
 )
-def test_overflow_flag_and_needs(pair_capacity: int, cell_capacity: int, overflows: bool) -> None:
-    """A build that needs more pair or cell slots than it has sets `overflow` and records what it needed."""
+def test_overflow_flag_and_needs(pair_capacity: int, cell_capacity: int, overflows: bool, implementation: str) -> None:
+    """A build that needs more pair or cell slots than it has sets `overflow` and records what it needed
+    (the native search has no per-cell buffer, but reports the same need and so the same overflow)."""
     space, position, radius = _crowded_box()
     args = (jnp.asarray(position), jnp.asarray(radius), jnp.zeros(100, bool))
-    ample = _build(space, ContactListSpec(SKIN_M, float(radius.max()), 1000, 32), *args)
-    contacts = _build(space, ContactListSpec(SKIN_M, float(radius.max()), pair_capacity, cell_capacity), *args)
+    ample = _build(space, ContactListSpec(SKIN_M, float(radius.max()), 1000, 32), *args, implementation=implementation)
+    contacts = _build(
+        space, ContactListSpec(SKIN_M, float(radius.max()), pair_capacity, cell_capacity), *args,
+        implementation=implementation,
+    )
     assert bool(contacts.overflow) == overflows
     assert int(contacts.needed_per_cell) == int(ample.needed_per_cell) > 2
     if cell_capacity >= int(ample.needed_per_cell):  # all cells seen: every candidate counted
@@ -247,7 +258,9 @@ def test_overflow_flag_and_needs(pair_capacity: int, cell_capacity: int, overflo
     listed = {tuple(pair) for pair in np.asarray(contacts.pairs)[np.asarray(contacts.valid)].tolist()}
     assert listed <= {tuple(pair) for pair in np.asarray(ample.pairs)[np.asarray(ample.valid)].tolist()}
     # the flag is sticky across rebuilds until cleared
-    rebuilt = _build(space, ContactListSpec(SKIN_M, float(radius.max()), 1000, 32), *args, contacts)
+    rebuilt = _build(
+        space, ContactListSpec(SKIN_M, float(radius.max()), 1000, 32), *args, contacts, implementation=implementation
+    )
     assert bool(rebuilt.overflow) == overflows
 
 
@@ -296,13 +309,67 @@ def test_periodic_axis_with_fewer_than_three_cells_raises(space) -> None:
         build(space, spec, jnp.full((4, 3), 5e-3).at[:, 0].set(40e-3), jnp.full(4, 1e-3), jnp.zeros(4, bool))
 
 
-def test_non_periodic_axis_may_have_fewer_than_three_cells() -> None:
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_non_periodic_axis_may_have_fewer_than_three_cells(implementation: str) -> None:
     """A thin non-periodic extent is fine (no wrap-around, no double listing)."""
     space = PeriodicBox((0.0, 0.0, 0.0), (12e-3, 12e-3, 4e-3), (True, True, False))
     radius = np.full(3, 1e-3)
     position = np.array([[1e-3, 1e-3, 1e-3], [2.9e-3, 1e-3, 1e-3], [11.5e-3, 1e-3, 1e-3]])
-    contacts, listed = _listed_pairs(space, position, radius, np.zeros(3, bool))
+    contacts, listed = _listed_pairs(space, position, radius, np.zeros(3, bool), implementation)
     assert listed == {(0, 1), (0, 2)}
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_native_search_gives_the_jax_search_list_in_both_precisions_and_under_vmap(dtype) -> None:
+    """The native candidate search (`find_candidates(..., "native")`) against the JAX one
+    (`reference_candidates`): the same pairs, keys and needs, bit for bit, in a periodic sector and a
+    periodic box, in float64 and float32, for one member and for a vmapped batch of two (one kernel call),
+    and with a capacity too small (the same need; the first pairs in key order written)."""
+    angle = math.radians(30.0)
+    radius, fixed = _random_particles(150, seed=31)
+    cases = [
+        (PeriodicSector(angle, 15e-3, 35e-3, -5e-3, 5e-3), _sector_positions(150, angle, seed=32),
+         _sector_positions(150, angle, seed=33)),
+        (PeriodicBox((0.0, 0.0, 0.0), (10.5e-3, 12e-3, 11e-3), (True, True, False)),
+         np.random.default_rng(34).uniform(0.0, 10.5e-3, (150, 3)), np.random.default_rng(35).uniform(0.0, 10.5e-3, (150, 3))),
+    ]
+    for space, first, second in cases:
+        for capacity in (4000, 60):
+            spec = ContactListSpec(SKIN_M, float(radius.max()), capacity, cell_capacity=64)
+            args = (jnp.asarray(radius, dtype), jnp.asarray(fixed))
+            native = jax.jit(lambda x: find_candidates(space, spec, x, *args, "native"))
+            reference = jax.jit(lambda x: reference_candidates(space, spec, x, *args))
+            positions = jnp.stack([jnp.asarray(first, dtype), jnp.asarray(second, dtype)])
+            for got, want in [(native(positions[0]), reference(positions[0])),
+                              (jax.vmap(native)(positions), jax.vmap(reference)(positions))]:
+                got_pairs, got_keys, got_needed, got_per_cell = (np.asarray(a) for a in got)
+                want_pairs, want_keys, want_needed, want_per_cell = (np.asarray(a) for a in want)
+                np.testing.assert_array_equal(got_needed, want_needed)
+                np.testing.assert_array_equal(got_per_cell, want_per_cell)
+                if capacity == 4000:
+                    assert np.all(want_needed > 100)
+                    np.testing.assert_array_equal(got_pairs, want_pairs)
+                    np.testing.assert_array_equal(got_keys, want_keys)
+                else:  # overflowed: the native search keeps the first `capacity` keys of the full list
+                    full = reference_candidates(
+                        space, dataclasses.replace(spec, pair_capacity=4000), positions[0], *args
+                    )[1]
+                    np.testing.assert_array_equal(np.asarray(got_keys).reshape(-1, capacity)[0], np.asarray(full)[:capacity])
+
+
+@pytest.mark.parametrize("grid", [
+    RegularGrid((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (4, 3, 5), (True, False, True)),
+    SectorGrid.covering(15e-3, 35e-3, math.radians(30.0), -5e-3, 5e-3, 3.3e-3),
+], ids=["regular", "sector"])
+def test_symmetric_table_is_the_relation_the_half_table_splits(grid) -> None:
+    """`symmetric_neighbours`: c' is in the row of c iff c is in the row of c', each once; and the related
+    pairs of cells are exactly those the half-shell table lists (the native and JAX searches test the same pairs)."""
+    table, half = symmetric_neighbours(grid), half_neighbours(grid)
+    related = {(c, int(o)) for c, row in enumerate(table) for o in row if o < grid.num_cells}
+    assert all((o, c) in related for c, o in related)
+    assert all(len(set(row[row < grid.num_cells])) == int(np.sum(row < grid.num_cells)) for row in table)
+    from_half = {pair for c, row in enumerate(half) for o in row if o < grid.num_cells for pair in ((c, int(o)), (int(o), c))}
+    assert related == from_half
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,7 +10,9 @@
   with its pair, key, history and forces, `CONTACT_COPIES` times over (the
   list, the network of a force evaluation, the chunk loop's copies);
 - the candidate search of a rebuild: 27 neighbour cells × `cell_capacity`
-  slots per particle (a mask, the other particle, the flat index);
+  slots per particle (a mask, the other particle, the flat index), what the
+  JAX search needs; the native search (`jdem.simulate.contact_list`) needs none,
+  but a machine without a C++ compiler runs the JAX one, so the estimate keeps it;
 - the cell grid: about `CELLS_PER_PARTICLE` cells per particle (a loose
   initial lattice), `cell_capacity` slots each;
 - the snapshots held in memory (one: the run appends each to its file).

@@ -44,6 +44,25 @@ def _pad_rows(rows: list[list[int]], fill: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
+def symmetric_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
+    """(num_cells, K) int32: for each cell, every cell related to it, padded with `num_cells`.
+
+    The relation is the grid's table made symmetric (c' neighbours c if either row lists the other),
+    the one `half_neighbours` splits in halves: a search that scans the full rows and keeps the pairs
+    i < j tests the same pairs (the native candidate search of `jdem.simulate.contact_list`)."""
+    return _pad_rows([sorted(row) for row in _symmetric_rows(grid)], grid.num_cells)
+
+
+def _symmetric_rows(grid: "RegularGrid | SectorGrid") -> list[set[int]]:
+    rows: list[set[int]] = [{cell} for cell in range(grid.num_cells)]
+    for cell, row in enumerate(grid.neighbours):
+        for other in row[row < grid.num_cells]:
+            rows[cell].add(int(other))
+            rows[int(other)].add(cell)
+    return rows
+
+
+@functools.lru_cache(maxsize=16)
 def half_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
     """(num_cells, K') int32: for each cell, itself and half of its neighbours, padded with `num_cells`.
 
@@ -53,13 +72,11 @@ def half_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
     rows hold about half of the 26 neighbours of a cubic grid, also where periodic images make the
     index distances large (assigning every pair to its lower cell would give the first cells all 26).
     """
-    table = grid.neighbours
     rows: list[set[int]] = [{cell} for cell in range(grid.num_cells)]
-    for cell, row in enumerate(table):
-        for other in row[row < grid.num_cells]:
-            low, high = sorted((cell, int(other)))
-            if low != high:
-                rows[low if (high - low) % 2 == 0 else high].add(low if (high - low) % 2 else high)
+    for cell, related in enumerate(_symmetric_rows(grid)):
+        for other in related:
+            if other > cell:
+                rows[cell if (other - cell) % 2 == 0 else other].add(other if (other - cell) % 2 == 0 else cell)
     return _pad_rows([sorted(row) for row in rows], grid.num_cells)
 
 

@@ -16,11 +16,20 @@ Fixed capacity: `pair_capacity` pair slots and `cell_capacity` particles per
 cell. A build that needs more sets `overflow` (sticky) and records what it
 needed; the host grows the capacities and redoes the chunk (`jdem.simulate.engine`).
 Empty slots hold the sentinel pair (N, N) and key N².
+
+Two implementations of the candidate search give the same list: the JAX one (`"jax"`, the
+definition), and on CPU a native kernel (`"native"`, `jdem/simulate/native/contact_search.cc`),
+which scans each particle's neighbour cells in a cell list and writes its partners in key order,
+without the JAX search's (K, N, cell_capacity) candidate arrays and global sort: it is about
+an order of magnitude faster and needs memory only for the list it returns
+(docs/performance.md). The native search ignores `cell_capacity` (it has no per-cell buffer) but
+reports the same `needed_per_cell`, so a list grows the same way with either.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -31,7 +40,14 @@ from jax import Array
 from jdem.contact.history import ContactHistory
 from jdem.pytree import pytree_dataclass, replace
 from jdem.safe_math import safe_norm
-from jdem.simulate.cells import half_neighbours
+from jdem.simulate.cells import half_neighbours, symmetric_neighbours
+from jdem.simulate.native_library import (
+    SPACE_KINDS,
+    ContactImplementation,
+    check_implementation,
+    kernel_targets,
+    space_operand,
+)
 from jdem.simulate.space import Space
 
 
@@ -93,9 +109,56 @@ class ContactList:
 
 
 def find_candidates(
+    space: Space,
+    spec: ContactListSpec,
+    position_m: Array,
+    radius_m: Array,
+    fixed: Array,
+    implementation: ContactImplementation = "native",
+) -> tuple[Array, Array, Array, Array]:
+    """All candidate pairs, sorted by key in `spec.pair_capacity` slots: the native search on CPU
+    where it can be had (`implementation="native"`, see the module doc), else `reference_candidates`.
+
+    Returns (pairs (C, 2) int32, keys (C,) int64, needed_pairs () int32, needed_per_cell () int32).
+    """
+    check_implementation(implementation)
+    targets = kernel_targets() if implementation == "native" and type(space) in SPACE_KINDS else None
+    if targets is None:
+        return reference_candidates(space, spec, position_m, radius_m, fixed)
+    position_m, radius_m = jax.lax.stop_gradient(position_m), jax.lax.stop_gradient(radius_m)
+    native = functools.partial(_native_candidates, targets.search, space, spec)
+    reference = functools.partial(reference_candidates, space, spec)
+    return jax.lax.platform_dependent(position_m, radius_m, fixed, cpu=native, default=reference)
+
+
+def _native_candidates(
+    target: str, space: Space, spec: ContactListSpec, position_m: Array, radius_m: Array, fixed: Array
+) -> tuple[Array, Array, Array, Array]:
+    count, capacity = position_m.shape[0], spec.pair_capacity
+    grid = space.cell_grid(spec.cutoff_m)
+    result_shapes = (
+        jax.ShapeDtypeStruct((capacity, 2), jnp.int32),
+        jax.ShapeDtypeStruct((capacity,), jnp.int64),
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+    )
+    call = jax.ffi.ffi_call(target, result_shapes, vmap_method="broadcast_all")
+    return call(
+        space_operand(space, position_m.dtype),
+        position_m,
+        radius_m.astype(position_m.dtype),
+        fixed.astype(bool),
+        grid.cell_of(position_m).astype(jnp.int32),
+        jnp.asarray(symmetric_neighbours(grid)),
+        space_kind=SPACE_KINDS[type(space)],
+        skin_m=float(spec.skin_m),
+    )
+
+
+def reference_candidates(
     space: Space, spec: ContactListSpec, position_m: Array, radius_m: Array, fixed: Array
 ) -> tuple[Array, Array, Array, Array]:
-    """All candidate pairs, compacted into `spec.pair_capacity` slots and sorted by key.
+    """All candidate pairs, compacted into `spec.pair_capacity` slots and sorted by key (JAX).
 
     Each particle tests the particles of the cells in its cell's row of the half-shell table
     (`jdem.simulate.cells.half_neighbours`; in its own cell only those of higher index), so every
@@ -163,9 +226,11 @@ def build(
     radius_m: Array,
     fixed: Array,
     previous: ContactList | None = None,
+    implementation: ContactImplementation = "native",
 ) -> ContactList:
-    """A new contact list at `position_m`, with the history of `previous` re-keyed onto it."""
-    pairs, keys, needed_pairs, needed_per_cell = find_candidates(space, spec, position_m, radius_m, fixed)
+    """A new contact list at `position_m`, with the history of `previous` re-keyed onto it
+    (`implementation`: the candidate search's, see `find_candidates`)."""
+    pairs, keys, needed_pairs, needed_per_cell = find_candidates(space, spec, position_m, radius_m, fixed, implementation)
     overflow = (needed_pairs > spec.pair_capacity) | (needed_per_cell > spec.cell_capacity)
     if previous is None:
         history = ContactHistory.zeros((spec.pair_capacity,), position_m.dtype)
@@ -202,8 +267,10 @@ def maybe_rebuild(
     radius_m: Array,
     fixed: Array,
     batch_axis_name: str | None = None,
+    implementation: ContactImplementation = "native",
 ) -> ContactList:
-    """Rebuild (under `lax.cond`) if the skin is used up, else return `contacts` unchanged.
+    """Rebuild (under `lax.cond`) if the skin is used up, else return `contacts` unchanged
+    (`implementation`: the candidate search's, see `find_candidates`).
 
     Under `jax.vmap(..., axis_name=batch_axis_name)` the decision is taken for the whole batch
     (every member rebuilds when any needs to): a per-member predicate would turn the `cond` into a
@@ -214,7 +281,7 @@ def maybe_rebuild(
         needed = jax.lax.psum(needed.astype(jnp.int32), batch_axis_name) > 0
     return jax.lax.cond(
         needed,
-        lambda: build(space, spec, position_m, radius_m, fixed, contacts),
+        lambda: build(space, spec, position_m, radius_m, fixed, contacts, implementation),
         lambda: contacts,
     )
 

@@ -54,9 +54,10 @@ class System:
         gravity_m_per_s2: gravitational acceleration vector (m/s²).
         time_step_s: dt (s).
         contact_list: sizes of the contact list.
-        contact_implementation: how pair slots and wall contacts are evaluated, ``"native"`` (the fused
-            kernels where they apply, default) or ``"jax"`` (the JAX law only); same physics to round-off
-            (`jdem.simulate.pair_pass`).
+        contact_implementation: how pair slots and wall contacts are evaluated and the contact list's
+            candidates found, ``"native"`` (the CPU kernels where they apply, default) or ``"jax"`` (JAX
+            only); same physics to round-off and the same lists (`jdem.simulate.pair_pass`,
+            `jdem.simulate.contact_list`).
     """
 
     space: Space
@@ -401,13 +402,16 @@ def _initial_state(system: System, law: ContactLaw, particles: Particles, motion
     Jitted (per system), so that `initialize` and `run_chunk`'s re-initialization give the same bits.
     """
     dtype = motion.position_m.dtype
-    contacts = build(system.space, system.contact_list, motion.position_m, particles.radius_m, particles.fixed)
+    contacts = build(
+        system.space, system.contact_list, motion.position_m, particles.radius_m, particles.fixed,
+        implementation=system.contact_implementation,
+    )
     wall_history = tuple(ContactHistory.zeros((particles.count,), dtype) for _ in system.walls)
     motion, contacts, wall_history, _, _ = _evaluate(system, law, particles, motion, contacts, wall_history, 0.0)
     return SimulationState(motion, contacts, wall_history, jnp.zeros(()), jnp.zeros((), jnp.int64))
 
 
-_jitted_build = jax.jit(build, static_argnums=(0, 1))  # (space, spec) are static
+_jitted_build = jax.jit(build, static_argnums=(0, 1), static_argnames=("implementation",))  # (space, spec) are static
 
 
 def _regrow_initial_state(
@@ -426,7 +430,10 @@ def _regrow_initial_state(
             "(only a state made by initialize may carry an overflowed list)"
         )
     def fresh_list(system: System) -> ContactList:
-        return _jitted_build(system.space, system.contact_list, state.motion.position_m, particles.radius_m, particles.fixed)
+        return _jitted_build(
+            system.space, system.contact_list, state.motion.position_m, particles.radius_m, particles.fixed,
+            implementation=system.contact_implementation,
+        )
 
     system, _ = grow_until_fits(system, fresh_list, needs=state.contacts)
     return system, _initial_state(system, law, particles, state.motion)
@@ -472,7 +479,8 @@ def make_step(
             )
             motion, contacts, wall_history = _wrap(space, motion, state.contacts, state.wall_history)
             contacts = maybe_rebuild(
-                space, spec, contacts, motion.position_m, particles.radius_m, particles.fixed, batch_axis_name
+                space, spec, contacts, motion.position_m, particles.radius_m, particles.fixed, batch_axis_name,
+                system.contact_implementation,
             )
             motion, contacts, wall_history, network, statistics = _evaluate(
                 system, law, particles, motion, contacts, wall_history, dt
@@ -548,7 +556,8 @@ def with_capacity(system: System, state: SimulationState, particles: Particles, 
     """The system with new contact-list sizes, and the state's list rebuilt for them (history re-keyed)."""
     system = dataclasses.replace(system, contact_list=spec)
     contacts = _jitted_build(
-        system.space, spec, state.motion.position_m, particles.radius_m, particles.fixed, clear_overflow(state.contacts)
+        system.space, spec, state.motion.position_m, particles.radius_m, particles.fixed, clear_overflow(state.contacts),
+        implementation=system.contact_implementation,
     )
     return system, replace(state, contacts=contacts)
 

@@ -1,9 +1,10 @@
 """The native contact kernels' shared library: built on first use, cached, loaded and registered with XLA.
 
-`jdem/simulate/native/pair_pass.cc` (the fused pair pass and the wall pass of `jdem.simulate.pair_pass`) is compiled with
-the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers that jaxlib ships
-(`jax.ffi.include_dir()`), into `$XDG_CACHE_HOME/jdem/native/<key>/libjdem_pair_pass.so` (default
-`~/.cache/jdem/native`). The key hashes the source, the compiler's version, the flags and the CPU's
+`jdem/simulate/native/*.cc` (`pair_pass.cc`: the fused pair pass and the wall pass of
+`jdem.simulate.pair_pass`; `contact_search.cc`: the candidate search of `jdem.simulate.contact_list`;
+`common.h`: what they share) are compiled with the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers that jaxlib ships
+(`jax.ffi.include_dir()`) into one library, `$XDG_CACHE_HOME/jdem/native/<key>/libjdem_native.so`
+(default `~/.cache/jdem/native`). The key hashes the sources, the compiler's version, the flags and the CPU's
 feature flags (the build uses `-march=native`), so a changed kernel, compiler or machine builds
 anew; a file lock lets parallel processes (pytest workers, a sweep beside a run) build it once.
 The first build takes about 10 s (7 s on the 2-core development machine).
@@ -20,20 +21,26 @@ import ctypes
 import functools
 import hashlib
 import logging
+import math
 import os
 import shlex
 import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import jax
+import jax.numpy as jnp
 from filelock import FileLock
 
-SOURCE = Path(__file__).with_name("native") / "pair_pass.cc"
-PAIR_HANDLER_SYMBOL = "JdemPairPass"
-WALL_HANDLER_SYMBOL = "JdemWallPass"
-LIBRARY_NAME = "libjdem_pair_pass.so"
+from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, Space
+
+SOURCE_DIRECTORY = Path(__file__).with_name("native")
+SOURCES = ("pair_pass.cc", "contact_search.cc")
+HEADERS = ("common.h",)
+HANDLER_SYMBOLS = {"pair": "JdemPairPass", "wall": "JdemWallPass", "search": "JdemContactSearch"}
+LIBRARY_NAME = "libjdem_native.so"
 COMPILER_FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-std=c++17", "-fPIC", "-shared")
 DISABLE_VARIABLE = "JDEM_NATIVE_KERNEL"
 
@@ -70,7 +77,8 @@ def build_key() -> str:
     except (OSError, subprocess.CalledProcessError) as error:
         raise NativeBuildError(f"no C++ compiler ({' '.join(compiler)}, set $CXX): {error}") from error
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), version.encode(), " ".join(COMPILER_FLAGS).encode(), _cpu_features().encode(),
+    sources = [(SOURCE_DIRECTORY / name).read_bytes() for name in (*SOURCES, *HEADERS)]
+    for part in (*sources, version.encode(), " ".join(COMPILER_FLAGS).encode(), _cpu_features().encode(),
                  jax.ffi.include_dir().encode()):
         digest.update(part)
         digest.update(b"\0")
@@ -89,7 +97,8 @@ def build_library(key: str) -> Path:
             return library
         with tempfile.TemporaryDirectory(dir=directory) as scratch:
             partial = Path(scratch) / LIBRARY_NAME
-            command = [*_compiler(), *COMPILER_FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", str(partial)]
+            sources = [str(SOURCE_DIRECTORY / name) for name in SOURCES]
+            command = [*_compiler(), *COMPILER_FLAGS, f"-I{jax.ffi.include_dir()}", *sources, "-o", str(partial)]
             result = subprocess.run(command, capture_output=True, text=True)
             if result.returncode != 0:
                 raise NativeBuildError(f"{' '.join(command)} failed:\n{result.stderr[-4000:]}")
@@ -99,10 +108,11 @@ def build_library(key: str) -> Path:
 
 @dataclass(frozen=True)
 class KernelTargets:
-    """Names of the registered custom-call targets (CPU): the pair pass and the wall pass."""
+    """Names of the registered custom-call targets (CPU): the pair pass, the wall pass and the candidate search."""
 
     pair: str
     wall: str
+    search: str
 
 
 @functools.lru_cache(maxsize=1)
@@ -113,11 +123,37 @@ def kernel_targets() -> KernelTargets | None:
     try:
         key = build_key()
         library = ctypes.CDLL(str(build_library(key)))
-        handlers = {name: getattr(library, symbol) for name, symbol in (("pair", PAIR_HANDLER_SYMBOL), ("wall", WALL_HANDLER_SYMBOL))}
+        handlers = {name: getattr(library, symbol) for name, symbol in HANDLER_SYMBOLS.items()}
     except (NativeBuildError, OSError, AttributeError) as error:
         _log.warning("jdem: the native contact kernels are not available, contacts use the JAX law (slower): %s", error)
         return None
-    targets = KernelTargets(pair=f"jdem_pair_pass_{key}", wall=f"jdem_wall_pass_{key}")
+    targets = KernelTargets(**{name: f"jdem_{name}_{key}" for name in HANDLER_SYMBOLS})
     for name, handler in handlers.items():
         jax.ffi.register_ffi_target(getattr(targets, name), jax.ffi.pycapsule(handler), platform="cpu")
     return targets
+
+
+ContactImplementation = Literal["native", "jax"]
+CONTACT_IMPLEMENTATIONS: tuple[str, ...] = ("native", "jax")
+
+
+def check_implementation(implementation: str) -> None:
+    """Raise ValueError naming the allowed values unless `implementation` is one of CONTACT_IMPLEMENTATIONS."""
+    if implementation not in CONTACT_IMPLEMENTATIONS:
+        raise ValueError(
+            f"implementation = {implementation!r} is not allowed; allowed values: {', '.join(CONTACT_IMPLEMENTATIONS)}"
+        )
+
+
+SPACE_KINDS = {FreeSpace: 0, PeriodicBox: 1, PeriodicSector: 2}
+"""The kernels' `space_kind` attribute for each space they implement."""
+
+
+def space_operand(space: Space, dtype: jnp.dtype) -> jax.Array:
+    """The kernels' space operand (8,): box size (3), periodic flags (3), cos and sin of the sector angle."""
+    if isinstance(space, PeriodicBox):
+        size, periodic = [u - l for u, l in zip(space.upper, space.lower)], [float(p) for p in space.periodic]
+    else:
+        size, periodic = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
+    angle = space.angle_rad if isinstance(space, PeriodicSector) else 0.0
+    return jnp.asarray([*size, *periodic, math.cos(angle), math.sin(angle)], dtype)

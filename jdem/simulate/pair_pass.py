@@ -36,9 +36,7 @@ Shapes: N particles, C pair slots.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -52,11 +50,16 @@ from jdem.contact.normal import HystereticSpring, LinearSpring, NormalDashpot
 from jdem.contact.pair import PairSlots, sphere_pair_response
 from jdem.contact.tangential import TangentialSpring
 from jdem.pytree import pytree_dataclass
-from jdem.simulate.native_library import kernel_targets
-from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, Space
+from jdem.simulate.native_library import (
+    CONTACT_IMPLEMENTATIONS,
+    SPACE_KINDS,
+    ContactImplementation,
+    check_implementation,
+    kernel_targets,
+    space_operand,
+)
+from jdem.simulate.space import Space
 
-ContactImplementation = Literal["native", "jax"]
-CONTACT_IMPLEMENTATIONS: tuple[str, ...] = ("native", "jax")
 
 
 @pytree_dataclass
@@ -159,7 +162,7 @@ def pair_pass(
     """The pair pass: the native kernel where it applies (see the module doc), else `reference_pair_pass`."""
     arguments = (radius_m, position_m, velocity_m_per_s, angular_velocity_rad_per_s, pairs, history)
     law_structure = _native_law_structure(law, implementation)
-    if law_structure is None or type(space) not in _SPACE_KINDS:
+    if law_structure is None or type(space) not in SPACE_KINDS:
         return reference_pair_pass(space, law, *arguments, time_step_s)
     targets = kernel_targets()
     if targets is None:
@@ -226,15 +229,9 @@ def wall_pass(
     return _native_pass(kernel, reference, _parameters(law, time_step_s, radius_m.dtype), *arguments)
 
 
-_SPACE_KINDS = {FreeSpace: 0, PeriodicBox: 1, PeriodicSector: 2}
-
-
 def _native_law_structure(law: ContactLaw, implementation: ContactImplementation) -> tuple[bool, bool] | None:
     """(linear spring, Coulomb limit on |f_n|) if the native kernels are asked for and implement `law`, else None."""
-    if implementation not in CONTACT_IMPLEMENTATIONS:
-        raise ValueError(
-            f"implementation = {implementation!r} is not allowed; allowed values: {', '.join(CONTACT_IMPLEMENTATIONS)}"
-        )
+    check_implementation(implementation)
     parts_known = (
         type(law.spring) in (HystereticSpring, LinearSpring)
         and type(law.adhesion) is LinearAdhesion
@@ -249,16 +246,6 @@ def _native_law_structure(law: ContactLaw, implementation: ContactImplementation
 def _parameters(law: ContactLaw, time_step_s: Array | float, dtype: jnp.dtype) -> Array:
     """The kernels' parameter operand (9,): the law's parameters and dt."""
     return jnp.stack([jnp.asarray(value, dtype) for value in (*_law_parameters(law), time_step_s)])
-
-
-def _space_parameters(space: Space, dtype: jnp.dtype) -> Array:
-    """The kernel's space operand: box size (3), periodic flags (3), cos and sin of the sector angle."""
-    if isinstance(space, PeriodicBox):
-        size, periodic = [u - l for u, l in zip(space.upper, space.lower)], [float(p) for p in space.periodic]
-    else:
-        size, periodic = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
-    angle = space.angle_rad if isinstance(space, PeriodicSector) else 0.0
-    return jnp.asarray([*size, *periodic, math.cos(angle), math.sin(angle)], dtype)
 
 
 def _law_parameters(law: ContactLaw) -> tuple:
@@ -337,7 +324,7 @@ def _call_pair_kernel(
     linear_spring, absolute_normal = law_structure
     force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch = call(
         parameters,
-        _space_parameters(space, dtype),
+        space_operand(space, dtype),
         pairs.astype(jnp.int32),
         pairs[:, 0] < radius_m.shape[0],
         radius_m.astype(dtype),
@@ -346,7 +333,7 @@ def _call_pair_kernel(
         angular_velocity_rad_per_s.astype(dtype),
         history.max_overlap_m.astype(dtype),
         history.tangential_spring_m.astype(dtype),
-        space_kind=_SPACE_KINDS[type(space)],
+        space_kind=SPACE_KINDS[type(space)],
         linear_spring=int(linear_spring),
         absolute_normal=int(absolute_normal),
     )

@@ -42,20 +42,20 @@
 #include <utility>
 #include <vector>
 
-#include "xla/ffi/api/ffi.h"
+#include "common.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
+using namespace jdem_native;
+
 constexpr int kParameterCount = 9;
-constexpr int kSpaceParameterCount = 8;
 constexpr int64_t kBlockSlots = 4096;
 constexpr int64_t kTileSlots = 32;
 constexpr int64_t kParticipants = 4;
 
 enum Branch : int8_t { kNoContact = 0, kLoading = 1, kUnloading = 2, kLimit = 3, kAdhesive = 4 };
-enum SpaceKind : int64_t { kFreeSpace = 0, kPeriodicBox = 1, kPeriodicSector = 2 };
 
 template <typename T>
 struct Operands {
@@ -114,19 +114,6 @@ inline T safe_divide(T numerator, T denominator, T fallback) {
   return is_zero ? fallback : quotient;
 }
 
-// Vectors (3) rotated about z by `turns` in {-1, 0, 1} sector angles (PeriodicSector.rotate): the
-// identity for turns = 0, as in every other space.
-template <typename T>
-inline void rotate(const T* v, int turns, T cosine, T sine, T* out) {
-  if (turns == 0) {
-    out[0] = v[0], out[1] = v[1], out[2] = v[2];
-    return;
-  }
-  const T s = T(turns) * sine;
-  out[0] = cosine * v[0] - s * v[1];
-  out[1] = s * v[0] + cosine * v[1];
-  out[2] = v[2];
-}
 
 // A tile of kTileSlots slots in structure-of-arrays form: the compute loop over it is straight-line
 // arithmetic with selects, which the compiler vectorises across slots (SIMD lanes).
@@ -144,35 +131,6 @@ struct Tile {
   T overlap[kTileSlots], normal_force[kTileSlots], new_max_overlap[kTileSlots], branch[kTileSlots];
 };
 
-// The image of j nearest to i (the space's `image`), and the turns applied to j to get it.
-template <typename T>
-inline int nearest_image(const Operands<T>& o, const T* space, const T* xi, const T* xj, T* image) {
-  if (o.space_kind == kPeriodicBox) {
-    for (int k = 0; k < 3; ++k) {
-      const T size = space[k];
-      image[k] = xj[k] + space[3 + k] * size * std::nearbyint((xi[k] - xj[k]) / size);
-    }
-    return 0;
-  }
-  if (o.space_kind == kPeriodicSector) {
-    const T cosine = space[6], sine = space[7];
-    T candidates[3][3];
-    T distance2[3];
-    for (int c = 0; c < 3; ++c) {
-      rotate(xj, c - 1, cosine, sine, candidates[c]);
-      T sum = T(0);
-      for (int k = 0; k < 3; ++k) sum += (xi[k] - candidates[c][k]) * (xi[k] - candidates[c][k]);
-      distance2[c] = sum;
-    }
-    const bool minus_nearer = distance2[0] < std::min(distance2[1], distance2[2]);
-    const bool plus_nearer = distance2[2] < std::min(distance2[0], distance2[1]);
-    const int turns = minus_nearer ? -1 : (plus_nearer ? 1 : 0);
-    for (int k = 0; k < 3; ++k) image[k] = candidates[turns + 1][k];
-    return turns;
-  }
-  for (int k = 0; k < 3; ++k) image[k] = xj[k];
-  return 0;
-}
 
 template <typename T>
 void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t count, Tile<T>& t) {
@@ -188,7 +146,7 @@ void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t coun
     const int64_t i = base + std::min(first, n - 1), j = base + std::min(second, n - 1);
     const T* xi = o.position + 3 * i;
     T image[3];
-    const int turns = nearest_image(o, space, xi, o.position + 3 * j, image);
+    const int turns = nearest_image(o.space_kind, space, xi, o.position + 3 * j, image);
     t.turns[l] = turns;
     T vj[3], wj[3];
     rotate(o.velocity + 3 * j, turns, cosine, sine, vj);
@@ -241,6 +199,27 @@ void store_tile(const Tile<T>& t, const Operands<T>& o, const T* space, int64_t 
       for (int k = 0; k < 3; ++k) force[3 * j + k] += force_j[k], torque[3 * j + k] += torque_j_frame[k];
     }
   }
+}
+
+// True if no slot of [begin, begin + count) is active. The list keeps its empty slots (sentinel pairs,
+// inactive) after the used ones, so about a third of the tiles, the list's headroom, are such tiles.
+template <typename T>
+inline bool none_active(const Operands<T>& o, int64_t begin, int64_t count) {
+  bool any = false;
+  for (int64_t l = 0; l < count; ++l) any |= o.active[begin + l];
+  return !any;
+}
+
+// The results of inactive slots, what compute_tile gives them (no contact: overlap -1, all else
+// zero), written without gathering or evaluating them; they add nothing to the particles.
+template <typename T>
+void store_empty_tile(const Operands<T>& o, int64_t begin, int64_t count) {
+  std::fill(o.overlap + begin, o.overlap + begin + count, T(-1));
+  std::fill(o.normal_force + begin, o.normal_force + begin + count, T(0));
+  std::fill(o.new_max_overlap + begin, o.new_max_overlap + begin + count, T(0));
+  std::fill(o.tangential_force + 3 * begin, o.tangential_force + 3 * (begin + count), T(0));
+  std::fill(o.new_spring + 3 * begin, o.new_spring + 3 * (begin + count), T(0));
+  std::fill(o.branch + begin, o.branch + begin + count, int8_t(kNoContact));
 }
 
 // What the contact law gives one contact (ContactLaw.evaluate): all zero where not in contact.
@@ -400,6 +379,10 @@ void run_participant_as(const Operands<T>& o, int64_t member, int64_t participan
     const int64_t end = std::min((member + 1) * per_member, begin + kBlockSlots);
     for (int64_t first = begin; first < end; first += kTileSlots) {
       const int64_t count = std::min(kTileSlots, end - first);
+      if (none_active(o, first, count)) {
+        store_empty_tile(o, first, count);
+        continue;
+      }
       load_tile(o, member, first, count, tile);
       compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
       store_tile(tile, o, space, first, count, force, torque);
@@ -416,44 +399,6 @@ void run_participant(const Operands<T>& o, int64_t member, int64_t participant, 
   });
 }
 
-// Runs run_item(0 .. items - 1) on the calling thread and on tasks of the pool. Items are claimed
-// from a shared counter; the caller waits only for tasks that claimed one, so a task the pool starts
-// late (or never) cannot block it, and a late task touches nothing but the shared queue.
-struct WorkQueue {
-  std::atomic<int64_t> next{0};
-  std::atomic<int64_t> busy{0};
-};
-
-template <typename RunItem>
-void run_items(ffi::ThreadPool& pool, int64_t items, const RunItem& run_item) {
-  if (items == 1) {
-    run_item(0);
-    return;
-  }
-  auto queue = std::make_shared<WorkQueue>();
-  auto work = [queue, items, &run_item]() {
-    for (;;) {
-      queue->busy.fetch_add(1);
-      const int64_t item = queue->next.fetch_add(1);
-      if (item >= items) {
-        queue->busy.fetch_sub(1);
-        return;
-      }
-      run_item(item);
-      queue->busy.fetch_sub(1);
-    }
-  };
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), items) - 1;
-  for (int64_t h = 0; h < helpers; ++h) {
-    // `work` refers to the caller's run_item: a task only calls it after claiming an item, and the
-    // caller does not return before every claimed item is done.
-    pool.Schedule([queue, items, work]() {
-      if (queue->next.load() < items) work();
-    });
-  }
-  work();
-  while (queue->busy.load() != 0) std::this_thread::yield();
-}
 
 // Work items (member, participant); participant p > 0 accumulates into its own zeroed buffer.
 template <typename T>
@@ -531,18 +476,6 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
   return ffi::Error::Success();
 }
 
-// body(T{}) for the operands' floating type T (double or float); any other type is an error.
-template <typename Body>
-ffi::Error with_float_type(ffi::DataType type, const char* pass, const Body& body) {
-  switch (type) {
-    case ffi::DataType::F64:
-      return body(double{});
-    case ffi::DataType::F32:
-      return body(float{});
-    default:
-      return ffi::Error::InvalidArgument(std::string(pass) + ": float32 or float64 operands only");
-  }
-}
 
 ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
                     ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
