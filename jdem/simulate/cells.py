@@ -43,6 +43,18 @@ def _pad_rows(rows: list[list[int]], fill: int) -> np.ndarray:
     return table
 
 
+def _group_rows(row: np.ndarray, column: np.ndarray, num_cells: int) -> np.ndarray:
+    """(num_cells, K) int32 with the `column`s of each `row` ascending, padded with `num_cells` (K: the
+    longest row); the (row, column) pairs must be distinct. Vectorised, in int32: the tables of a
+    10⁵-particle grid have ~10⁶ entries (a loop over cells took 10 s and 100 MB)."""
+    order = np.lexsort((column, row))
+    row, column = row[order], column[order]
+    position = np.arange(len(row), dtype=np.int32) - np.searchsorted(row, np.arange(num_cells, dtype=np.int32))[row]
+    table = np.full((num_cells, int(position.max()) + 1), num_cells, dtype=np.int32)
+    table[row, position] = column
+    return table
+
+
 @functools.lru_cache(maxsize=16)
 def symmetric_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
     """(num_cells, K) int32: for each cell, every cell related to it, padded with `num_cells`.
@@ -50,16 +62,14 @@ def symmetric_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
     The relation is the grid's table made symmetric (c' neighbours c if either row lists the other),
     the one `half_neighbours` splits in halves: a search that scans the full rows and keeps the pairs
     i < j tests the same pairs (the native candidate search of `jdem.simulate.contact_list`)."""
-    return _pad_rows([sorted(row) for row in _symmetric_rows(grid)], grid.num_cells)
-
-
-def _symmetric_rows(grid: "RegularGrid | SectorGrid") -> list[set[int]]:
-    rows: list[set[int]] = [{cell} for cell in range(grid.num_cells)]
-    for cell, row in enumerate(grid.neighbours):
-        for other in row[row < grid.num_cells]:
-            rows[cell].add(int(other))
-            rows[int(other)].add(cell)
-    return rows
+    if isinstance(grid, RegularGrid):  # its 3 × 3 × 3 stencils, wrapped or clipped, are a symmetric relation
+        return grid.neighbours
+    table = grid.neighbours
+    cell = np.broadcast_to(np.arange(grid.num_cells, dtype=np.int32)[:, None], table.shape)
+    listed = table < grid.num_cells
+    first, second = cell[listed].astype(np.int64), table[listed].astype(np.int64)
+    key = np.unique(np.concatenate([first * grid.num_cells + second, second * grid.num_cells + first]))
+    return _group_rows((key // grid.num_cells).astype(np.int32), (key % grid.num_cells).astype(np.int32), grid.num_cells)
 
 
 @functools.lru_cache(maxsize=16)
@@ -72,12 +82,15 @@ def half_neighbours(grid: "RegularGrid | SectorGrid") -> np.ndarray:
     rows hold about half of the 26 neighbours of a cubic grid, also where periodic images make the
     index distances large (assigning every pair to its lower cell would give the first cells all 26).
     """
-    rows: list[set[int]] = [{cell} for cell in range(grid.num_cells)]
-    for cell, related in enumerate(_symmetric_rows(grid)):
-        for other in related:
-            if other > cell:
-                rows[cell if (other - cell) % 2 == 0 else other].add(other if (other - cell) % 2 == 0 else cell)
-    return _pad_rows([sorted(row) for row in rows], grid.num_cells)
+    table = symmetric_neighbours(grid)
+    cell = np.broadcast_to(np.arange(grid.num_cells, dtype=np.int32)[:, None], table.shape)
+    upper = (table > cell) & (table < grid.num_cells)  # each related pair once, c < c'
+    low, high = cell[upper], table[upper]
+    even = (high - low) % 2 == 0
+    itself = np.arange(grid.num_cells, dtype=np.int32)
+    row = np.concatenate([np.where(even, low, high), itself])
+    column = np.concatenate([np.where(even, high, low), itself])
+    return _group_rows(row, column, grid.num_cells)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,18 +132,22 @@ class RegularGrid:
 
     @functools.cached_property
     def neighbours(self) -> np.ndarray:
-        dims = np.asarray(self.dims)
-        cells = np.stack(np.unravel_index(np.arange(self.num_cells), self.dims), axis=-1)
-        rows = []
-        for cell in cells:
-            row = set()
-            for offset in itertools.product((-1, 0, 1), repeat=3):
-                other = cell + offset
-                if any(not self.periodic[a] and not 0 <= other[a] < dims[a] for a in range(3)):
-                    continue
-                row.add(int(np.ravel_multi_index(tuple(np.mod(other, dims)), self.dims)))
-            rows.append(sorted(row))
-        return _pad_rows(rows, self.num_cells)
+        # one column per stencil offset, then each row sorted and its repeats padded (a periodic axis
+        # of fewer than 3 cells reaches a cell through two offsets): vectorised, without (M, 27, 3)
+        # temporaries (a 10⁵-particle bed has 4·10⁴ cells; the loop over cells took 10 s and 100 MB)
+        dims = np.asarray(self.dims, np.int32)
+        cells = np.stack(np.unravel_index(np.arange(self.num_cells, dtype=np.int32), self.dims), axis=-1).astype(np.int32)
+        table = np.empty((self.num_cells, 27), np.int32)
+        for column, offset in enumerate(itertools.product((-1, 0, 1), repeat=3)):
+            other = cells + np.asarray(offset, np.int32)
+            inside = np.all(np.asarray(self.periodic) | ((other >= 0) & (other < dims)), axis=-1)
+            other = np.mod(other, dims)
+            table[:, column] = np.where(inside, (other[:, 0] * dims[1] + other[:, 1]) * dims[2] + other[:, 2], self.num_cells)
+        table.sort(axis=1)
+        table[:, 1:][table[:, 1:] == table[:, :-1]] = self.num_cells
+        table.sort(axis=1)
+        width = int(np.max(np.sum(table < self.num_cells, axis=1)))
+        return np.ascontiguousarray(table[:, :width])
 
 
 @dataclasses.dataclass(frozen=True)
