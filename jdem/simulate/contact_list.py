@@ -21,8 +21,9 @@ Two implementations of the candidate search give the same list: the JAX one (`"j
 definition), and on CPU a native kernel (`"native"`, `jdem/simulate/native/contact_search.cc`),
 which scans each particle's neighbour cells in a cell list and writes its partners in key order,
 without the JAX search's (K, N, cell_capacity) candidate arrays and global sort: it is about
-an order of magnitude faster and needs memory only for the list it returns
-(docs/performance.md). The native search ignores `cell_capacity` (it has no per-cell buffer) but
+3× faster on the 8,000-particle bed and needs memory only for the list it returns
+(docs/performance.md). Under `vmap` it is one call for all members (the neighbour table is
+broadcast to each). The native search ignores `cell_capacity` (it has no per-cell buffer) but
 reports the same `needed_per_cell`, so a list grows the same way with either.
 """
 
@@ -134,7 +135,7 @@ def find_candidates(
 def _native_candidates(
     target: str, space: Space, spec: ContactListSpec, position_m: Array, radius_m: Array, fixed: Array
 ) -> tuple[Array, Array, Array, Array]:
-    count, capacity = position_m.shape[0], spec.pair_capacity
+    capacity = spec.pair_capacity
     grid = space.cell_grid(spec.cutoff_m)
     result_shapes = (
         jax.ShapeDtypeStruct((capacity, 2), jnp.int32),
