@@ -80,7 +80,7 @@ def time_tree(tree: Path, steps: int, repetitions: int) -> dict:
     if done.returncode != 0:
         raise RuntimeError(f"the baseline tree {tree} failed:\n{done.stderr[-3000:]}")
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    return {**result, "implementation": f"{tree}"}
+    return {**result, "implementation": str(tree)}
 
 
 def main(argv: list[str] | None = None) -> int:

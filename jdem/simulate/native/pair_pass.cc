@@ -31,13 +31,9 @@
 // matter, so results are the same bits on every call, whatever the number of threads.
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <limits>
-#include <memory>
-#include <string>
-#include <thread>
 #include <type_traits>
 #include <utility>
 #include <vector>
