@@ -11,6 +11,10 @@ and still follow the single runs, which grow on their own.
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -29,8 +33,8 @@ CHUNKS, STEPS = 2, 200
 RATIOS = (0.0, 0.1, 0.2)
 
 
-@pytest.fixture(scope="module")
-def bed():
+def falling_bed():
+    """(scene, laws): a falling polydisperse bed of `COUNT` particles and the laws of `RATIOS`."""
     radius = polydisperse_radii_m(COUNT, seed=7)
     height = float(np.sum(4.0 / 3.0 * np.pi * radius**3)) / (WIDTH_M**2 * 0.4)
     position = random_packing_m(radius, (0.0,) * 3, (WIDTH_M, WIDTH_M, height), (True, True, False), seed=8)
@@ -41,6 +45,11 @@ def bed():
     scene = make_scene(space, (wall,), GRAVITY_M_PER_S2, LawParameters.paper(0.0), radius, position, velocity)
     laws = [LawParameters.paper(ratio).jdem_law() for ratio in RATIOS]
     return scene, laws
+
+
+@pytest.fixture(scope="module")
+def bed():
+    return falling_bed()
 
 
 def _single_runs(system, laws, scene):
@@ -119,3 +128,45 @@ def test_a_batch_that_starts_overflowed_is_refused(bed) -> None:
     overflowed = replace(states, contacts=replace(states.contacts, overflow=np.array([False, True, False])))
     with pytest.raises(SimulationError, match="overflowed before the chunk"):
         run_batch_chunk(scene.system, overflowed, stack(laws), scene.particles, STEPS)
+
+
+SHARDED_CHECK = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    sys.path.insert(0, sys.argv[1])
+    import numpy as np
+    import jax
+    from engine_helpers import LawParameters
+    from jdem.simulate.batch import advance_batch, batch_chunk, initialize_batch, member_sharding, place_batch, stack
+    from jdem.simulate.native_library import kernel_targets
+    from test_batch import STEPS, falling_bed
+
+    scene, laws = falling_bed()
+    laws = laws + [LawParameters.paper(0.3).jdem_law()]  # four members, two a device
+    start = initialize_batch(scene.system, laws, scene.particles, scene.position_m, scene.velocity_m_per_s)
+    stacked, sharding = stack(laws), member_sharding(2)
+    unsplit = advance_batch(start.system, start.state, stacked, scene.particles, STEPS)
+    split = advance_batch(start.system, start.state, stacked, scene.particles, STEPS, sharding=sharding)
+    for ours, theirs in zip(jax.tree_util.tree_leaves(split.state), jax.tree_util.tree_leaves(unsplit.state)):
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs))
+    assert int(split.diagnostics.rebuilds[0]) > 1
+    program = batch_chunk(
+        start.system, STEPS, *place_batch(sharding, start.state, stacked, scene.particles), sharding
+    ).compiled.as_text()
+    assert kernel_targets().pair in program and kernel_targets().search in program, "no native kernel"
+    assert "all-gather" not in program, "the members are gathered"
+    print("sharded batch ok")
+    """
+)
+
+
+def test_a_batch_split_over_two_cpu_devices_runs_the_native_kernels_and_gives_the_same_bits() -> None:
+    """Four members split over 2 host devices (`jax.shard_map`, in a fresh process): every leaf of the state
+    after a chunk with rebuilds equals the unsplit batch's bit for bit, and the compiled program calls the
+    native pair kernel and candidate search on each device's members without gathering the batch."""
+    result = subprocess.run(
+        [sys.executable, "-c", SHARDED_CHECK, str(Path(__file__).parent)], capture_output=True, text=True, timeout=600
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "sharded batch ok" in result.stdout

@@ -36,14 +36,16 @@ chunk, so that the program keeps its shape and computes only healthy members
 its state comes back unchanged (rebuilt for grown capacities, if the list grew).
 
 Sharding (`MemberSharding`): the member axis can be split over the devices of a
-1-D `jax.sharding.Mesh` (axis `MEMBER_AXIS`): the chunk is jitted with
-`in_shardings` (state and laws split along the members, particles replicated)
-and `out_shardings` (split along the members); XLA inserts the all-reduce of the
-shared rebuild predicate. B must be a multiple of the device count. Split so, the members
-run the JAX law (`System.contact_implementation = "jax"`): the native kernels have no
-partitioning rule, and XLA would gather the whole batch onto each device to call them
-(measured: the compiled program all-gathers the members). Unsplit, one kernel call takes all
-members and spreads them over the host's threads.
+1-D `jax.sharding.Mesh` (axis `DEVICE_AXIS`). The chunk is then `jax.shard_map`ped
+over the mesh: each device runs the vmapped chunk of its own B / D members (state
+and laws split along the members, particles replicated), with the same kernels as
+an unsplit batch (the native ones on CPU: a custom call has no partitioning rule,
+so under plain `jit` shardings XLA would gather the whole batch onto every device
+to call it; inside `shard_map` each device calls it on its own members). The
+rebuild predicate is reduced over both the local members and the devices (one
+all-reduce per step), so every member rebuilds at the same steps as unsplit and
+gives the same bits. B must be a multiple of the device count. Unsplit, one kernel
+call takes all members and spreads them over the host's threads.
 
 Shapes (B members, N particles, C pair slots, W walls): a batched
 `SimulationState` holds motion arrays (B, N, 3), contact pairs (B, C, 2), keys
@@ -80,6 +82,7 @@ from jdem.simulate.engine import (
 from jdem.simulate.particles import Particles
 
 MEMBER_AXIS = "member"  # the vmap axis name of a batch (the rebuild predicate is reduced over it)
+DEVICE_AXIS = "device"  # the mesh axis a sharded batch's members are split along
 
 Tree = TypeVar("Tree")
 
@@ -105,7 +108,7 @@ def unstack(tree: Tree, size: int | None = None) -> list[Tree]:
 
 @dataclasses.dataclass(frozen=True)
 class MemberSharding:
-    """The member axis of a batch split over the devices of a 1-D mesh (axis `MEMBER_AXIS`).
+    """The member axis of a batch split over the devices of a 1-D mesh (axis `DEVICE_AXIS`).
 
     Attributes:
         mesh: the mesh; B must be a multiple of its size.
@@ -120,7 +123,7 @@ class MemberSharding:
     @property
     def members(self) -> NamedSharding:
         """Split along the leading (member) axis: batched states, laws and outputs."""
-        return NamedSharding(self.mesh, PartitionSpec(MEMBER_AXIS))
+        return NamedSharding(self.mesh, PartitionSpec(DEVICE_AXIS))
 
     @property
     def replicated(self) -> NamedSharding:
@@ -134,7 +137,7 @@ def member_sharding(device_count: int) -> MemberSharding:
     devices = jax.devices()
     if device_count > len(devices):
         raise ValueError(f"{device_count} devices asked, {len(devices)} available")
-    return MemberSharding(Mesh(np.array(devices[:device_count]), (MEMBER_AXIS,)))
+    return MemberSharding(Mesh(np.array(devices[:device_count]), (DEVICE_AXIS,)))
 
 
 
@@ -174,26 +177,30 @@ def batch_chunk(
     """The shared-rebuild chunk of `num_steps` steps for a batch shaped like (`state`, `laws`, `particles`).
 
     `jax.vmap(compiled_chunk(system, num_steps, MEMBER_AXIS), in_axes=(0, 0, None), axis_name=MEMBER_AXIS)`,
-    jitted (with the in and out shardings of `sharding`, if given: call it with inputs placed so,
-    `place_batch`) and compiled for these shapes; cached per (system, num_steps, shapes and dtypes, sharding),
-    the `_CACHE_SIZE` most recent.
+    jitted and compiled for these shapes; with `sharding`, that vmap over each device's members inside a
+    `jax.shard_map` over its mesh (call it with inputs placed so, `place_batch`), the rebuild predicate reduced
+    over (`MEMBER_AXIS`, `DEVICE_AXIS`). Cached per (system, num_steps, shapes and dtypes, sharding), the
+    `_CACHE_SIZE` most recent.
     """
     key = (system, num_steps, _signature(state, laws, particles), sharding)
     if key in _compiled:
         return BatchChunk(_compiled[key], 0.0)
     start = time.perf_counter()
-    if sharding is not None:
-        # The native contact kernels are custom calls without a partitioning rule: XLA would gather the
-        # whole batch onto every device and evaluate all members' contacts on each. Split over devices,
-        # the members run the JAX law, which XLA partitions along the member axis.
-        system = dataclasses.replace(system, contact_implementation="jax")
-    chunk = compiled_chunk(system, num_steps, MEMBER_AXIS)
-    batched = jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS)
     if sharding is None:
-        function = jax.jit(batched)
+        chunk = compiled_chunk(system, num_steps, MEMBER_AXIS)
+        function = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS))
     else:
-        members = sharding.members
-        function = jax.jit(batched, in_shardings=(members, members, sharding.replicated), out_shardings=members)
+        chunk = compiled_chunk(system, num_steps, (MEMBER_AXIS, DEVICE_AXIS))
+        split, whole = PartitionSpec(DEVICE_AXIS), PartitionSpec()
+        function = jax.jit(
+            jax.shard_map(
+                jax.vmap(chunk, in_axes=(0, 0, None), axis_name=MEMBER_AXIS),
+                mesh=sharding.mesh,
+                in_specs=(split, split, whole),
+                out_specs=split,
+                check_vma=False,  # the kernels' custom calls carry no replication rule; every output is split
+            )
+        )
     compiled = function.lower(state, laws, particles).compile()
     compile_s = time.perf_counter() - start
     if len(_compiled) >= _CACHE_SIZE:

@@ -267,7 +267,7 @@ def maybe_rebuild(
     position_m: Array,
     radius_m: Array,
     fixed: Array,
-    batch_axis_name: str | None = None,
+    batch_axis_name: str | tuple[str, ...] | None = None,
     implementation: ContactImplementation = "native",
 ) -> ContactList:
     """Rebuild (under `lax.cond`) if the skin is used up, else return `contacts` unchanged

@@ -343,13 +343,8 @@ def _evaluate(
     return motion, contacts, wall_history, network, statistics
 
 
-def _wrap(
-    space: Space, motion: Motion, contacts: ContactList, wall_history: tuple[ContactHistory, ...] = ()
-) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
-    """Map particles into the primary cell; rotate their vectors and their pair and wall contacts' springs.
-
-    A pair's spring lives in the frame of its first particle; a wall contact's in its particle's.
-    """
+def _wrap_motion(space: Space, motion: Motion) -> tuple[Motion, Array]:
+    """Map particles into the primary cell and rotate their vectors; also returns the turns (N,) (`Space.wrap`)."""
     position, turns = space.wrap(motion.position_m)
     motion = Motion(
         position_m=position,
@@ -358,6 +353,18 @@ def _wrap(
         acceleration_m_per_s2=space.rotate(motion.acceleration_m_per_s2, turns),
         angular_acceleration_rad_per_s2=space.rotate(motion.angular_acceleration_rad_per_s2, turns),
     )
+    return motion, turns
+
+
+def _wrap(
+    space: Space, motion: Motion, contacts: ContactList, wall_history: tuple[ContactHistory, ...]
+) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
+    """Map particles into the primary cell; rotate their vectors and their pair and wall contacts' springs.
+
+    A pair's spring lives in the frame of its first particle; a wall contact's in its particle's.
+    """
+    motion, turns = _wrap_motion(space, motion)
+    position = motion.position_m
     first = jnp.minimum(contacts.pairs[:, 0], position.shape[0] - 1)
     spring = space.rotate(contacts.history.tangential_spring_m, turns[first])
     wall_history = tuple(
@@ -391,7 +398,7 @@ def initialize(
         acceleration_m_per_s2=zeros,
         angular_acceleration_rad_per_s2=zeros,
     )
-    motion, _, _ = _wrap(system.space, motion, _empty_contacts(system, particles.count, dtype))
+    motion, _ = _wrap_motion(system.space, motion)
     return _initial_state(system, law, particles, motion)
 
 
@@ -439,28 +446,16 @@ def _regrow_initial_state(
     return system, _initial_state(system, law, particles, state.motion)
 
 
-def _empty_contacts(system: System, count: int, dtype: jnp.dtype) -> ContactList:
-    capacity = system.contact_list.pair_capacity
-    return ContactList(
-        pairs=jnp.full((capacity, 2), count, jnp.int32),
-        keys=jnp.full((capacity,), count * count, jnp.int64),
-        history=ContactHistory.zeros((capacity,), dtype),
-        reference_position_m=jnp.zeros((count, 3), dtype),
-        needed_pairs=jnp.int32(0),
-        needed_per_cell=jnp.int32(0),
-        overflow=jnp.zeros((), bool),
-        rebuilds=jnp.int32(0),
-    )
-
-
 def make_step(
-    system: System, batch_axis_name: str | None = None
+    system: System, batch_axis_name: str | tuple[str, ...] | None = None
 ) -> Callable[[SimulationState, ContactLaw, Particles], tuple[SimulationState, tuple]]:
     """A pure function advancing the state by one step of `system.time_step_s`.
 
     `batch_axis_name`: for a step traced under `jax.vmap(..., axis_name=batch_axis_name)` (a batch of
     parameter sets or states): the contact-list rebuild is then decided for the whole batch
     (`jdem.simulate.contact_list.maybe_rebuild`). A plain vmap without it works but rebuilds at every step.
+    A tuple of names reduces the decision over all of them (a vmap inside a `jax.shard_map`: the local
+    members' axis and the mesh's).
     """
     dt = system.time_step_s
     space, spec = system.space, system.contact_list
@@ -494,8 +489,14 @@ def make_step(
     return step
 
 
+def _without_state_fields(network: ContactNetwork) -> ContactNetwork:
+    """The network without the fields that the state after its step holds too (its contact list's pairs and
+    δ_max): carried through a chunk once, in the state, rather than twice with a copy at every step."""
+    return replace(network, pairs=None, max_overlap_m=None)
+
+
 @functools.lru_cache(maxsize=32)
-def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | None = None) -> Callable:
+def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | tuple[str, ...] | None = None) -> Callable:
     """A jitted function running `num_steps` steps: (state, law, particles) -> (state, network, diagnostics).
 
     The network is that of the last step. Cached per (system, num_steps, batch_axis_name). For a batch,
@@ -511,7 +512,7 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | None =
                 state,
                 jnp.maximum(largest, statistics.max_overlap_over_min_radius),
                 nonfinite | statistics.nonfinite,
-                network,
+                _without_state_fields(network),
                 statistics.wall_contact_count,
                 jax.tree_util.tree_map(jnp.add, boundary_sum, statistics.boundary),
             )
@@ -519,7 +520,9 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | None =
 
         # The last step's network rides in the carry (not stacked per step), so memory does not grow with num_steps.
         _, (network_shape, statistics_shape) = jax.eval_shape(step, state, law, particles)
-        empty_network = jax.tree_util.tree_map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), network_shape)
+        empty_network = jax.tree_util.tree_map(
+            lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), _without_state_fields(network_shape)
+        )
         initial = (
             state,
             jnp.zeros((), state.motion.position_m.dtype),
@@ -533,6 +536,7 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | None =
         )
         boundary = jax.tree_util.tree_map(lambda total: total / num_steps, boundary_sum)
         contacts = state.contacts
+        network = replace(network, pairs=contacts.pairs, max_overlap_m=contacts.history.max_overlap_m)
         diagnostics = ChunkDiagnostics(
             kinetic_energy_J=kinetic_energy_J(particles, state.motion),
             max_overlap_over_min_radius=largest,
@@ -631,6 +635,7 @@ def run_chunk(
         new_state, network, diagnostics = compiled_chunk(system, num_steps)(state, law, particles)
         if not overflowed(diagnostics):
             break
+        del new_state, network  # the overflowed chunk's results, not held through the growth and the redo
         start = state  # grow until the list rebuilt at the chunk's start (history re-keyed from it) fits
 
         def rebuilt_at_start(system: System, start: SimulationState = start) -> SimulationState:

@@ -320,7 +320,9 @@ def _call_pair_kernel(
     scalar, vector = jax.ShapeDtypeStruct(slots, dtype), jax.ShapeDtypeStruct((*slots, 3), dtype)
     particle_vector = jax.ShapeDtypeStruct(position_m.shape, dtype)
     result_shapes = (particle_vector, particle_vector, scalar, scalar, vector, scalar, vector, jax.ShapeDtypeStruct(slots, jnp.int8))
-    call = jax.ffi.ffi_call(target, result_shapes, vmap_method="broadcast_all")
+    # The new history is written over the old one (operands 8, 9 -> results 5, 6): each tile of slots is
+    # read before it is written, and the step's loop then carries it without a copy.
+    call = jax.ffi.ffi_call(target, result_shapes, vmap_method="broadcast_all", input_output_aliases={8: 5, 9: 6})
     linear_spring, absolute_normal = law_structure
     force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch = call(
         parameters,
@@ -363,7 +365,9 @@ def _call_wall_kernel(
 ) -> WallPass:
     dtype = velocity_m_per_s.dtype
     scalar, vector = jax.ShapeDtypeStruct(radius_m.shape, dtype), jax.ShapeDtypeStruct(velocity_m_per_s.shape, dtype)
-    call = jax.ffi.ffi_call(target, (vector, vector, scalar, scalar, vector), vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(  # the new history over the old, as in `_call_pair_kernel`
+        target, (vector, vector, scalar, scalar, vector), vmap_method="broadcast_all", input_output_aliases={8: 3, 9: 4}
+    )
     linear_spring, absolute_normal = law_structure
     force, torque, overlap, max_overlap, spring = call(
         parameters,
