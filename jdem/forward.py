@@ -73,9 +73,12 @@ from jdem.simulate.engine import (
     System,
     grow_until_fits,
     make_step,
+    network_of,
     overflowed,
+    slot_record,
     with_capacity,
 )
+from jdem.simulate.pair_pass import SlotRecord
 from jdem.simulate.particles import Particles
 
 
@@ -205,27 +208,28 @@ def make_window_map(
     segments = spec.steps // spec.segment_steps
 
     def window(state: SimulationState, law: ContactLaw, particles: Particles) -> WindowResult:
-        # the network a step gives (its shapes), zero: the inner scan's initial carry and the sums' template
-        empty_network = _zeros_like(jax.eval_shape(step, state, law, particles)[1][0])
+        # the slot record of no contact: the inner scan's initial carry (a frame's last step records its own)
+        empty_record = SlotRecord.empty(state.contacts.pairs.shape[0], state.motion.position_m.dtype)
 
         def advance_frame(carry: _Carry, _) -> tuple[_Carry, None]:
-            def advance_step(inner, _):
-                state, nonfinite, moving, resting, _ = inner
-                state, (network, statistics) = step(state, law, particles)
+            def advance_step(inner, index):
+                state, nonfinite, moving, resting, recorded = inner
+                state, (network, statistics) = step(state, law, particles, recorded, index == spec.steps_per_frame - 1)
                 boundary = statistics.boundary
                 inner = (
                     state,
                     nonfinite | statistics.nonfinite,
                     moving + boundary.moving_torque_Nm,
                     resting + boundary.resting_torque_Nm,
-                    network,
+                    slot_record(network),
                 )
                 return inner, None
 
-            inner = (carry.state, carry.nonfinite, carry.moving_torque_sum_Nm, carry.resting_torque_sum_Nm, empty_network)
-            (state, nonfinite, moving, resting, network), _ = jax.lax.scan(
-                advance_step, inner, None, length=spec.steps_per_frame
+            inner = (carry.state, carry.nonfinite, carry.moving_torque_sum_Nm, carry.resting_torque_sum_Nm, empty_record)
+            (state, nonfinite, moving, resting, recorded), _ = jax.lax.scan(
+                advance_step, inner, jnp.arange(spec.steps_per_frame)
             )
+            network = network_of(state.contacts, recorded)
             sums = combine(carry.sums, frame_sums(frame_of(state, network), particles, spec.grid, kernel, system.space))
             return _Carry(state, sums, nonfinite, moving, resting), None
 
@@ -235,7 +239,10 @@ def make_window_map(
 
         dtype = state.motion.position_m.dtype
         zero_sums = _zeros_like(
-            jax.eval_shape(lambda s: frame_sums(frame_of(s, empty_network), particles, spec.grid, kernel, system.space), state)
+            jax.eval_shape(
+                lambda s: frame_sums(frame_of(s, network_of(s.contacts, empty_record)), particles, spec.grid, kernel, system.space),
+                state,
+            )
         )
         zero = jnp.zeros((), dtype)
         carry = _Carry(state, zero_sums, jnp.zeros((), bool), zero, zero)

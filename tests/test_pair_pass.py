@@ -39,7 +39,7 @@ from engine_helpers import COMPRESSED_BOX_WIDTH_M, COMPRESSED_PERIODIC, compress
 from jdem.contact.history import ContactHistory, NormalBranch
 from jdem.contact.law import linear_law, luding_law
 from jdem.simulate.native_library import kernel_targets
-from jdem.simulate.pair_pass import pair_pass, reference_pair_pass, reference_wall_pass, wall_pass
+from jdem.simulate.pair_pass import SlotRecord, pair_pass, reference_pair_pass, reference_wall_pass, wall_pass
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector
 
 PAIR_COUNT = 6_000  # particles 2k and 2k + 1 near contact, one slot each
@@ -113,7 +113,9 @@ def random_scene(space, seed: int, dtype=jnp.float64, pair_count: int = PAIR_COU
 
 
 def outputs(result) -> dict[str, np.ndarray]:
-    values = {name: np.asarray(getattr(result, name)) for name in (*SLOT_FIELDS, *PARTICLE_FIELDS)}
+    values = {name: np.asarray(getattr(result.record, name)) for name in SLOT_FIELDS}
+    values.update({name: np.asarray(getattr(result, name)) for name in PARTICLE_FIELDS})
+    values["largest_overlap_m"] = np.asarray(result.largest_overlap_m)
     values["max_overlap_m"] = np.asarray(result.history.max_overlap_m)
     values["tangential_spring_m"] = np.asarray(result.history.tangential_spring_m)
     return values
@@ -220,6 +222,36 @@ native_wall_pass = jax.jit(lambda law, *arguments: wall_pass(law, *arguments, TI
 jax_wall_pass = jax.jit(lambda law, *arguments: reference_wall_pass(law, *arguments, TIME_STEP_S))
 
 
+@pytest.mark.parametrize("implementation", ["native", "jax"])
+def test_a_pass_that_does_not_record_keeps_the_given_record_and_reports_its_largest_overlap(implementation):
+    """record=False: the slot record comes back as given, bit for bit (the kernel writes it in place only when
+    recording), while forces, history and the largest overlap are this pass's; record=True writes this pass's."""
+    space, law = SPACES["periodic sector"], LAWS["luding"]
+    scene = random_scene(space, seed=5)
+    slots = scene.pairs.shape[0]
+    given = SlotRecord(
+        overlap_m=jnp.linspace(-1.0, 1.0, slots), normal_force_N=jnp.full((slots,), 7.0),
+        tangential_force_N=jnp.full((slots, 3), -3.0), branch=jnp.full((slots,), 2, jnp.int8),
+    )
+    run = jax.jit(lambda record: pair_pass(space, law, *scene.arguments(), TIME_STEP_S, implementation, record, given))
+    kept, written = run(False), run(True)
+    reference = reference_pair_pass(space, law, *scene.arguments(), TIME_STEP_S)
+    for name in SLOT_FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(kept.record, name)), np.asarray(getattr(given, name)))
+        expected = np.asarray(getattr(reference.record, name))
+        np.testing.assert_allclose(np.asarray(getattr(written.record, name)), expected, rtol=0, atol=1e-12 * np.max(np.abs(expected)))
+    np.testing.assert_array_equal(np.asarray(kept.force_N), np.asarray(written.force_N))
+    np.testing.assert_array_equal(np.asarray(kept.history.tangential_spring_m), np.asarray(written.history.tangential_spring_m))
+    largest = float(np.max(np.asarray(reference.record.overlap_m)))
+    assert largest > 0.0
+    assert float(kept.largest_overlap_m) == pytest.approx(largest, rel=1e-12)
+    assert float(written.largest_overlap_m) == float(kept.largest_overlap_m)
+    empty = SlotRecord.empty(slots, jnp.float64)
+    no_contact = pair_pass(space, law, *scene.arguments()[:4], jnp.full_like(scene.pairs, scene.radius_m.shape[0]),
+                           scene.history, TIME_STEP_S, implementation, True, empty)
+    assert float(no_contact.largest_overlap_m) == -1.0
+
+
 @pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)], ids=["float64", "float32"])
 @pytest.mark.parametrize("law_name", list(LAWS))
 def test_wall_kernel_matches_the_reference(law_name, dtype, tolerance):
@@ -265,7 +297,7 @@ def test_slots_across_periodic_faces_see_the_nearest_image():
     space = SPACES["periodic sector"]
     scene = random_scene(space, seed=3)
     _, reference_pass = passes(space)
-    overlap = np.asarray(reference_pass(LAWS["luding"], *scene.arguments()).overlap_m)[:PAIR_COUNT]
+    overlap = np.asarray(reference_pass(LAWS["luding"], *scene.arguments()).record.overlap_m)[:PAIR_COUNT]
     first = np.asarray(scene.position_m)[0::2]
     second = np.asarray(scene.position_m)[1::2]
     apart_in_the_cell = np.linalg.norm(first - second, axis=1) > 0.005

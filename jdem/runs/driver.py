@@ -244,7 +244,7 @@ def snapshot_of(
 
 def first_snapshot(system: System, law: ContactLaw, particles: Particles, state: SimulationState) -> Snapshot:
     """Snapshot 0 of a run with `law`: the network of the initial state (a force evaluation with dt = 0)."""
-    *_, network = _pair_forces(system.space, law, particles, state.motion, state.contacts, 0.0)
+    _, _, _, network, _ = _pair_forces(system.space, law, particles, state.motion, state.contacts, 0.0)
     return snapshot_of(state, network, kinetic_energy_J(particles, state.motion))
 
 

@@ -37,7 +37,7 @@ from jdem.contact.law import ContactLaw
 from jdem.simulate.contact_list import ContactList, ContactListSpec, build, clear_overflow, maybe_rebuild
 from jdem.errors import SimulationError
 from jdem.simulate.integrator import Motion, velocity_verlet_step
-from jdem.simulate.pair_pass import ContactImplementation, pair_pass, wall_pass
+from jdem.simulate.pair_pass import ContactImplementation, SlotRecord, pair_pass, wall_pass
 from jdem.simulate.particles import Particles
 from jdem.pytree import pytree_dataclass, replace
 from jdem.simulate.space import Space
@@ -172,10 +172,14 @@ def pair_forces(
     contacts: ContactList,
     time_step_s: float,
     implementation: ContactImplementation = "native",
-) -> tuple[Array, Array, ContactList, ContactNetwork]:
-    """Forces and torques (N, 3) from all pairs, the updated list, and the network.
+    record: Array | bool = True,
+    recorded: SlotRecord | None = None,
+) -> tuple[Array, Array, ContactList, ContactNetwork, Array]:
+    """Forces and torques (N, 3) from all pairs, the updated list, the network, and the largest overlap of
+    any slot () (m, −1 if none is active).
 
-    `implementation` chooses how the slots are evaluated (`jdem.simulate.pair_pass`)."""
+    `implementation` chooses how the slots are evaluated; the network's slot record is this evaluation's if
+    `record`, else `recorded` (`jdem.simulate.pair_pass.pair_pass`)."""
     forces = pair_pass(
         space,
         law,
@@ -187,16 +191,28 @@ def pair_forces(
         contacts.history,
         time_step_s,
         implementation,
+        record,
+        recorded,
     )
-    network = ContactNetwork(
+    contacts = replace(contacts, history=forces.history)
+    return forces.force_N, forces.torque_Nm, contacts, network_of(contacts, forces.record), forces.largest_overlap_m
+
+
+def network_of(contacts: ContactList, record: SlotRecord) -> ContactNetwork:
+    """The `ContactNetwork` of a list after its evaluation (its pairs and new δ_max) and that evaluation's record."""
+    return ContactNetwork(
         pairs=contacts.pairs,
-        overlap_m=forces.overlap_m,
-        normal_force_N=forces.normal_force_N,
-        tangential_force_N=forces.tangential_force_N,
-        branch=forces.branch,
-        max_overlap_m=forces.history.max_overlap_m,
+        overlap_m=record.overlap_m,
+        normal_force_N=record.normal_force_N,
+        tangential_force_N=record.tangential_force_N,
+        branch=record.branch,
+        max_overlap_m=contacts.history.max_overlap_m,
     )
-    return forces.force_N, forces.torque_Nm, replace(contacts, history=forces.history), network
+
+
+def slot_record(network: ContactNetwork) -> SlotRecord:
+    """The part of `network` that is not its list's (see `network_of`): what a loop of steps carries."""
+    return SlotRecord(network.overlap_m, network.normal_force_N, network.tangential_force_N, network.branch)
 
 
 @pytree_dataclass
@@ -319,10 +335,13 @@ def _evaluate(
     contacts: ContactList,
     wall_history: tuple[ContactHistory, ...],
     time_step_s: float,
+    record: Array | bool = True,
+    recorded: SlotRecord | None = None,
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...], ContactNetwork, _StepStatistics]:
-    """Forces at the current positions; returns the motion with new accelerations."""
-    force, torque, contacts, network = pair_forces(
-        system.space, law, particles, motion, contacts, time_step_s, system.contact_implementation
+    """Forces at the current positions; returns the motion with new accelerations (`record`, `recorded`:
+    the network's slot record, as in `pair_forces`)."""
+    force, torque, contacts, network, largest_pair_overlap = pair_forces(
+        system.space, law, particles, motion, contacts, time_step_s, system.contact_implementation, record, recorded
     )
     walls = wall_forces(system.walls, law, particles, motion, wall_history, time_step_s, system.contact_implementation)
     wall_history = walls.history
@@ -333,7 +352,7 @@ def _evaluate(
     acceleration = jnp.where(free, force * particles.inverse_mass_per_kg[:, None] + gravity, 0.0)
     angular_acceleration = torque * particles.inverse_inertia[:, None]
     motion = replace(motion, acceleration_m_per_s2=acceleration, angular_acceleration_rad_per_s2=angular_acceleration)
-    max_overlap = jnp.maximum(jnp.max(network.overlap_m), walls.max_overlap_m)
+    max_overlap = jnp.maximum(largest_pair_overlap, walls.max_overlap_m)
     statistics = _StepStatistics(
         max_overlap_over_min_radius=max_overlap / jnp.min(particles.radius_m),
         wall_contact_count=walls.touching_count,
@@ -448,8 +467,13 @@ def _regrow_initial_state(
 
 def make_step(
     system: System, batch_axis_name: str | tuple[str, ...] | None = None
-) -> Callable[[SimulationState, ContactLaw, Particles], tuple[SimulationState, tuple]]:
-    """A pure function advancing the state by one step of `system.time_step_s`.
+) -> Callable[..., tuple[SimulationState, tuple[ContactNetwork, _StepStatistics]]]:
+    """A pure function advancing the state by one step of `system.time_step_s`:
+    `step(state, law, particles, recorded=None, record=True) -> (state, (network, statistics))`.
+
+    The network's slot record is the step's own if `record`, else `recorded` (a `SlotRecord`; the empty
+    one if None): a loop that needs the network of its last step only carries the record and records at
+    its last step, so that the native pair kernel stores the slots' record once (`pair_forces`).
 
     `batch_axis_name`: for a step traced under `jax.vmap(..., axis_name=batch_axis_name)` (a batch of
     parameter sets or states): the contact-list rebuild is then decided for the whole batch
@@ -460,7 +484,13 @@ def make_step(
     dt = system.time_step_s
     space, spec = system.space, system.contact_list
 
-    def step(state: SimulationState, law: ContactLaw, particles: Particles):
+    def step(
+        state: SimulationState,
+        law: ContactLaw,
+        particles: Particles,
+        recorded: SlotRecord | None = None,
+        record: Array | bool = True,
+    ):
         previous_position = state.motion.position_m
         fixed = particles.fixed[:, None]
 
@@ -478,7 +508,7 @@ def make_step(
                 system.contact_implementation,
             )
             motion, contacts, wall_history, network, statistics = _evaluate(
-                system, law, particles, motion, contacts, wall_history, dt
+                system, law, particles, motion, contacts, wall_history, dt, record, recorded
             )
             return motion, (contacts, wall_history, network, statistics)
 
@@ -487,12 +517,6 @@ def make_step(
         return new_state, (network, statistics)
 
     return step
-
-
-def _without_state_fields(network: ContactNetwork) -> ContactNetwork:
-    """The network without the fields that the state after its step holds too (its contact list's pairs and
-    δ_max): carried through a chunk once, in the state, rather than twice with a copy at every step."""
-    return replace(network, pairs=None, max_overlap_m=None)
 
 
 @functools.lru_cache(maxsize=32)
@@ -505,38 +529,36 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | tuple[
     step = make_step(system, batch_axis_name)
 
     def chunk(state: SimulationState, law: ContactLaw, particles: Particles):
-        def body(carry, _):
-            state, largest, nonfinite, _, _, boundary_sum = carry
-            state, (network, statistics) = step(state, law, particles)
+        def body(carry, index):
+            state, largest, nonfinite, recorded, _, boundary_sum = carry
+            state, (network, statistics) = step(state, law, particles, recorded, index == num_steps - 1)
             carry = (
                 state,
                 jnp.maximum(largest, statistics.max_overlap_over_min_radius),
                 nonfinite | statistics.nonfinite,
-                _without_state_fields(network),
+                slot_record(network),
                 statistics.wall_contact_count,
                 jax.tree_util.tree_map(jnp.add, boundary_sum, statistics.boundary),
             )
             return carry, None
 
-        # The last step's network rides in the carry (not stacked per step), so memory does not grow with num_steps.
-        _, (network_shape, statistics_shape) = jax.eval_shape(step, state, law, particles)
-        empty_network = jax.tree_util.tree_map(
-            lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), _without_state_fields(network_shape)
-        )
+        # The last step's slot record rides in the carry (not stacked per step), so memory does not grow with
+        # num_steps; only the last step writes it, and the network is built from it and the final list.
+        _, (_, statistics_shape) = jax.eval_shape(step, state, law, particles)
         initial = (
             state,
             jnp.zeros((), state.motion.position_m.dtype),
             jnp.zeros((), bool),
-            empty_network,
+            SlotRecord.empty(state.contacts.pairs.shape[0], state.motion.position_m.dtype),
             jnp.zeros((), statistics_shape.wall_contact_count.dtype),
             jax.tree_util.tree_map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), statistics_shape.boundary),
         )
-        (state, largest, nonfinite, network, wall_count, boundary_sum), _ = jax.lax.scan(
-            body, initial, None, length=num_steps
+        (state, largest, nonfinite, recorded, wall_count, boundary_sum), _ = jax.lax.scan(
+            body, initial, jnp.arange(num_steps)
         )
         boundary = jax.tree_util.tree_map(lambda total: total / num_steps, boundary_sum)
         contacts = state.contacts
-        network = replace(network, pairs=contacts.pairs, max_overlap_m=contacts.history.max_overlap_m)
+        network = network_of(contacts, recorded)
         diagnostics = ChunkDiagnostics(
             kinetic_energy_J=kinetic_energy_J(particles, state.motion),
             max_overlap_over_min_radius=largest,

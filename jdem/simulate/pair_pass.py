@@ -63,26 +63,49 @@ from jdem.simulate.space import Space
 
 
 @pytree_dataclass
+class SlotRecord:
+    """What each of C pair slots gave in a pass: the part of its results that only output needs.
+
+    Attributes:
+        overlap_m: (C,) δ (m), −1 for an empty slot.
+        normal_force_N: (C,) f_n (N), 0 where not touching.
+        tangential_force_N: (C, 3) f_t on the first particle (N), in its frame.
+        branch: (C,) int8 `NormalBranch`.
+    """
+
+    overlap_m: Array
+    normal_force_N: Array
+    tangential_force_N: Array
+    branch: Array
+
+    @staticmethod
+    def empty(slot_count: int, dtype: jnp.dtype) -> "SlotRecord":
+        """The record of C empty slots (what a pass gives them)."""
+        return SlotRecord(
+            overlap_m=jnp.full((slot_count,), -1.0, dtype),
+            normal_force_N=jnp.zeros((slot_count,), dtype),
+            tangential_force_N=jnp.zeros((slot_count, 3), dtype),
+            branch=jnp.zeros((slot_count,), jnp.int8),
+        )
+
+
+@pytree_dataclass
 class PairPass:
     """What all pair slots do in one step.
 
     Attributes:
         force_N: (N, 3) total pair force on each particle (N).
         torque_Nm: (N, 3) total pair torque on each particle about its centre (N m).
-        overlap_m: (C,) δ (m), −1 for an empty slot.
-        normal_force_N: (C,) f_n (N), 0 where not touching.
-        tangential_force_N: (C, 3) f_t on the first particle (N), in its frame.
+        record: the slots' `SlotRecord`: this pass's if it was asked to record, else the one it was given.
         history: the slots' updated `ContactHistory`, (C,) and (C, 3).
-        branch: (C,) int8 `NormalBranch`.
+        largest_overlap_m: () the largest δ of any slot in this pass (m), −1 if none is active.
     """
 
     force_N: Array
     torque_Nm: Array
-    overlap_m: Array
-    normal_force_N: Array
-    tangential_force_N: Array
+    record: SlotRecord
     history: ContactHistory
-    branch: Array
+    largest_overlap_m: Array
 
 
 @pytree_dataclass
@@ -112,8 +135,14 @@ def reference_pair_pass(
     pairs: Array,
     history: ContactHistory,
     time_step_s: Array | float,
+    record: Array | bool = True,
+    recorded: SlotRecord | None = None,
 ) -> PairPass:
-    """The pair pass in JAX (the definition). `pairs` (C, 2) int32 holds the sentinel N in empty slots."""
+    """The pair pass in JAX (the definition). `pairs` (C, 2) int32 holds the sentinel N in empty slots.
+
+    `record` () bool: whether this pass's `SlotRecord` is returned; if not, `recorded` is (the empty
+    record if None). A loop of steps that outputs only its last step's record passes its carried record
+    and records at the last step only, so the native kernel stores the record once, not at every step."""
     count = radius_m.shape[0]
     first, second = pairs[:, 0], pairs[:, 1]
     i, j = jnp.minimum(first, count - 1), jnp.minimum(second, count - 1)
@@ -136,14 +165,14 @@ def reference_pair_pass(
     force = force.at[second].add(space.rotate(-force_i, -turns), mode="drop")
     torque = jnp.zeros_like(x).at[first].add(response.torque_on_i_Nm, mode="drop")
     torque = torque.at[second].add(space.rotate(response.torque_on_j_Nm, -turns), mode="drop")
+    this_pass = SlotRecord(response.overlap_m, response.normal_force_N, response.tangential_force_N, response.branch)
+    previous = SlotRecord.empty(pairs.shape[0], x.dtype) if recorded is None else recorded
     return PairPass(
         force_N=force,
         torque_Nm=torque,
-        overlap_m=response.overlap_m,
-        normal_force_N=response.normal_force_N,
-        tangential_force_N=response.tangential_force_N,
+        record=jax.tree_util.tree_map(lambda new, old: jnp.where(record, new, old), this_pass, previous),
         history=response.history,
-        branch=response.branch,
+        largest_overlap_m=jnp.max(response.overlap_m, initial=-1.0),
     )
 
 
@@ -158,18 +187,22 @@ def pair_pass(
     history: ContactHistory,
     time_step_s: Array | float,
     implementation: ContactImplementation = "native",
+    record: Array | bool = True,
+    recorded: SlotRecord | None = None,
 ) -> PairPass:
-    """The pair pass: the native kernel where it applies (see the module doc), else `reference_pair_pass`."""
+    """The pair pass: the native kernel where it applies (see the module doc), else `reference_pair_pass`
+    (`record`, `recorded`: as there)."""
+    if recorded is None:
+        recorded = SlotRecord.empty(pairs.shape[0], position_m.dtype)
     arguments = (radius_m, position_m, velocity_m_per_s, angular_velocity_rad_per_s, pairs, history)
     law_structure = _native_law_structure(law, implementation)
-    if law_structure is None or type(space) not in SPACE_KINDS:
-        return reference_pair_pass(space, law, *arguments, time_step_s)
-    targets = kernel_targets()
+    targets = kernel_targets() if law_structure is not None and type(space) in SPACE_KINDS else None
     if targets is None:
-        return reference_pair_pass(space, law, *arguments, time_step_s)
+        return reference_pair_pass(space, law, *arguments, time_step_s, record, recorded)
     kernel = functools.partial(_call_pair_kernel, targets.pair, space, law_structure)
     reference = functools.partial(_reference_pair_from_parameters, space, law_structure)
-    return _native_pass(kernel, reference, _parameters(law, time_step_s, position_m.dtype), *arguments)
+    parameters = _parameters(law, time_step_s, position_m.dtype)
+    return _native_pass(kernel, reference, parameters, *arguments, jnp.asarray(record, bool), recorded)
 
 
 def reference_wall_pass(
@@ -284,7 +317,9 @@ def _law_from_parameters(law_structure: tuple[bool, bool], parameters: Array) ->
 
 
 def _reference_pair_from_parameters(space: Space, law_structure, parameters: Array, *arguments) -> PairPass:
-    return reference_pair_pass(space, _law_from_parameters(law_structure, parameters), *arguments, parameters[8])
+    *slots, record, recorded = arguments  # `pair_pass`'s arguments, then its record and recorded
+    law = _law_from_parameters(law_structure, parameters)
+    return reference_pair_pass(space, law, *slots, parameters[8], record, recorded)
 
 
 def _reference_wall_from_parameters(law_structure, parameters: Array, *arguments) -> WallPass:
@@ -314,17 +349,26 @@ def _call_pair_kernel(
     angular_velocity_rad_per_s: Array,
     pairs: Array,
     history: ContactHistory,
+    record: Array,
+    recorded: SlotRecord,
 ) -> PairPass:
     dtype = position_m.dtype
     slots = pairs.shape[:-1]
     scalar, vector = jax.ShapeDtypeStruct(slots, dtype), jax.ShapeDtypeStruct((*slots, 3), dtype)
     particle_vector = jax.ShapeDtypeStruct(position_m.shape, dtype)
-    result_shapes = (particle_vector, particle_vector, scalar, scalar, vector, scalar, vector, jax.ShapeDtypeStruct(slots, jnp.int8))
-    # The new history is written over the old one (operands 8, 9 -> results 5, 6): each tile of slots is
-    # read before it is written, and the step's loop then carries it without a copy.
-    call = jax.ffi.ffi_call(target, result_shapes, vmap_method="broadcast_all", input_output_aliases={8: 5, 9: 6})
+    result_shapes = (
+        particle_vector, particle_vector, scalar, scalar, vector, scalar, vector, jax.ShapeDtypeStruct(slots, jnp.int8),
+        jax.ShapeDtypeStruct(slots[:-1], dtype),
+    )
+    # Written in place: the new history over the old one (operands 8, 9 -> results 5, 6; each tile of
+    # slots is read before it is written), so that the step's loop carries it without a copy; the slot
+    # record over the recorded one (operands 11-14 -> results 2, 3, 4, 7), kept where not recording.
+    call = jax.ffi.ffi_call(
+        target, result_shapes, vmap_method="broadcast_all",
+        input_output_aliases={8: 5, 9: 6, 11: 2, 12: 3, 13: 4, 14: 7},
+    )
     linear_spring, absolute_normal = law_structure
-    force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch = call(
+    force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch, largest = call(
         parameters,
         space_operand(space, dtype),
         pairs.astype(jnp.int32),
@@ -335,6 +379,11 @@ def _call_pair_kernel(
         angular_velocity_rad_per_s.astype(dtype),
         history.max_overlap_m.astype(dtype),
         history.tangential_spring_m.astype(dtype),
+        record,
+        recorded.overlap_m.astype(dtype),
+        recorded.normal_force_N.astype(dtype),
+        recorded.tangential_force_N.astype(dtype),
+        recorded.branch.astype(jnp.int8),
         space_kind=SPACE_KINDS[type(space)],
         linear_spring=int(linear_spring),
         absolute_normal=int(absolute_normal),
@@ -342,11 +391,9 @@ def _call_pair_kernel(
     return PairPass(
         force_N=force,
         torque_Nm=torque,
-        overlap_m=overlap,
-        normal_force_N=normal_force,
-        tangential_force_N=tangential_force,
+        record=SlotRecord(overlap_m=overlap, normal_force_N=normal_force, tangential_force_N=tangential_force, branch=branch),
         history=ContactHistory(max_overlap_m=max_overlap, tangential_spring_m=spring),
-        branch=branch,
+        largest_overlap_m=largest,
     )
 
 

@@ -17,10 +17,15 @@
 //   space (B, 8): box size x, y, z, periodic x, y, z (1 or 0), cos and sin of the sector angle
 //   pairs (B, C, 2) int32 (sentinel N in empty slots), active (B, C) bool,
 //   radius (B, N), position, velocity, angular_velocity (B, N, 3),
-//   max_overlap (B, C), tangential_spring (B, C, 3)
+//   max_overlap (B, C), tangential_spring (B, C, 3),
+//   record (B,) bool, and the slot record of the last recorded pass: overlap, normal_force (B, C),
+//   tangential_force (B, C, 3), branch (B, C) int8 (aliased to the results of the same names)
 // Results: force (B, N, 3), torque (B, N, 3) on the particles; per slot overlap (B, C),
 //   normal_force (B, C), tangential_force (B, C, 3), max_overlap (B, C), tangential_spring (B, C, 3),
-//   branch (B, C) int8.
+//   branch (B, C) int8; largest_overlap (B,), the largest overlap of any slot (-1 if none is active).
+// The slot record (overlap, normal_force, tangential_force, branch) is written only for members whose
+// record is true; the others keep the record operands' values (the results alias them), so that a
+// loop of steps that needs the record of its last step only does not store it at every step.
 // Attributes: space_kind (0 free, 1 periodic box, 2 periodic sector), linear_spring (0: Luding's
 //   hysteretic spring, 1: linear), absolute_normal (0: the Coulomb limit refers to the repulsive part,
 //   1: to |f_n|).
@@ -65,6 +70,7 @@ struct Operands {
   const T* angular_velocity;
   const T* max_overlap;
   const T* spring;
+  const bool* record;
   T* force;
   T* torque;
   T* overlap;
@@ -73,6 +79,7 @@ struct Operands {
   T* new_max_overlap;
   T* new_spring;
   int8_t* branch;
+  T* largest_overlap;
   int64_t members;
   int64_t slots_per_member;
   int64_t particles_per_member;
@@ -164,25 +171,30 @@ void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t coun
 
 // The slots' results, and their forces and torques added onto i and j (j's rotated back into j's
 // frame) in `force` and `torque`, (N, 3) accumulators of this member.
+// The slot record (overlap, f_n, f_t, branch) only if `record`; returns the tile's largest overlap.
 template <typename T>
-void store_tile(const Tile<T>& t, const Operands<T>& o, const T* space, int64_t begin, int64_t count, T* force,
-                T* torque) {
+T store_tile(const Tile<T>& t, const Operands<T>& o, const T* space, int64_t begin, int64_t count, bool record,
+             T* force, T* torque) {
   const int64_t n = o.particles_per_member;
   const T cosine = space[6], sine = space[7];
+  T largest = T(-1);
   for (int64_t l = 0; l < count; ++l) {
     const int64_t slot = begin + l;
     T force_i[3], torque_i[3], torque_j[3];
     for (int k = 0; k < 3; ++k) {
-      o.tangential_force[3 * slot + k] = t.tangential_force[k][l];
       o.new_spring[3 * slot + k] = t.new_spring[k][l];
       force_i[k] = t.force_on_i[k][l];
       torque_i[k] = t.torque_on_i[k][l];
       torque_j[k] = t.torque_on_j[k][l];
     }
-    o.overlap[slot] = t.overlap[l];
-    o.normal_force[slot] = t.normal_force[l];
     o.new_max_overlap[slot] = t.new_max_overlap[l];
-    o.branch[slot] = static_cast<int8_t>(t.branch[l]);
+    largest = t.overlap[l] > largest ? t.overlap[l] : largest;
+    if (record) {
+      for (int k = 0; k < 3; ++k) o.tangential_force[3 * slot + k] = t.tangential_force[k][l];
+      o.overlap[slot] = t.overlap[l];
+      o.normal_force[slot] = t.normal_force[l];
+      o.branch[slot] = static_cast<int8_t>(t.branch[l]);
+    }
     const int64_t i = t.first[l], j = t.second[l];
     if (i < n) {  // scatter-add with mode="drop": the sentinel N of an empty slot adds nothing
       for (int k = 0; k < 3; ++k) force[3 * i + k] += force_i[k], torque[3 * i + k] += torque_i[k];
@@ -195,6 +207,7 @@ void store_tile(const Tile<T>& t, const Operands<T>& o, const T* space, int64_t 
       for (int k = 0; k < 3; ++k) force[3 * j + k] += force_j[k], torque[3 * j + k] += torque_j_frame[k];
     }
   }
+  return largest;
 }
 
 // True if no slot of [begin, begin + count) is active. The list keeps its empty slots (sentinel pairs,
@@ -207,14 +220,16 @@ inline bool none_active(const Operands<T>& o, int64_t begin, int64_t count) {
 }
 
 // The results of inactive slots, what compute_tile gives them (no contact: overlap -1, all else
-// zero), written without gathering or evaluating them; they add nothing to the particles.
+// zero), written without gathering or evaluating them (the slot record only if `record`); they add
+// nothing to the particles.
 template <typename T>
-void store_empty_tile(const Operands<T>& o, int64_t begin, int64_t count) {
+void store_empty_tile(const Operands<T>& o, int64_t begin, int64_t count, bool record) {
+  std::fill(o.new_max_overlap + begin, o.new_max_overlap + begin + count, T(0));
+  std::fill(o.new_spring + 3 * begin, o.new_spring + 3 * (begin + count), T(0));
+  if (!record) return;
   std::fill(o.overlap + begin, o.overlap + begin + count, T(-1));
   std::fill(o.normal_force + begin, o.normal_force + begin + count, T(0));
-  std::fill(o.new_max_overlap + begin, o.new_max_overlap + begin + count, T(0));
   std::fill(o.tangential_force + 3 * begin, o.tangential_force + 3 * (begin + count), T(0));
-  std::fill(o.new_spring + 3 * begin, o.new_spring + 3 * (begin + count), T(0));
   std::fill(o.branch + begin, o.branch + begin + count, int8_t(kNoContact));
 }
 
@@ -362,13 +377,16 @@ void compute_tile(const T* p, Tile<T>& t) {
 }
 
 // The blocks of one participant of one member: blocks p, p + P, p + 2P, ... of the member's slots.
+// Returns the largest overlap of its slots (-1 if none is active).
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
-void run_participant_as(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
-                        T* torque) {
+T run_participant_as(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
+                     T* torque) {
   const int64_t per_member = o.slots_per_member;
   const int64_t blocks = (per_member + kBlockSlots - 1) / kBlockSlots;
   const T* parameters = o.parameters + member * kParameterCount;
   const T* space = o.space + member * kSpaceParameterCount;
+  const bool record = o.record[member];
+  T largest = T(-1);
   Tile<T> tile;
   for (int64_t block = participant; block < blocks; block += participants) {
     const int64_t begin = member * per_member + block * kBlockSlots;
@@ -376,23 +394,27 @@ void run_participant_as(const Operands<T>& o, int64_t member, int64_t participan
     for (int64_t first = begin; first < end; first += kTileSlots) {
       const int64_t count = std::min(kTileSlots, end - first);
       if (none_active(o, first, count)) {
-        store_empty_tile(o, first, count);
+        store_empty_tile(o, first, count, record);
         continue;
       }
       load_tile(o, member, first, count, tile);
       compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
-      store_tile(tile, o, space, first, count, force, torque);
+      const T tile_largest = store_tile(tile, o, space, first, count, record, force, torque);
+      largest = tile_largest > largest ? tile_largest : largest;
     }
   }
+  return largest;
 }
 
 template <typename T>
-void run_participant(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
-                     T* torque) {
+T run_participant(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
+                  T* torque) {
+  T largest = T(-1);
   with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
-    run_participant_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(
+    largest = run_participant_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(
         o, member, participant, participants, force, torque);
   });
+  return largest;
 }
 
 
@@ -411,12 +433,15 @@ void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
     T* base = partial.data() + ((member * (participants - 1) + participant - 1) * 2) * n3;
     return std::make_pair(base, base + n3);
   };
-  run_items(pool, o.members * participants, [&o, participants, &accumulators](int64_t item) {
+  std::vector<T> largest(static_cast<size_t>(o.members * participants), T(-1));
+  run_items(pool, o.members * participants, [&o, participants, &accumulators, &largest](int64_t item) {
     const int64_t member = item / participants, participant = item % participants;
     auto [force, torque] = accumulators(member, participant);
-    run_participant(o, member, participant, participants, force, torque);
+    largest[item] = run_participant(o, member, participant, participants, force, torque);
   });
   for (int64_t member = 0; member < o.members; ++member) {
+    const T* member_largest = largest.data() + member * participants;
+    o.largest_overlap[member] = *std::max_element(member_largest, member_largest + participants);
     for (int64_t participant = 1; participant < participants; ++participant) {
       auto [force, torque] = accumulators(member, participant);
       T* total_force = o.force + member * n3;
@@ -430,11 +455,12 @@ template <typename T>
 ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
                ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
                ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring,
-               ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+               ffi::AnyBuffer record, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
                ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> normal_force,
                ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
-               ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch, int64_t space_kind,
-               int64_t linear_spring, int64_t absolute_normal) {
+               ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch,
+               ffi::Result<ffi::AnyBuffer> largest_overlap, int64_t space_kind, int64_t linear_spring,
+               int64_t absolute_normal) {
   const int64_t members = parameters.element_count() / kParameterCount;
   const int64_t slots = active.element_count(), particles = radius.element_count();
   const bool consistent = parameters.element_count() == members * kParameterCount && members > 0 &&
@@ -442,7 +468,9 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
                           particles % members == 0 && particles > 0 && pairs.element_count() == 2 * slots &&
                           position.element_count() == 3 * particles && spring.element_count() == 3 * slots &&
                           pairs.element_type() == ffi::DataType::S32 && active.element_type() == ffi::DataType::PRED &&
-                          branch->element_type() == ffi::DataType::S8 && space_kind >= 0 && space_kind <= 2;
+                          branch->element_type() == ffi::DataType::S8 && record.element_count() == members &&
+                          record.element_type() == ffi::DataType::PRED && largest_overlap->element_count() == members &&
+                          space_kind >= 0 && space_kind <= 2;
   if (!consistent) return ffi::Error::InvalidArgument("jdem pair pass: inconsistent operand shapes or types");
   Operands<T> o{parameters.typed_data<T>(),
                 space.typed_data<T>(),
@@ -454,6 +482,7 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
                 angular_velocity.typed_data<T>(),
                 max_overlap.typed_data<T>(),
                 spring.typed_data<T>(),
+                record.typed_data<bool>(),
                 force->typed_data<T>(),
                 torque->typed_data<T>(),
                 overlap->typed_data<T>(),
@@ -462,6 +491,7 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
                 new_max_overlap->typed_data<T>(),
                 new_spring->typed_data<T>(),
                 branch->typed_data<int8_t>(),
+                largest_overlap->typed_data<T>(),
                 members,
                 slots / members,
                 particles / members,
@@ -476,15 +506,19 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
 ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
                     ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
                     ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring,
+                    ffi::AnyBuffer record, ffi::AnyBuffer, ffi::AnyBuffer, ffi::AnyBuffer, ffi::AnyBuffer,
                     ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
                     ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> normal_force,
                     ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
-                    ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch, int64_t space_kind,
-                    int64_t linear_spring, int64_t absolute_normal) {
+                    ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch,
+                    ffi::Result<ffi::AnyBuffer> largest_overlap, int64_t space_kind, int64_t linear_spring,
+                    int64_t absolute_normal) {
+  // The four unnamed operands are the slot record, aliased to the results of the same names: not read.
   return with_float_type(parameters.element_type(), "jdem pair pass", [&](auto zero) {
     return run<decltype(zero)>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
-                               max_overlap, spring, force, torque, overlap, normal_force, tangential_force,
-                               new_max_overlap, new_spring, branch, space_kind, linear_spring, absolute_normal);
+                               max_overlap, spring, record, force, torque, overlap, normal_force, tangential_force,
+                               new_max_overlap, new_spring, branch, largest_overlap, space_kind, linear_spring,
+                               absolute_normal);
   });
 }
 
@@ -699,6 +733,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch,
                                   .Arg<ffi::AnyBuffer>()  // angular_velocity
                                   .Arg<ffi::AnyBuffer>()  // max_overlap
                                   .Arg<ffi::AnyBuffer>()  // tangential_spring
+                                  .Arg<ffi::AnyBuffer>()  // record
+                                  .Arg<ffi::AnyBuffer>()  // recorded overlap (aliased)
+                                  .Arg<ffi::AnyBuffer>()  // recorded normal_force (aliased)
+                                  .Arg<ffi::AnyBuffer>()  // recorded tangential_force (aliased)
+                                  .Arg<ffi::AnyBuffer>()  // recorded branch (aliased)
                                   .Ret<ffi::AnyBuffer>()  // force
                                   .Ret<ffi::AnyBuffer>()  // torque
                                   .Ret<ffi::AnyBuffer>()  // overlap
@@ -707,6 +746,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch,
                                   .Ret<ffi::AnyBuffer>()  // max_overlap
                                   .Ret<ffi::AnyBuffer>()  // tangential_spring
                                   .Ret<ffi::AnyBuffer>()  // branch
+                                  .Ret<ffi::AnyBuffer>()  // largest_overlap
                                   .Attr<int64_t>("space_kind")
                                   .Attr<int64_t>("linear_spring")
                                   .Attr<int64_t>("absolute_normal"));
