@@ -17,6 +17,12 @@ with the reference to round-off, not bitwise (other fused multiply-adds, another
 in the scatter), and gives the same bits on every call whatever the number of threads
 (tests/test_pair_pass.py).
 
+Besides forces, torques and the new history, a pass gives each slot's `SlotRecord` (overlap, f_n,
+f_t, branch), which only output needs, and the largest overlap. With `record=False` it returns the
+`recorded` record it was given instead: a chunk of steps carries the record and records at its last
+step only, so the kernel stores the record once a chunk (it writes it over the carried one, keeping
+it where not recording) and the engine reduces no slot array for the largest overlap.
+
 `reference_wall_pass` is the same for sphere–wall contacts: from a wall's distance, normal and
 surface velocity at each particle (`Wall.contact`), `sphere_wall_kinematics`, the law and the
 torque, per particle (fixed particles have no wall contact). `wall_pass` runs it in the same
