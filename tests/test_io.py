@@ -207,6 +207,38 @@ def test_a_writer_killed_during_an_append_leaves_a_readable_repairable_file(tmp_
         assert_snapshots_equal(run.snapshot(2), snapshots[2])
 
 
+KILL_AT_THE_APPEND_OPEN = textwrap.dedent(
+    """
+    import os, signal, sys
+    import h5py
+    sys.path.insert(0, {tests!r})
+    from test_io import make_snapshot
+    import numpy as np
+    from jdem.runs.run_file import append_snapshot
+
+    def die(*arguments):  # the first thing after the file is open: switching to SWMR, or else the first write
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    h5py.File.swmr_mode = h5py.File.swmr_mode.setter(die)
+    h5py.Dataset.__setitem__ = die
+    append_snapshot({path!r}, make_snapshot(5, np.random.default_rng(1)))
+    """
+)
+
+
+def test_a_writer_killed_as_soon_as_it_opened_the_file_for_an_append_leaves_it_readable(tmp_path):
+    """The append opens the file in SWMR mode in one call: killed at once, before any write, the file is
+    still one that jdem reads (a writer opened without SWMR and switched after leaves an unreadable flag)."""
+    path = tmp_path / "run.h5"
+    snapshots = write_run(path, 3)
+    script = KILL_AT_THE_APPEND_OPEN.format(tests=str(Path(__file__).parent), path=str(path))
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == -9, result.stderr
+    with open_run(path) as run:
+        assert not run.closed_cleanly and run.snapshot_count == 3
+        assert_snapshots_equal(run.snapshot(2), snapshots[2])
+
+
 def test_truncate_in_place_and_refuse_another_runs_file(tmp_path):
     path = tmp_path / "run.h5"
     snapshots = write_run(path, 4)

@@ -329,10 +329,20 @@ def append_snapshot(path: Path, snapshot: Snapshot) -> None:
     """
     require_space(path, "a snapshot to the run file", _snapshot_bytes(snapshot))
     with checked_writes(path, "a snapshot to the run file") as failures:
-        with h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
-            handle.swmr_mode = True
-
+        with _open_for_swmr_append(path) as handle:
             _append(handle, snapshot, _checked_flush(handle, failures))
+
+
+def _open_for_swmr_append(path: Path) -> h5py.File:
+    """`path` opened read-write in SWMR mode in one call (H5F_ACC_SWMR_WRITE), unlocked.
+
+    Not `h5py.File(path, "r+")` and then `swmr_mode = True`: a writer killed between the two leaves the
+    file flagged as open for writing without SWMR, which neither a plain nor an SWMR reader opens.
+    """
+    access = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    access.set_libver_bounds(h5py.h5f.LIBVER_V110, h5py.h5f.LIBVER_V110)  # LIBVER
+    access.set_file_locking(False, True)  # locking=False
+    return h5py.File(h5py.h5f.open(os.fsencode(path), h5py.h5f.ACC_RDWR | h5py.h5f.ACC_SWMR_WRITE, access))
 
 
 def open_h5(path: Path) -> tuple[h5py.File, bool]:
