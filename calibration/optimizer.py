@@ -49,7 +49,9 @@ kc–μ coupling (a steeper locus with less cohesion fits almost as well) is und
 of zig-zagging along the valley; A is also what the uncertainty needs.
 
 **Stopping rule.** Each iteration has a standard error se_k of z from its own windows
-(σ² A⁻¹, σ² = Σr² / (bins − P) where the target has no standard deviations, else 1). An
+(σ² A⁻¹, σ² the larger of the bins' own variance, Σr² / (bins − P) where the target has no
+standard deviations, else 1, and the scatter of the groups' means from window to window,
+`between_window_scatter`: a window, not a bin, is the independent sample). An
 iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parameter: the step is
 inside the noise. The loop stops after `patience` quiet iterations in a row, or at
 `max_iterations` (then the result is flagged not converged).
@@ -57,8 +59,10 @@ inside the noise. The loop stops after `patience` quiet iterations in a row, or 
 **Estimate and uncertainty.** Each iteration's estimate of the optimum is ẑ_k = z_k + δ_k
 (before clipping). The result is the mean of ẑ over the last `patience` iterations; its standard
 error per parameter is the larger of (a) the Gauss–Newton error of the pooled iterations,
-σ² (Σ A)⁻¹, which treats bins as independent (they are not: the kernel spreads a particle over
-neighbouring bins and frames within a window are correlated, so it is a lower bound), and (b) the
+σ² (Σ A)⁻¹ with σ² as above, pooled (bins of a window are not independent: the kernel spreads a
+particle over neighbouring bins and frames within a window are correlated, which the windows'
+scatter sees and the bins' own variance does not; consecutive windows are correlated too, so it
+is still a lower bound), and (b) the
 spread of the ẑ_k, sd/√K. Both are mapped to kc/k2 and μ by the delta method (dkc = kc dz₀,
 dμ = μ(1 − μ) dz₁); the kc–μ correlation is that of (a).
 """
@@ -236,6 +240,8 @@ class IterationRecord:
         forward_equivalent_steps: its cost in forward steps (measured windows weighted by their measured
             cost against a forward window).
         wall_s: its wall time (s), compilation excluded.
+        window_chi_squared, window_dof: the scatter of its measured windows' group means
+            (`between_window_scatter`; 0 in a checkpoint written before 2026-12-20).
     """
 
     iteration: int
@@ -256,6 +262,8 @@ class IterationRecord:
     particle_steps: int
     forward_equivalent_steps: float
     wall_s: float
+    window_chi_squared: float = 0.0
+    window_dof: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,6 +330,8 @@ class _Sums:
         self.count = np.zeros(groups)
         self.residual = np.zeros(groups)
         self.jacobian = np.zeros((groups, self.parameters))
+        self.window_count: list[np.ndarray] = []  # per measured window: its bins per group (G,)
+        self.window_residual: list[np.ndarray] = []  # and their summed residuals (G,)
 
     def add(self, measured: Measured, selected: np.ndarray) -> None:
         """Add a window's bins that are candidates and `selected` (B,) bool (the iteration's locus)."""
@@ -331,8 +341,13 @@ class _Sums:
         weight = used.astype(np.float64)
         locus = measured.result.locus
         group = np.searchsorted(self.edges, np.asarray(locus.pressure_Pa)[used])
-        np.add.at(self.count, group, 1.0)
-        np.add.at(self.residual, group, vector[used])
+        window_count, window_residual = np.zeros_like(self.count), np.zeros_like(self.residual)
+        np.add.at(window_count, group, 1.0)
+        np.add.at(window_residual, group, vector[used])
+        self.window_count.append(window_count)
+        self.window_residual.append(window_residual)
+        self.count += window_count
+        self.residual += window_residual
         np.add.at(self.jacobian, group, jacobian[used])
         self.chi_squared += float(vector @ vector)
         self.bins += float(weight.sum())
@@ -345,6 +360,28 @@ class _Sums:
         """(count (G,), mean residual (G,), mean Jacobian (G, P)) of each group; 0 where a group has no bin."""
         safe = np.maximum(self.count, 1.0)
         return self.count, self.residual / safe, self.jacobian / safe[:, None]
+
+
+def between_window_scatter(count: np.ndarray, residual_sum: np.ndarray) -> tuple[float, float]:
+    """(χ²_w, dof_w): the scatter of the groups' window means about their iteration means, in bin units.
+
+    `count` (W, G): each measured window's bins per group; `residual_sum` (W, G): their summed residuals.
+    χ²_w = Σ_g Σ_w n_gw (R_gw − R̄_g)² with R_gw a window's group mean and R̄_g the iteration's, and
+    dof_w = Σ_g (W_g − 1) over the groups seen by W_g ≥ 2 windows. χ²_w / dof_w is the variance of one
+    bin's residual that the windows' scatter implies when a window, not a bin, is the independent
+    sample: σ²_w / n_g is the variance of a group's mean. Bins of one window share particles (the kernel)
+    and frames, so their residuals are correlated and σ²_w exceeds the per-bin variance Σ r² / (bins − P).
+    """
+    count = np.asarray(count, dtype=np.float64)
+    residual_sum = np.asarray(residual_sum, dtype=np.float64)
+    seen = count > 0.0
+    total = count.sum(axis=0)
+    mean = residual_sum.sum(axis=0) / np.maximum(total, 1.0)
+    window_mean = residual_sum / np.maximum(count, 1.0)
+    chi_squared = float(np.sum(np.where(seen, count * (window_mean - mean) ** 2, 0.0)))
+    windows = seen.sum(axis=0)
+    dof = float(np.sum(np.where(windows >= 2, windows - 1, 0)))
+    return chi_squared, dof
 
 
 def secant_corrected(
@@ -378,9 +415,13 @@ class SecantMemory:
     z_free: np.ndarray
 
 
-def residual_variance(chi_squared: float, bins: float, parameters: int, has_sd: bool) -> float:
-    """σ² of the Gauss–Newton covariance σ² A⁻¹: 1 with measured standard deviations, else Σ r² / (bins − P)."""
-    return 1.0 if has_sd else chi_squared / max(bins - parameters, 1.0)
+def residual_variance(
+    chi_squared: float, bins: float, parameters: int, has_sd: bool, window_chi_squared: float = 0.0, window_dof: float = 0.0
+) -> float:
+    """σ² of the Gauss–Newton covariance σ² A⁻¹: the larger of the bins' own (1 with measured standard deviations,
+    else Σ r² / (bins − P)) and the windows' scatter χ²_w / dof_w (`between_window_scatter`; 0 without dof)."""
+    own = 1.0 if has_sd else chi_squared / max(bins - parameters, 1.0)
+    return max(own, window_chi_squared / window_dof if window_dof > 0.0 else 0.0)
 
 
 def covariance_z(curvature: np.ndarray, variance: float) -> np.ndarray:
@@ -479,7 +520,8 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     jacobian = np.where(count[:, None] > 0.0, window_jacobian + correction, 0.0)
     curvature = jacobian.T @ (count[:, None] * jacobian)
     gradient = jacobian.T @ (count * residual)
-    variance = residual_variance(sums.chi_squared, sums.bins, len(free), problem.measured_sd)
+    window_chi_squared, window_dof = between_window_scatter(np.array(sums.window_count), np.array(sums.window_residual))
+    variance = residual_variance(sums.chi_squared, sums.bins, len(free), problem.measured_sd, window_chi_squared, window_dof)
     standard_error = np.sqrt(np.abs(np.diag(covariance_z(curvature, variance))))
     z_free = jnp.asarray(z_here)
     direction, _ = gauss_newton(settings.damping).update(
@@ -518,6 +560,8 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
         particle_steps=particle_count * steps * (settings.relaxation_windows + settings.measured_windows),
         forward_equivalent_steps=steps * (settings.relaxation_windows + settings.measured_windows * measured_cost),
         wall_s=time.perf_counter() - started - (windows.compile_s - compile_before),
+        window_chi_squared=window_chi_squared,
+        window_dof=window_dof,
     )
     last_locus = (np.concatenate(sums.pressure), np.abs(np.concatenate(sums.shear)))
     memory = SecantMemory(count, residual, z_here.copy())
@@ -571,7 +615,9 @@ def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...]
     curvature = sum(np.reshape(record.curvature_z, (size, size)) for record in last)
     chi_squared = sum(record.chi_squared for record in last)
     bins = sum(record.bins for record in last)
-    covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd))
+    window_chi_squared = sum(record.window_chi_squared for record in last)
+    window_dof = sum(record.window_dof for record in last)
+    covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd, window_chi_squared, window_dof))
     gauss_newton_z = np.zeros(2)
     gauss_newton_z[free] = np.sqrt(np.abs(np.diag(covariance)))
     spread_z = z_hat.std(axis=0, ddof=1) / math.sqrt(len(last)) if len(last) > 1 else np.zeros(2)

@@ -3,9 +3,11 @@
 - `result.json`: `adhesive_over_elastic` and `friction_coefficient`, each `{"value",
   "standard_error", "gauss_newton_error", "spread_error", "fitted"}`; `correlation` (kc–μ);
   `converged`, `iterations`, `iterations_averaged`, `loss` (the last iteration's misfit),
-  `particle_steps`, `forward_run_equivalents` (the cost in runs of the calibration cell's config,
-  `forward_run_steps` steps each: forward windows count their steps, differentiated windows
-  their steps times their measured cost against a forward window), `wall_s`, `compile_s`, the
+  `particle_steps`, `forward_run_equivalents` (the cost in forward runs, `ForwardRun`: the
+  pre-shear's particle-steps plus the windows', forward windows at their particle-steps and
+  differentiated ones at theirs times their measured cost against a forward window, over the
+  particle-steps of the run that made the target), `window_run_equivalents` (the windows'
+  alone), `forward_run` (that unit and where it comes from), `wall_s`, `compile_s`, the
   target's description and scalings, the settings, the start and the cell.
 - `history.csv`: one row per iteration, the columns of `calibration.optimizer.IterationRecord`
   (tuples as `;`-separated values).
@@ -65,14 +67,36 @@ def history_csv(history: tuple[IterationRecord, ...]) -> bytes:
     return stream.getvalue().encode()
 
 
-def cost(history: tuple[IterationRecord, ...], forward_run_steps: int) -> dict[str, float]:
-    """particle_steps, forward_equivalent_steps, forward_run_equivalents and wall_s summed over `history`."""
-    forward = float(sum(record.forward_equivalent_steps for record in history))
+@dataclasses.dataclass(frozen=True)
+class ForwardRun:
+    """One forward run, the unit of a calibration's cost: what making the target took.
+
+    Attributes:
+        particle_steps: its particle-steps (> 0).
+        source: "target" (the target's `run_particle_steps` column, written by `jdem locus`) or
+            "config" (a target without one, e.g. a measured locus: the calibration cell's config run,
+            its particles × duration_s / dt).
+    """
+
+    particle_steps: int
+    source: str
+
+    def __post_init__(self) -> None:
+        if self.particle_steps <= 0 or self.source not in ("target", "config"):
+            raise ValueError(f"a forward run of {self.particle_steps} particle-steps from {self.source!r}")
+
+
+def cost(history: tuple[IterationRecord, ...], particle_count: int, preshear_particle_steps: int, unit: ForwardRun) -> dict[str, Any]:
+    """The cost of the iterations `history` on a cell of `particle_count` particles started from a pre-shear of
+    `preshear_particle_steps`, in particle-steps and in forward runs `unit` (module doc), and their wall time."""
+    windows = float(sum(record.forward_equivalent_steps for record in history)) * particle_count
     return {
         "particle_steps": int(sum(record.particle_steps for record in history)),
-        "forward_equivalent_steps": forward,
-        "forward_run_steps": int(forward_run_steps),
-        "forward_run_equivalents": forward / forward_run_steps,
+        "forward_equivalent_particle_steps": windows,
+        "preshear_particle_steps": int(preshear_particle_steps),
+        "forward_run": dataclasses.asdict(unit),
+        "forward_run_equivalents": (windows + preshear_particle_steps) / unit.particle_steps,
+        "window_run_equivalents": windows / unit.particle_steps,
         "wall_s": float(sum(record.wall_s for record in history)),
     }
 
@@ -81,11 +105,12 @@ def result_document(
     result: CalibrationEstimate,
     settings: CalibrationSettings,
     progress: Progress,
-    forward_run_steps: int,
+    run_cost: dict[str, Any],
     compile_s: float,
     context: dict[str, Any],
 ) -> dict[str, Any]:
-    """The content of result.json (module doc); `context`: target, start, cell and units, recorded as given."""
+    """The content of result.json (module doc); `run_cost`: `cost`'s; `context`: target, start, cell and units, recorded
+    as given."""
     document: dict[str, Any] = {}
     for name in PARAMETERS:
         estimate = result.parameters[name]
@@ -101,7 +126,7 @@ def result_document(
     document["iterations"] = progress.iteration
     document["iterations_averaged"] = result.iterations_averaged
     document["loss"] = progress.history[-1].loss
-    document |= cost(progress.history, forward_run_steps)
+    document |= run_cost
     document["compile_s"] = compile_s
     document["settings"] = dataclasses.asdict(settings)
     return document | context

@@ -55,7 +55,9 @@ from calibration.report import (
     HISTORY_FILE,
     PLOT_FILE,
     RESULT_FILE,
+    ForwardRun,
     calibration_png,
+    cost,
     history_csv,
     result_document,
     write_atomically,
@@ -132,6 +134,13 @@ def prepared_target(job: CalibrationJob, log: Log) -> Target:
     return target
 
 
+def forward_run(target: Target, config: RunnableConfig, particle_count: int, time_step_s: float) -> ForwardRun:
+    """The unit of the cost: the target's own run where it states one, else the config's run on the cell."""
+    if target.run_particle_steps is not None:
+        return ForwardRun(target.run_particle_steps, "target")
+    return ForwardRun(particle_count * max(1, round(config.run.duration_s / time_step_s)), "config")
+
+
 def _file_digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -163,6 +172,7 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         pressure_scale_Pa=settings.pressure_scale_Pa,
     )
     problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, measured_sd)
+    particle_count = int(restart.particles.radius_m.shape[0])
     contact = restart.config.contact
     start_kc = contact.adhesive_over_elastic if job.start_kc_over_k2 is None else job.start_kc_over_k2
     start_mu = contact.friction_coefficient if job.start_mu is None else job.start_mu
@@ -182,10 +192,10 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         "target": {"file": str(job.target_path), "description": target.describe(), "scalings": list(target.scalings),
                    "pressure_kind": target.pressure_kind, "normal_stress_as_pressure": job.normal_stress_as_pressure,
                    "drop_tensile": job.drop_tensile,
-                   "measured_sd": measured_sd},
+                   "measured_sd": measured_sd, "run_particle_steps": target.run_particle_steps},
         "start": {"kc_over_k2": start_kc, "mu": start_mu, "checkpoint": str(checkpoint),
                   "time_s": float(restart.state.time_s)},
-        "cell": {"particles": int(restart.particles.radius_m.shape[0]), "time_step_s": float(restart.system.time_step_s),
+        "cell": {"particles": particle_count, "time_step_s": float(restart.system.time_step_s),
                  "window": {"steps": spec.steps, "steps_per_frame": spec.steps_per_frame,
                             "min_strain_rate_per_s": spec.min_strain_rate_per_s,
                             "radial_bins": spec.grid.radial_bins, "height_bins": spec.grid.height_bins}},
@@ -198,7 +208,14 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     else:
         progress = Progress(z0, restart.system, restart.state, optimizer.init(z0[free]), ())
         compile_before = 0.0
-    forward_run_steps = restart.config.run.duration_s / float(restart.system.time_step_s)
+    unit = forward_run(target, restart.config, particle_count, float(restart.system.time_step_s))
+    preshear_particle_steps = particle_count * round(float(restart.state.time_s) / float(restart.system.time_step_s))
+    log(
+        f"cost unit: one forward run = {unit.particle_steps:.4g} particle-steps ("
+        + ("the target's run, from its run_particle_steps column" if unit.source == "target" else
+           "the config's run: the target does not say what made it")
+        + f"); the pre-shear start took {preshear_particle_steps:.4g}"
+    )
     log(
         f"calibrating {', '.join(settings.free_parameters)} from kc/k2 = {start_kc:g}, mu = {start_mu:g}: windows of "
         f"{settings.window_steps} steps ({settings.window_steps * float(restart.system.time_step_s):.3g} s), "
@@ -223,7 +240,8 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
                     f"{' (quiet)' if record.quiet else ''}; {record.wall_s:.1f} s"
                 )
     result = estimate(settings, progress.history, measured_sd)
-    document = result_document(result, settings, progress, round(forward_run_steps), compile_before + windows.compile_s, context)
+    run_cost = cost(progress.history, particle_count, preshear_particle_steps, unit)
+    document = result_document(result, settings, progress, run_cost, compile_before + windows.compile_s, context)
     write_result(job.out / RESULT_FILE, document)
     write_atomically(job.out / PLOT_FILE, calibration_png(target, progress, result, settings), "the calibration plot")
     return result

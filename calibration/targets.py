@@ -12,7 +12,10 @@ with the unit `<u>` one of `Pa`, `kPa`, `MPa` (case as written: `mPa` would be m
 is refused, not guessed). Every other column is ignored, so the CSV that `jdem locus --out`
 writes (`jdem.runs.csv_files.LOCUS_CSV_COLUMNS`: `pressure_Pa`, `shear_stress_Pa`,
 `strain_rate_per_s`, `r_m`, ...) is a valid target as it stands. Blank lines and lines whose
-first cell starts with `#` are skipped (before or after the header).
+first cell starts with `#` are skipped (before or after the header). A column
+`run_particle_steps` (`jdem locus` writes it: the particle-steps of the run the locus comes
+from, the unit of a calibration's cost) is read into `Target.run_particle_steps`: empty cells
+mean "not known", and the others must be one positive integer on every row.
 
 Values are converted to Pa on reading; the `Target` keeps the columns' names and units as read.
 A column whose name is a known quantity followed by a single token that is not a unit
@@ -49,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from jdem.errors import ConfigError
+from jdem.runs.csv_files import RUN_PARTICLE_STEPS_COLUMN
 
 # Unit suffix → factor to Pa. Case matters (mPa is not MPa).
 STRESS_UNITS: dict[str, float] = {"Pa": 1.0, "kPa": 1.0e3, "MPa": 1.0e6}
@@ -94,6 +98,8 @@ class Target:
             absent or built in memory).
         scalings: what was done to the values since reading, in order (`calibration.units.scaled`
             appends a `StressScaling.description`); empty for a target in its file's units.
+        run_particle_steps: the particle-steps of the run that made the target (its
+            `run_particle_steps` column), None if it does not say (a measured locus).
     """
 
     pressure_Pa: np.ndarray
@@ -105,6 +111,7 @@ class Target:
     shear_column: Column | None = None
     sd_column: Column | None = None
     scalings: tuple[str, ...] = ()
+    run_particle_steps: int | None = None
 
     def __post_init__(self) -> None:
         pressure = np.asarray(self.pressure_Pa, dtype=np.float64)
@@ -229,6 +236,28 @@ def _rows(path: Path) -> list[tuple[int, list[str]]]:
     return kept
 
 
+def _run_particle_steps(path: Path, header: list[str], data: list[tuple[int, list[str]]]) -> int | None:
+    """The one positive integer of the `run_particle_steps` column (empty cells: unknown), None without one."""
+    names = [name.strip() for name in header]
+    if RUN_PARTICLE_STEPS_COLUMN not in names:
+        return None
+    index = names.index(RUN_PARTICLE_STEPS_COLUMN)
+    found: int | None = None
+    for row, (line, cells) in enumerate(data, start=1):
+        cell = cells[index].strip() if index < len(cells) else ""
+        if not cell:
+            continue
+        if not (cell.isdigit() and int(cell) > 0):
+            raise _error(path, f"{row} (line {line})", RUN_PARTICLE_STEPS_COLUMN, cell, "a positive integer", f"{cell!r} is not a positive integer")
+        if found is not None and int(cell) != found:
+            raise _error(
+                path, f"{row} (line {line})", RUN_PARTICLE_STEPS_COLUMN, cell, "one value on every row",
+                f"{cell} differs from the {found} of the rows above (one target, one run)",
+            )
+        found = int(cell)
+    return found
+
+
 def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS, drop_tensile: bool = False) -> Target:
     """The target in the CSV file `path`, in Pa (see the module docstring for the format and the errors).
 
@@ -293,6 +322,7 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS, drop_ten
         shear_column=shear_column,
         sd_column=sd_column,
         scalings=(f"left out {tensile} rows with a negative (tensile) pressure",) if tensile else (),
+        run_particle_steps=_run_particle_steps(path, header, data),
     )
 
 

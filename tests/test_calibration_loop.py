@@ -9,6 +9,7 @@ its errors (exit code 2, nothing overwritten).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -21,6 +22,8 @@ import pytest
 
 import jdem  # noqa: F401  (float64)
 from jdem.cli import main
+from jdem.config import load_toml
+from jdem.scenarios import parse_config
 from jdem.errors import ConfigError
 from jdem.analysis.locus import locus_bins
 from jdem.forward import ring_window_spec
@@ -31,14 +34,18 @@ from calibration.objective import default_scale_Pa, residuals, with_relative_unc
 from calibration.optimizer import (
     IterationRecord,
     Problem,
+    between_window_scatter,
     Windows,
     estimate,
     gauss_newton,
     SecantMemory,
     make_optimizer,
+    residual_variance,
     secant_corrected,
     to_z,
 )
+from calibration.report import ForwardRun, cost
+from calibration.session import forward_run
 from calibration.settings import CalibrationSettings
 from calibration.targets import Target, binned, read_target
 
@@ -114,6 +121,54 @@ def test_the_estimate_is_the_mean_of_the_last_estimates_with_the_larger_error_ma
     assert result.converged and result.iterations_averaged == 3
     restless = history[:-1] + (_record(5, 0.22, 0.28, curvature, quiet=False),)
     assert not estimate(settings, restless, has_sd=False).converged
+
+
+def test_the_cost_counts_the_windows_and_the_preshear_in_runs_of_the_targets_run_or_else_the_configs() -> None:
+    history = tuple(
+        dataclasses.replace(_record(i + 1, 0.2, 0.2, np.eye(2)), particle_steps=12 * 100 * 638, forward_equivalent_steps=steps)
+        for i, steps in enumerate((1_500.0, 1_700.0))
+    )
+    unit = ForwardRun(638 * 276_723, "target")
+    document = cost(history, particle_count=638, preshear_particle_steps=638 * 166_034, unit=unit)
+    assert document["particle_steps"] == 2 * 12 * 100 * 638
+    assert document["forward_equivalent_particle_steps"] == 3_200.0 * 638
+    assert document["window_run_equivalents"] == pytest.approx(3_200.0 / 276_723, rel=1e-12)
+    assert document["forward_run_equivalents"] == pytest.approx((3_200.0 + 166_034) / 276_723, rel=1e-12)
+    assert document["forward_run"] == {"particle_steps": 638 * 276_723, "source": "target"}
+    config = parse_config(load_toml(Path(__file__).parents[1] / "experiments" / "ring_calibration.toml"))
+    with_run = Target(np.array([1.0, 2.0, 3.0]), np.ones(3), run_particle_steps=1234)
+    assert forward_run(with_run, config, 638, 3.6e-6) == ForwardRun(1234, "target")
+    measured = Target(np.array([1.0, 2.0, 3.0]), np.ones(3))
+    assert forward_run(measured, config, 638, 3.6e-6) == ForwardRun(638 * round(config.run.duration_s / 3.6e-6), "config")
+    with pytest.raises(ValueError):
+        ForwardRun(0, "target")
+
+
+def test_the_windows_scatter_is_the_variance_of_a_bin_when_a_window_is_the_sample() -> None:
+    count = np.array([[4.0, 2.0, 0.0], [2.0, 0.0, 0.0], [6.0, 2.0, 5.0]])  # 3 windows, 3 groups (the last seen once)
+    window_mean = np.array([[0.1, -0.2, 0.0], [0.4, 0.0, 0.0], [0.0, 0.2, 0.3]])
+    chi_squared, dof = between_window_scatter(count, count * window_mean)
+    expected, expected_dof = 0.0, 0.0
+    for group in range(3):
+        seen = count[:, group] > 0
+        mean = np.sum(count[seen, group] * window_mean[seen, group]) / np.sum(count[seen, group])
+        expected += np.sum(count[seen, group] * (window_mean[seen, group] - mean) ** 2)
+        expected_dof += max(int(seen.sum()) - 1, 0)
+    assert (chi_squared, dof) == (pytest.approx(expected, rel=1e-12), expected_dof) and dof == 3.0
+    same = np.tile([[0.5, -0.1, 0.2]], (3, 1))  # windows that agree: no scatter
+    assert between_window_scatter(count, count * same)[0] == pytest.approx(0.0, abs=1e-15)
+    # the estimate's variance is the windows' scatter where it exceeds the bins' own
+    settings = CalibrationSettings(patience=2)
+    curvature = np.array([[400.0, 120.0], [120.0, 100.0]])
+    history = tuple(
+        dataclasses.replace(_record(i + 1, 0.2, 0.2, curvature), window_chi_squared=50.0, window_dof=10.0) for i in range(2)
+    )
+    result = estimate(settings, history, has_sd=False)
+    own = 2 * 90.0 / (200.0 - 2.0)
+    assert 5.0 > own
+    mu_error = 0.2 * 0.8 * math.sqrt(5.0 * np.linalg.inv(2 * curvature)[1, 1])
+    assert result.parameters["mu"].gauss_newton_error == pytest.approx(mu_error, rel=1e-9)
+    assert residual_variance(90.0, 100.0, 2, has_sd=True, window_chi_squared=5.0, window_dof=10.0) == 1.0
 
 
 def test_a_fixed_parameter_has_no_error_and_no_correlation() -> None:
@@ -231,7 +286,12 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
         assert math.isfinite(document[key]["value"]) and document[key]["standard_error"] >= 0.0
     assert document["iterations"] == 2
     assert document["particle_steps"] == 2 * (1 + 1) * 100 * document["cell"]["particles"]
-    assert document["forward_run_equivalents"] > 0.0 and "loss" in document
+    assert document["forward_run"]["source"] == "config" and "loss" in document  # an Eq. 5 target states no run
+    preshear = document["preshear_particle_steps"]
+    assert preshear == document["cell"]["particles"] * round(document["start"]["time_s"] / document["cell"]["time_step_s"]) > 0
+    assert document["forward_run_equivalents"] == pytest.approx(
+        (document["forward_equivalent_particle_steps"] + preshear) / document["forward_run"]["particle_steps"], rel=1e-12
+    )
     assert (straight / "calibration.png").stat().st_size > 10_000
     rows = (straight / "history.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("iteration,kc_over_k2,mu,loss")

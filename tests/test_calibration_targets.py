@@ -41,9 +41,14 @@ def locus_points(count: int = 5) -> LocusPoints:
 def test_the_csv_of_jdem_locus_is_a_target_as_it_stands(tmp_path):
     points = locus_points()
     path = tmp_path / "locus.csv"
-    write_locus_csv(path, points)
-    assert path.read_text().splitlines()[0] == ",".join(name for name, _ in LOCUS_CSV_COLUMNS)
+    write_locus_csv(path, points, 638 * 276_723)
+    lines = path.read_text().splitlines()
+    assert lines[0] == ",".join(name for name, _ in LOCUS_CSV_COLUMNS) + ",run_particle_steps"
+    assert all(line.endswith(f",{638 * 276_723}") for line in lines[1:])
     target = read_target(path)
+    assert target.run_particle_steps == 638 * 276_723
+    write_locus_csv(path, points, None)  # a fields file that does not say what its run took
+    assert path.read_text().splitlines()[1].endswith(",") and read_target(path).run_particle_steps is None
     np.testing.assert_allclose(target.pressure_Pa, points.pressure_Pa, rtol=1e-8)
     np.testing.assert_allclose(target.shear_stress_Pa, points.shear_stress_Pa, rtol=1e-8)
     assert target.shear_stress_sd_Pa is None
@@ -64,7 +69,7 @@ def test_kilopascal_columns_are_converted_and_their_units_kept(tmp_path):
     np.testing.assert_allclose(target.pressure_Pa, [2000.0, 1000.0, 3000.0])
     np.testing.assert_allclose(target.shear_stress_Pa, [1100.0, 600.0, 1500.0])
     np.testing.assert_allclose(target.shear_stress_sd_Pa, [30.0, 20.0, 40.0])
-    assert target.pressure_kind == "normal"
+    assert target.pressure_kind == "normal" and target.run_particle_steps is None
     assert (target.pressure_column.unit, target.shear_column.unit, target.sd_column.unit) == ("kPa", "kPa", "Pa")
     assert "normal stress" in target.describe()
     assert read_target(write(tmp_path / "mean.csv", "mean_stress_MPa,shear_stress_Pa\n1e-3,1\n2e-3,2\n3e-3,3\n")).pressure_kind == "mean"
@@ -99,6 +104,9 @@ def rows_with(index: int, row: str) -> str:
         (HEADER + "10,5,1\n20,8,1\n", "2 (the last)", "pressure_Pa", ["2 data rows", "3 needed"]),
         (HEADER, "header", "pressure_Pa", ["0 data rows"]),
         ("", "header", "pressure_Pa", ["empty"]),
+        ("# note\npressure_Pa,shear_stress_Pa,run_particle_steps\n1,1,\n2,2,1.5e6\n3,3,\n", "2 (line 4)", "run_particle_steps", ["'1.5e6' is not a positive integer"]),
+        ("pressure_Pa,shear_stress_Pa,run_particle_steps\n1,1,0\n2,2,0\n3,3,0\n", "1 (line 2)", "run_particle_steps", ["'0' is not a positive integer"]),
+        ("pressure_Pa,shear_stress_Pa,run_particle_steps\n1,1,10\n2,2,10\n3,3,11\n", "3 (line 4)", "run_particle_steps", ["11 differs from the 10"]),
     ],
 )
 def test_a_bad_target_names_the_file_the_row_and_the_column(tmp_path, text, row, column, words):

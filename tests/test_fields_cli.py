@@ -104,6 +104,8 @@ def test_one_bin_fields_are_the_closed_forms(one_bin_fields: tuple[Path, str, st
     assert setup.sector_angle_rad == pytest.approx(SECTOR_ANGLE_RAD)
     assert (setup.wall_inner_radius_m, setup.wall_outer_radius_m, setup.wall_bottom_m) == (INNER_RADIUS_M, OUTER_RADIUS_M, 0.0)
     assert setup.include_tangential is True and "scenario = \"ring_cell\"" in setup.config_toml
+    last_step = round(TIMES_S[-1] / 3.6e-6)  # the run's step at the last snapshot averaged (ring_helpers.write_run)
+    assert (setup.run_particle_count, setup.run_last_step, setup.run_particle_steps) == (4, last_step, 4 * last_step)
     with h5py.File(out, "r") as handle:
         assert handle["fields/pressure_Pa"].attrs["units"] == "Pa" and handle["fields/velocity_m_per_s"].attrs["units"] == "m/s"
     assert "2 snapshots from t = 1 s to 2 s" in printed and "1 x 1 bins" in printed

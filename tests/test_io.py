@@ -239,7 +239,7 @@ def test_a_writer_killed_as_soon_as_it_opened_the_file_for_an_append_leaves_it_r
         assert_snapshots_equal(run.snapshot(2), snapshots[2])
 
 
-def test_truncate_in_place_and_refuse_another_runs_file(tmp_path):
+def test_truncate_and_refuse_another_runs_file(tmp_path):
     path = tmp_path / "run.h5"
     snapshots = write_run(path, 4)
     with pytest.raises(CorruptFileError, match="belongs to run run-a"):
@@ -248,9 +248,49 @@ def test_truncate_in_place_and_refuse_another_runs_file(tmp_path):
         truncate_run(path, 5, "run-a")
     truncate_run(path, 3, "run-a")
     with open_run(path) as run:
-        assert run.snapshot_count == 3 and np.array_equal(run.offsets, [0, 0, 1, 3])
+        assert run.closed_cleanly and run.snapshot_count == 3 and np.array_equal(run.offsets, [0, 0, 1, 3])
         assert run.dataset("contacts/overlap").shape == (3,)
         assert_snapshots_equal(run.snapshot(2), snapshots[2])
+    inode = path.stat().st_ino
+    truncate_run(path, 3, "run-a")  # nothing to cut: the file is left as it is
+    assert path.stat().st_ino == inode
+
+
+KILL_DURING_TRUNCATE = textwrap.dedent(
+    """
+    import os, signal, sys
+    import h5py
+    import jdem.runs.run_file as run_file
+
+    def die(*arguments):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    h5py.Dataset.resize = die  # the first write of a cut in place
+    setattr(run_file, {patched!r}, die)
+    run_file.truncate_run(run_file.Path({path!r}), 2, "run-a")
+    """
+)
+
+
+@pytest.mark.parametrize("patched", ["_copy_snapshots", "replace_atomically"])  # before the copy, and before its rename
+def test_a_resume_killed_while_it_cut_the_run_file_back_leaves_it_whole_and_readable(tmp_path, patched):
+    """`--resume` cuts a cleanly closed run file back to the checkpoint's snapshots by a copy renamed into place,
+    never in place: killed at any point, the file is the one it was (a kill during an in-place resize through
+    h5py.File(r+) left it flagged as open for writing, unreadable)."""
+    path = tmp_path / "run.h5"
+    snapshots = write_run(path, 4)
+    script = KILL_DURING_TRUNCATE.format(patched=patched, path=str(path))
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == -9, result.stderr
+    with h5py.File(path, "r") as handle:  # what plain HDF5 tools see
+        assert handle["time"].shape == (4,)
+    with open_run(path) as run:
+        assert run.closed_cleanly and run.snapshot_count == 4
+        assert_snapshots_equal(run.snapshot(3), snapshots[3])
+    truncate_run(path, 2, "run-a")  # and the next resume cuts it back
+    with open_run(path) as run:
+        assert run.snapshot_count == 2
+        assert_snapshots_equal(run.snapshot(1), snapshots[1])
 
 
 def test_xdmf_references_resolve_to_the_datasets_they_declare(tmp_path):

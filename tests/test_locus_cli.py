@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from contact_runs import ADHESIVE_TABLE
 
+from calibration.targets import read_target
+
 from jdem.cli import EXIT_CONFIG_ERROR, main
 from jdem.runs.csv_files import LOCUS_CSV_COLUMNS
 from jdem.analysis.coarse_graining import ToroidalFields
@@ -62,7 +64,8 @@ def synthetic_fields() -> ToroidalFields:
     )
 
 
-def write_synthetic(path: Path, times_s: tuple[float, ...] = (1.0, 3.0), table: dict = ADHESIVE_TABLE) -> Path:
+def write_synthetic(path: Path, times_s: tuple[float, ...] = (1.0, 3.0), table: dict = ADHESIVE_TABLE,
+                    run_particles_and_last_step: tuple[int, int] | None = None) -> Path:
     setup = AveragingSetup(
         run_file="synthetic_run.h5", run_id="synthetic", scenario="ring_cell",
         config_toml=canonical_config_toml(parse_config(table)),
@@ -71,6 +74,7 @@ def write_synthetic(path: Path, times_s: tuple[float, ...] = (1.0, 3.0), table: 
         kernel="bin", kernel_radial_width_m=0.0, kernel_height_width_m=0.0,
         wall_inner_radius_m=0.010, wall_outer_radius_m=0.026, wall_bottom_m=0.0,
         include_tangential=True, occupied_volume_fraction=0.01,
+        **({} if run_particles_and_last_step is None else dict(zip(("run_particle_count", "run_last_step"), run_particles_and_last_step))),
     )
     return write_fields(path, setup, synthetic_fields())
 
@@ -93,8 +97,9 @@ def expected_rows(min_rate: float) -> np.ndarray:
 def read_rows(path: Path) -> np.ndarray:
     with path.open(newline="") as stream:
         reader = csv.reader(stream)
-        assert next(reader) == ["pressure_Pa", "shear_stress_Pa", "strain_rate_per_s", "r_m", "z_m", "volume_fraction", "coordination"]
-        return np.array([[float(value) for value in row] for row in reader])
+        assert next(reader) == ["pressure_Pa", "shear_stress_Pa", "strain_rate_per_s", "r_m", "z_m", "volume_fraction", "coordination",
+                                "run_particle_steps"]
+        return np.array([[float(value) for value in row[:-1]] for row in reader])
 
 
 def test_the_locus_csv_fits_and_plot(fields_file: Path, tmp_path: Path, capsys) -> None:
@@ -114,6 +119,21 @@ def test_the_locus_csv_fits_and_plot(fields_file: Path, tmp_path: Path, capsys) 
     assert high.point_count == int(np.sum(expected[:, 0] >= 200.0)) > 2
     png = plot.read_bytes()
     assert png.startswith(PNG_SIGNATURE) and len(png) > 20_000
+
+
+def test_the_locus_csv_says_what_its_run_took_where_the_fields_file_records_it(tmp_path: Path) -> None:
+    without, with_run = tmp_path / "old.h5", tmp_path / "new.h5"
+    write_synthetic(without)  # as a fields file written before the run's cost was recorded
+    write_synthetic(with_run, run_particles_and_last_step=(638, 276_723))
+    for fields, cell in ((without, ""), (with_run, str(638 * 276_723))):
+        out = tmp_path / f"{fields.stem}.csv"
+        assert main(["locus", str(fields), "--out", str(out)]) == 0
+        with out.open(newline="") as stream:
+            rows = list(csv.DictReader(stream))
+        assert len(rows) == 16 and {row["run_particle_steps"] for row in rows} == {cell}
+        target = read_target(out)
+        assert target.run_particle_steps == (int(cell) if cell else None)
+        np.testing.assert_allclose(target.pressure_Pa, expected_rows(0.08)[:, 0], rtol=1e-8)
 
 
 def test_the_threshold_from_the_shear_strain_and_a_free_pressure_scale(fields_file: Path, tmp_path: Path, capsys) -> None:

@@ -7,13 +7,12 @@ repository must fail here rather than hours into a user's run.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import pytest
 
 import jdem
-from jdem.scenarios import parse_config
+from jdem.scenarios import load_config_table, parse_config
 from jdem.scenarios.ring_cell import make_cell
 
 REPOSITORY = Path(__file__).resolve().parent.parent
@@ -27,9 +26,24 @@ def test_the_shipped_configs_are_found() -> None:
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda path: path.name)
 def test_a_shipped_config_parses_and_its_cell_and_packing_exist(path: Path) -> None:
-    config = parse_config(tomllib.loads(path.read_text()))
+    config = parse_config(load_config_table(path))
     if config.scenario == "ring_cell":
         cell = make_cell(config)  # the geometry checks (sector wide enough, radii in order)
         assert cell.free_count == config.run.particle_count
-        if config.filling.file is not None:
-            assert (REPOSITORY / config.filling.file).is_file(), f"{path.name}: [filling] file {config.filling.file} is missing"
+        if config.filling.file is not None:  # resolved against the config's folder, whatever the working folder
+            assert Path(config.filling.file).is_absolute() and Path(config.filling.file).is_file(), (
+                f"{path.name}: [filling] file {config.filling.file} is missing"
+            )
+
+
+def test_a_relative_file_in_a_config_is_relative_to_the_config_from_any_working_folder(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # not the repository: the preset still names its own packing
+    config = parse_config(load_config_table(REPOSITORY / "experiments" / "ring_calibration.toml"))
+    assert Path(config.filling.file) == REPOSITORY / "experiments" / "data" / "ring_calibration_fill.npz"
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    relative, absolute = folder / "relative.toml", folder / "absolute.toml"
+    relative.write_text('scenario = "ring_cell"\n[run]\nduration_s = 1.0\n[filling]\nfile = "../packings/fill.npz"\n')
+    absolute.write_text(f'scenario = "ring_cell"\n[run]\nduration_s = 1.0\n[filling]\nfile = "{tmp_path / "elsewhere.npz"}"\n')
+    assert load_config_table(relative)["filling"]["file"] == str(tmp_path / "packings" / "fill.npz")
+    assert load_config_table(absolute)["filling"]["file"] == str(tmp_path / "elsewhere.npz")

@@ -39,9 +39,8 @@ from pathlib import Path
 
 from jdem.cli import EXIT_INTERRUPTED
 from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
-from jdem.config import load_toml
 from jdem.errors import ConfigError
-from jdem.scenarios import parse_config
+from jdem.scenarios import load_config_table, parse_config
 
 
 
@@ -129,7 +128,7 @@ def handle(args: argparse.Namespace) -> int:
     from calibration.start import default_cache_folder
 
     overrides = [(text, *parse_assignment(text)) for text in args.set]
-    config = parse_config(with_overrides(load_toml(args.config), overrides))
+    config = parse_config(with_overrides(load_config_table(args.config), overrides))
     start = parse_start(args.start)
     settings = CalibrationSettings(
         free_parameters=parse_params(args.params),

@@ -29,9 +29,8 @@ import tomli_w
 
 from jdem.cli import EXIT_INTERRUPTED
 from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
-from jdem.config import load_toml
 from jdem.errors import ConfigError
-from jdem.scenarios import parse_config
+from jdem.scenarios import load_config_table, parse_config
 
 OUTPUTS = ("demo.toml", "run.h5", "fields.h5", "locus.csv", "locus.png", "snapshot.png", "profile.csv", "profile.png")
 
@@ -58,7 +57,7 @@ def demo_table(assignments: list[str]) -> dict:
     """The packaged demo config with the `--set` assignments applied (validated)."""
     preset = importlib.resources.files("jdem") / "presets" / "demo.toml"
     with importlib.resources.as_file(preset) as path:
-        table = with_overrides(load_toml(path), [(text, *parse_assignment(text)) for text in assignments])
+        table = with_overrides(load_config_table(path), [(text, *parse_assignment(text)) for text in assignments])
     parse_config(table)  # validate before anything is written
     return table
 

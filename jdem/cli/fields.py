@@ -147,6 +147,8 @@ def _handle(args: argparse.Namespace) -> int:
         grid = averaging_grid(args, cell, top)
         geometry = cell.geometry
         times = run.time_s[indices]
+        last_step = int(run.dataset("step")[indices[-1]])
+        particle_count = run.particle_count
         print(
             f"ring-cell run {args.run}: {times.size} snapshots from t = {times[0]:.4g} s to {times[-1]:.4g} s "
             f"(the run: {run_time_range(run)})"
@@ -184,6 +186,8 @@ def _handle(args: argparse.Namespace) -> int:
         wall_bottom_m=bounds.bottom_m,
         include_tangential=INCLUDE_TANGENTIAL,
         occupied_volume_fraction=OCCUPIED_VOLUME_FRACTION,
+        run_particle_count=particle_count,
+        run_last_step=last_step,
     )
     print(f"wrote {write_fields(args.out, setup, fields)}")
     return 0

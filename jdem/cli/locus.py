@@ -26,7 +26,8 @@ residual):
 A fit with too few points is reported as such and left out.
 
 Output: the counts and fits on stdout; `--out` CSV, one row per bin on the
-locus, columns `jdem.runs.csv_files.LOCUS_CSV_COLUMNS` (SI); `--plot` PNG in the style of Fig. 5
+locus, columns `jdem.runs.csv_files.LOCUS_CSV_COLUMNS` (SI) and `run_particle_steps` (what the
+run took, where the fields file records it: a calibration's unit of cost); `--plot` PNG in the style of Fig. 5
 (`jdem.plots.locus`), with `--paper-curves` the paper's fitted curves beside
 them. Errors (a missing or corrupt file, bad options, no bin on the locus, an
 existing output without `--force`) are one line on stderr and exit code 2, and
@@ -264,7 +265,7 @@ def _handle(args: argparse.Namespace) -> int:
         except ValueError as error:
             print(f"  no fit: {error}")
     if args.out is not None:
-        write_locus_csv(args.out, points)
+        write_locus_csv(args.out, points, stored.setup.run_particle_steps)
         print(f"wrote {args.out} ({points.count} rows)")
     if args.plot is not None:
         # matplotlib is imported only when a plot is asked for: it costs every other run its start-up time

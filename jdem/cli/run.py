@@ -32,10 +32,9 @@ from pathlib import Path
 
 from jdem.cli import EXIT_INTERRUPTED
 from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
-from jdem.config import load_toml
 from jdem.errors import ConfigError
 from jdem.runs import driver
-from jdem.scenarios import RunnableConfig, parse_config
+from jdem.scenarios import RunnableConfig, load_config_table, parse_config
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -74,7 +73,7 @@ def build_config(args: argparse.Namespace) -> RunnableConfig:
         if not (math.isfinite(args.until) and args.until > 0.0):
             raise ConfigError("--until", args.until, "> 0 s, the run's new end time")
         overrides.append((f"--until {args.until}", ["run", "duration_s"], args.until))
-    return parse_config(with_overrides(load_toml(args.config), overrides))
+    return parse_config(with_overrides(load_config_table(args.config), overrides))
 
 
 def _log(message: str) -> None:

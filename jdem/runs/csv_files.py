@@ -12,7 +12,9 @@ Each format is a column tuple and a writer; the header row is the column names.
   `nan` where a bin is empty or a fit failed; the fit columns repeat on every
   row of a height). Described in docs/ring_cell.md.
 - `LOCUS_CSV_COLUMNS`, `write_locus_csv` (`jdem locus --out`): one row per bin
-  on the locus (`LocusPoints`), SI. Described in docs/averaging.md.
+  on the locus (`LocusPoints`), SI, and a last column `run_particle_steps`: what the
+  run the locus comes from took (the same on every row; empty where the fields file
+  does not record it). Described in docs/averaging.md.
 - `SweepRow` (`jdem sweep`, `summary.csv`): one row per member; `SweepLocusRow`
   (`jdem sweep --locus-from`, `loci.csv`): one row per completed member, its Eq. 5
   fit; both written by `write_rows_csv`, their columns their fields. Described in
@@ -125,13 +127,19 @@ def write_profile_csv(path: Path, profiles: SliceProfiles, fits: list[ErrorFunct
         writer.writerows(profile_csv_rows(profiles, fits))
 
 
-def write_locus_csv(path: Path, points: LocusPoints) -> None:
-    """The locus points, one row per bin, columns `LOCUS_CSV_COLUMNS`."""
+# the locus CSV's last column: N × the steps of the run the locus comes from (the unit of a calibration's cost)
+RUN_PARTICLE_STEPS_COLUMN = "run_particle_steps"
+
+
+def write_locus_csv(path: Path, points: LocusPoints, run_particle_steps: int | None) -> None:
+    """The locus points, one row per bin, columns `LOCUS_CSV_COLUMNS` and `RUN_PARTICLE_STEPS_COLUMN`
+    (`run_particle_steps` on every row; an empty cell where it is None)."""
     columns = [getattr(points, attribute) for _, attribute in LOCUS_CSV_COLUMNS]
+    run = "" if run_particle_steps is None else str(int(run_particle_steps))
     with path.open("w", newline="") as stream:
         writer = csv.writer(stream)
-        writer.writerow([name for name, _ in LOCUS_CSV_COLUMNS])
-        writer.writerows([f"{value:.9g}" for value in row] for row in zip(*columns))
+        writer.writerow([name for name, _ in LOCUS_CSV_COLUMNS] + [RUN_PARTICLE_STEPS_COLUMN])
+        writer.writerows([f"{value:.9g}" for value in row] + [run] for row in zip(*columns))
 
 
 @dataclasses.dataclass(frozen=True)

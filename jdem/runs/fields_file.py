@@ -9,7 +9,10 @@ Schema (version 1; the table with units and meanings is in docs/averaging.md,
                           sector_angle_rad, kernel ("bin" | "gaussian"),
                           kernel_radial_width_m, kernel_height_width_m (0 for "bin"),
                           wall_inner_radius_m, wall_outer_radius_m, wall_bottom_m (the wall correction),
-                          include_tangential, occupied_volume_fraction
+                          include_tangential, occupied_volume_fraction,
+                          run_particle_count, run_last_step (the run's particles and its time
+                          steps at the last snapshot averaged: what making the fields took;
+                          absent in files written before 2026-12-20)
     /window/time_s        (T,)           s    the snapshots averaged
     /grid/radial_edges_m  (Nr + 1,)      m
     /grid/height_edges_m  (Nz + 1,)      m
@@ -92,6 +95,9 @@ class AveragingSetup:
         wall_inner_radius_m, wall_outer_radius_m, wall_bottom_m: the walls of the wall correction (m).
         include_tangential: whether `stress_Pa` (and p, |τ|, q, σ_D) include the tangential contact forces.
         occupied_volume_fraction: bins with ν at or below this count as empty.
+        run_particle_count: N, the run's particles (walls' grains included); None where the file
+            does not record it (written before 2026-12-20).
+        run_last_step: the run's time steps at the last snapshot averaged; None as above.
     """
 
     run_file: str
@@ -112,6 +118,15 @@ class AveragingSetup:
     wall_bottom_m: float
     include_tangential: bool
     occupied_volume_fraction: float
+    run_particle_count: int | None = None
+    run_last_step: int | None = None
+
+    @property
+    def run_particle_steps(self) -> int | None:
+        """N × the run's steps up to the last snapshot averaged (the cost of the run the fields come from); None if unrecorded."""
+        if self.run_particle_count is None or self.run_last_step is None:
+            return None
+        return self.run_particle_count * self.run_last_step
 
     @property
     def averaging_time_s(self) -> float:
@@ -131,9 +146,13 @@ class AveragingSetup:
         return ring[:, None] * np.diff(height)[None, :]
 
 
-# root attributes: the scalar fields of `AveragingSetup` (its arrays are datasets)
+# root attributes: the scalar fields of `AveragingSetup` (its arrays are datasets); the optional ones
+# are absent from older files (and from a file whose setup leaves them None)
+_OPTIONAL_ATTRIBUTES = ("run_particle_count", "run_last_step")
 _SCALAR_ATTRIBUTES = tuple(
-    field.name for field in dataclasses.fields(AveragingSetup) if field.name not in ("snapshot_times_s", "radial_edges_m", "height_edges_m")
+    field.name
+    for field in dataclasses.fields(AveragingSetup)
+    if field.name not in ("snapshot_times_s", "radial_edges_m", "height_edges_m", *_OPTIONAL_ATTRIBUTES)
 )
 _SETUP_DATASETS = (
     ("window/time_s", "snapshot_times_s", "s"),
@@ -172,6 +191,7 @@ def write_fields(path: str | Path, setup: AveragingSetup, fields: ToroidalFields
     def fill(handle: h5py.File) -> None:
         handle.attrs.update({"format": FORMAT, "schema_version": SCHEMA_VERSION, "jdem_version": __version__})
         handle.attrs.update({name: getattr(setup, name) for name in _SCALAR_ATTRIBUTES})
+        handle.attrs.update({name: getattr(setup, name) for name in _OPTIONAL_ATTRIBUTES if getattr(setup, name) is not None})
         for name, attribute, units in _SETUP_DATASETS:
             _create(handle, name, np.asarray(getattr(setup, attribute), np.float64), units)
         _create(handle, "grid/volume_m3", setup.volume_m3, "m^3")
@@ -199,6 +219,7 @@ def read_fields(path: str | Path) -> StoredFields:
         check_schema(path, handle.attrs, FORMAT, SCHEMA_VERSION)
         try:
             scalars = {name: _attribute(handle.attrs[name]) for name in _SCALAR_ATTRIBUTES}
+            scalars |= {name: int(handle.attrs[name]) for name in _OPTIONAL_ATTRIBUTES if name in handle.attrs}
             arrays = {attribute: handle[name][()] for name, attribute, _ in _SETUP_DATASETS}
             fields = {name: handle[f"fields/{name}"][()] for name in FIELD_UNITS}
             version = str(_attribute(handle.attrs["jdem_version"]))

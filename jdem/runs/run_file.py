@@ -509,9 +509,13 @@ def differing_datasets(first: str | Path, second: str | Path) -> list[str]:
 def truncate_run(path: Path, snapshot_count: int, run_id: str) -> None:
     """Cut the run file back to its first `snapshot_count` snapshots (for `--resume`).
 
-    A file that was not closed (killed during an append) is rewritten into a
-    fresh file first. Raises `CorruptFileError` if the file belongs to another
-    run or holds fewer snapshots than asked.
+    A cleanly closed file that holds exactly those rows is left as it is; any
+    other (more snapshots, the remains of an interrupted append, or not closed
+    because its writer was killed during an append) is rewritten into a fresh
+    file that replaces it atomically. Never resized in place: a process killed
+    while it held the file open read-write without SWMR would leave it flagged
+    as open for writing, unreadable. Raises `CorruptFileError` if the file
+    belongs to another run or holds fewer snapshots than asked.
     """
     with open_run(path) as run:
         if run.run_id != run_id:
@@ -520,14 +524,18 @@ def truncate_run(path: Path, snapshot_count: int, run_id: str) -> None:
             found = run.snapshot_count
             raise CorruptFileError(path, f"has {found} snapshots, fewer than the checkpoint's {snapshot_count}")
         contact_rows = int(run.offsets[snapshot_count])
-        if not run.closed_cleanly:
-            _rewrite(run, snapshot_count, contact_rows)
+        if run.closed_cleanly and _holds_exactly(run, snapshot_count, contact_rows):
             return
-    with checked_writes(path, "the run file"), h5py.File(path, "r+", libver=LIBVER, locking=False) as handle:
-        for name in _datasets(handle):
-            rows = _target_rows(name, snapshot_count, contact_rows)
-            if rows is not None:
-                handle[name].resize(rows, axis=0)
+        _rewrite(run, snapshot_count, contact_rows)
+
+
+def _holds_exactly(run: RunFile, snapshot_count: int, contact_rows: int) -> bool:
+    """Whether every series of `run` has exactly the rows of its first `snapshot_count` snapshots."""
+    for name in run.dataset_names():
+        rows = _target_rows(name, snapshot_count, contact_rows)
+        if rows is not None and run.dataset(name).shape[0] != rows:
+            return False
+    return True
 
 
 def _rewrite(run: RunFile, snapshot_count: int, contact_rows: int) -> None:

@@ -3,7 +3,8 @@
 A scenario module provides a top-level config dataclass (with the sections
 `[run]`, `[contact_list]`, `[particles]`, `[contact]` and its own geometry) and
 a `build(config) -> Scenario`. The top-level key `scenario` of a config file
-picks one (default ``"box"``); `parse_config` validates the file against that
+picks one (default ``"box"``); `load_config_table` reads a config file (a relative
+file path in it is relative to the file's folder); `parse_config` validates the file against that
 scenario's schema and `build_scenario` builds it. The general driver
 (`jdem.runs.driver`) only sees a `Scenario`, and, for a cost estimate of a
 scenario that building would first have to prepare (a ring cell's filling,
@@ -13,12 +14,13 @@ when it is not cached), its `Preparation` (`pending_preparation`).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol
 
 import jax.numpy as jnp
 import numpy as np
 
-from jdem.config import ContactConfig, ParticlesConfig, from_mapping
+from jdem.config import ContactConfig, ParticlesConfig, from_mapping, load_toml
 from jdem.contact.law import ContactLaw
 from jdem.simulate.engine import System
 from jdem.errors import ConfigError
@@ -114,6 +116,24 @@ def _registry() -> dict[str, ScenarioType]:
         "box": ScenarioType(box.BoxRunConfig, box.build),
         "ring_cell": ScenarioType(ring_cell.RingRunConfig, ring_cell.build, ring_cell.pending_filling),
     }
+
+
+# settings that name a file: a relative path in a config file is relative to that file's folder
+FILE_SETTINGS: tuple[tuple[str, str], ...] = (("filling", "file"),)
+
+
+def load_config_table(path: str | Path) -> dict[str, Any]:
+    """The table of the config file `path` (`jdem.config.load_toml`), with each relative path of `FILE_SETTINGS`
+    made absolute against the file's folder, so that a config names the same files from any working folder
+    (a preset's packing is the preset's, wherever `jdem` is started). Paths given by `--set` are the
+    caller's, relative to the working folder."""
+    path = Path(path)
+    table = load_toml(path)
+    for section, key in FILE_SETTINGS:
+        value = table.get(section, {}).get(key) if isinstance(table.get(section), dict) else None
+        if isinstance(value, str) and not Path(value).is_absolute():
+            table[section] = {**table[section], key: str((path.parent / value).resolve())}
+    return table
 
 
 def parse_config(table: Mapping[str, Any]) -> RunnableConfig:

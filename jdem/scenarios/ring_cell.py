@@ -315,7 +315,7 @@ def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> n
         file=sys.stderr,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp.npz")
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")  # one per process: two fills of one cell do not share it
     np.savez(temporary, position_m=position)
     os.replace(temporary, path)
     return position
