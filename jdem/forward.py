@@ -73,6 +73,7 @@ from jdem.simulate.engine import (
     System,
     grow_until_fits,
     make_step,
+    motion_nonfinite,
     network_of,
     overflowed,
     slot_record,
@@ -162,7 +163,7 @@ class WindowResult:
         overflow: () bool, a contact-list build in the window overflowed: the window is wrong, redo it
             with grown capacities (`run_window`).
         needed_pairs, needed_per_cell: () int32, what the builds needed (for the growth).
-        nonfinite: () bool, a position or force became NaN or Inf.
+        nonfinite: () bool, a position, velocity or force became NaN or Inf.
         moving_boundary_torque_Nm, resting_boundary_torque_Nm: () axial torques on the free particles
             from the moving and the resting boundary, means over the window's steps (N m).
     """
@@ -213,25 +214,18 @@ def make_window_map(
 
         def advance_frame(carry: _Carry, _) -> tuple[_Carry, None]:
             def advance_step(inner, index):
-                state, nonfinite, moving, resting, recorded = inner
+                state, moving, resting, recorded = inner
                 state, (network, statistics) = step(state, law, particles, recorded, index == spec.steps_per_frame - 1)
                 boundary = statistics.boundary
-                inner = (
-                    state,
-                    nonfinite | statistics.nonfinite,
-                    moving + boundary.moving_torque_Nm,
-                    resting + boundary.resting_torque_Nm,
-                    slot_record(network),
-                )
+                inner = (state, moving + boundary.moving_torque_Nm, resting + boundary.resting_torque_Nm, slot_record(network))
                 return inner, None
 
-            inner = (carry.state, carry.nonfinite, carry.moving_torque_sum_Nm, carry.resting_torque_sum_Nm, empty_record)
-            (state, nonfinite, moving, resting, recorded), _ = jax.lax.scan(
-                advance_step, inner, jnp.arange(spec.steps_per_frame)
-            )
+            inner = (carry.state, carry.moving_torque_sum_Nm, carry.resting_torque_sum_Nm, empty_record)
+            (state, moving, resting, recorded), _ = jax.lax.scan(advance_step, inner, jnp.arange(spec.steps_per_frame))
             network = network_of(state.contacts, recorded)
             sums = combine(carry.sums, frame_sums(frame_of(state, network), particles, spec.grid, kernel, system.space))
-            return _Carry(state, sums, nonfinite, moving, resting), None
+            # a NaN or Inf persists in the motion (`motion_nonfinite`): one check a frame sees any of the frame's steps
+            return _Carry(state, sums, carry.nonfinite | motion_nonfinite(state.motion), moving, resting), None
 
         @jax.checkpoint
         def advance_segment(carry: _Carry, _) -> tuple[_Carry, None]:

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 from engine_helpers import GRAVITY_M_PER_S2, MEAN_RADIUS_M, LawParameters, make_scene, polydisperse_radii_m, random_packing_m
+from jdem.errors import SimulationError
 from jdem.simulate.engine import run_chunk, wall_forces
 from jdem.simulate.space import PeriodicBox
 from jdem.simulate.walls import PlaneWall
@@ -62,6 +63,11 @@ class SettledBed:
     lowest_centre_over_radius: float
     volume_fraction: float
     contacts: int
+    wall_contacts: int
+    touching_the_wall: int
+    scene: object
+    system: object
+    state: object
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +96,11 @@ def settled_bed() -> SettledBed:
         lowest_centre_over_radius=float(np.min(z / radius)),
         volume_fraction=float(np.sum(4.0 / 3.0 * np.pi * radius**3)) / (WIDTH_M**2 * bed_height),
         contacts=int(diagnostics.contact_count),
+        wall_contacts=int(diagnostics.wall_contact_count),
+        touching_the_wall=int(np.sum(radius - z > 0.0)),  # the plane z = 0: a − d > 0 at the last step's positions
+        scene=scene,
+        system=system,
+        state=state,
     )
 
 
@@ -109,3 +120,15 @@ def test_chunk_mean_wall_force_is_the_weight_of_the_bed_at_rest(settled_bed: Set
     assert force.shape == (3,)
     assert abs(force[2] - 1.0) < LOAD_TOLERANCE, force
     assert np.all(np.abs(force[:2]) < LOAD_TOLERANCE), force
+
+
+def test_the_chunk_counts_the_wall_contacts_of_its_last_step_and_sees_a_nan_that_arose_in_it(settled_bed: SettledBed) -> None:
+    """`wall_contact_count` and `nonfinite` are taken once, from the chunk's last state (not reduced at every step):
+    the count is that of the spheres touching the wall there (brute force), and a NaN velocity of one sphere at
+    the chunk's start, which makes its forces and position NaN in the steps after, is reported (and stops the chunk)."""
+    assert settled_bed.wall_contacts == settled_bed.touching_the_wall > 10
+    scene, system, state = settled_bed.scene, settled_bed.system, settled_bed.state
+    velocity = state.motion.velocity_m_per_s.at[COUNT // 2, 0].set(np.nan)
+    broken = dataclasses.replace(state, motion=dataclasses.replace(state.motion, velocity_m_per_s=velocity))
+    with pytest.raises(SimulationError, match="NaN"):
+        run_chunk(system, broken, scene.law, scene.particles, 50)

@@ -40,7 +40,7 @@ from jdem.simulate.integrator import Motion, velocity_verlet_step
 from jdem.simulate.pair_pass import ContactImplementation, SlotRecord, pair_pass, wall_pass
 from jdem.simulate.particles import Particles
 from jdem.pytree import pytree_dataclass, replace
-from jdem.simulate.space import Space
+from jdem.simulate.space import PeriodicSector, Space
 from jdem.simulate.walls import Wall
 
 
@@ -223,18 +223,21 @@ class WallContactForces:
         force_N: (N, 3) total wall force on each particle (zero on fixed particles) (N).
         torque_Nm: (N, 3) total wall torque on each particle about its centre (N m).
         history: W `ContactHistory`s, the walls' new contact histories, shapes (N,) and (N, 3).
-        touching_count: () int32, touching particle–wall contacts.
-        max_overlap_m: () largest particle–wall overlap (m), ≤ 0 if none touches (0 without walls).
-        load: the walls' `BoundaryLoad` (their forces; their axial torques split into moving and
-            resting parts by whether the wall's surface moves at the contact).
+        max_overlap_m: (N,) each particle's largest overlap with a wall (m), ≤ 0 where it touches none
+            (−1 on fixed particles).
+        force_by_wall_N: (W, 3) total force of each wall on the particles (N).
+        moving_moment_Nm, resting_moment_Nm: (N,) the axial moment about z of the wall forces on each
+            particle, (x × F)_z + T_z, from the walls whose surface moves at the contact and from
+            those whose surface rests (N m).
     """
 
     force_N: Array
     torque_Nm: Array
     history: tuple[ContactHistory, ...]
-    touching_count: Array
     max_overlap_m: Array
-    load: BoundaryLoad
+    force_by_wall_N: Array
+    moving_moment_Nm: Array
+    resting_moment_Nm: Array
 
 
 def wall_forces(
@@ -248,14 +251,18 @@ def wall_forces(
 ) -> WallContactForces:
     """The forces, torques and new histories of the walls' contacts with the free particles (see `WallContactForces`).
 
-    `implementation` chooses how the contacts are evaluated (`jdem.simulate.pair_pass.wall_pass`)."""
+    `implementation` chooses how the contacts are evaluated (`jdem.simulate.pair_pass.wall_pass`). What
+    is summed over the particles is left per particle (but the walls' force totals), so that a step
+    reduces its statistics in a few passes over all walls together (`_evaluate`), not one per wall
+    and quantity: on a small cell each pass is a kernel call, and their number sets the step's cost.
+    """
+    dtype = motion.position_m.dtype
     force = jnp.zeros_like(motion.position_m)
     torque = jnp.zeros_like(motion.position_m)
     histories = []
-    touching = jnp.int32(0)
-    largest_overlap = jnp.zeros((), motion.position_m.dtype)
-    wall_totals = []
-    moving_torque = resting_torque = jnp.zeros((), motion.position_m.dtype)
+    largest_overlap = jnp.full(motion.position_m.shape[:1], -1.0, dtype)
+    wall_forces_N = []
+    moving_moment = resting_moment = jnp.zeros(motion.position_m.shape[:1], dtype)
     for wall, history in zip(walls, wall_history):
         distance, normal, surface_velocity = wall.contact(motion.position_m)
         contact = wall_pass(
@@ -275,23 +282,42 @@ def wall_forces(
         force = force + wall_force
         torque = torque + wall_torque
         histories.append(contact.history)
-        touching = touching + jnp.sum(contact.overlap_m > 0.0, dtype=jnp.int32)
-        largest_overlap = jnp.maximum(largest_overlap, jnp.max(contact.overlap_m))
-        wall_totals.append(jnp.sum(wall_force, axis=0))
+        largest_overlap = jnp.maximum(largest_overlap, contact.overlap_m)
+        wall_forces_N.append(wall_force)
         moment = axial_moment_Nm(motion.position_m, wall_force, wall_torque)
         moving = jnp.any(surface_velocity != 0.0, axis=-1)
-        moving_torque = moving_torque + jnp.sum(jnp.where(moving, moment, 0.0))
-        resting_torque = resting_torque + jnp.sum(jnp.where(moving, 0.0, moment))
-    wall_force_total = jnp.stack(wall_totals) if wall_totals else jnp.zeros((0, 3), motion.position_m.dtype)
-    load = BoundaryLoad(wall_force_N=wall_force_total, moving_torque_Nm=moving_torque, resting_torque_Nm=resting_torque)
+        moving_moment = moving_moment + jnp.where(moving, moment, 0.0)
+        resting_moment = resting_moment + jnp.where(moving, 0.0, moment)
+    force_by_wall = jnp.sum(jnp.stack(wall_forces_N), axis=1) if wall_forces_N else jnp.zeros((0, 3), dtype)
     return WallContactForces(
         force_N=force,
         torque_Nm=torque,
         history=tuple(histories),
-        touching_count=touching,
         max_overlap_m=largest_overlap,
-        load=load,
+        force_by_wall_N=force_by_wall,
+        moving_moment_Nm=moving_moment,
+        resting_moment_Nm=resting_moment,
     )
+
+
+def wall_contact_count(walls: tuple[Wall, ...], particles: Particles, position_m: Array) -> Array:
+    """() int32: the touching particle–wall contacts at `position_m` (free particles with a − d > 0, as the wall
+    pass counts them): the count of a step's wall contacts, from the positions its forces were evaluated at."""
+    count = jnp.int32(0)
+    for wall in walls:
+        distance, _, _ = wall.contact(position_m)
+        count = count + jnp.sum(~particles.fixed & (particles.radius_m - distance > 0.0), dtype=jnp.int32)
+    return count
+
+
+def motion_nonfinite(motion: Motion) -> Array:
+    """() bool: a position, velocity or acceleration (linear or angular) is NaN or Inf.
+
+    A NaN or Inf force or torque on a free particle is in its acceleration and, from the next step on, in its
+    velocity and position, which nothing resets: the motion at the end of a chunk shows any that arose in
+    it, so a chunk checks once, at its end, not at every step.
+    """
+    return ~jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(leaf) for leaf in jax.tree_util.tree_leaves(motion)])))
 
 
 def kinetic_energy_J(particles: Particles, motion: Motion) -> Array:
@@ -305,13 +331,14 @@ def kinetic_energy_J(particles: Particles, motion: Motion) -> Array:
 @pytree_dataclass
 class _StepStatistics:
     max_overlap_over_min_radius: Array
-    wall_contact_count: Array
-    nonfinite: Array
     boundary: BoundaryLoad
 
 
-def _layer_load(particles: Particles, motion: Motion, pair_force_N: Array, pair_torque_Nm: Array, walls: BoundaryLoad) -> BoundaryLoad:
-    """Add the fixed particles' axial torques on the free particles to the walls' load.
+def _boundary_load(
+    particles: Particles, motion: Motion, pair_force_N: Array, pair_torque_Nm: Array, walls: WallContactForces
+) -> BoundaryLoad:
+    """The boundary's load on the free particles: the walls' forces, and the axial torques of the walls and of the
+    fixed particles, split into moving and resting parts, each summed in one pass over the particles.
 
     A fixed particle k exerts on the free particles minus the axial moment of the
     pair forces it receives, −[(x_k × F_k)_z + T_k,z]: the two forces of a pair
@@ -320,10 +347,10 @@ def _layer_load(particles: Particles, motion: Motion, pair_force_N: Array, pair_
     moment = -axial_moment_Nm(motion.position_m, pair_force_N, pair_torque_Nm)
     moving = particles.fixed & (particles.wall_rotation_rad_per_s != 0.0)
     resting = particles.fixed & ~moving
-    return replace(
-        walls,
-        moving_torque_Nm=walls.moving_torque_Nm + jnp.sum(jnp.where(moving, moment, 0.0)),
-        resting_torque_Nm=walls.resting_torque_Nm + jnp.sum(jnp.where(resting, moment, 0.0)),
+    return BoundaryLoad(
+        wall_force_N=walls.force_by_wall_N,
+        moving_torque_Nm=jnp.sum(walls.moving_moment_Nm + jnp.where(moving, moment, 0.0)),
+        resting_torque_Nm=jnp.sum(walls.resting_moment_Nm + jnp.where(resting, moment, 0.0)),
     )
 
 
@@ -345,20 +372,15 @@ def _evaluate(
     )
     walls = wall_forces(system.walls, law, particles, motion, wall_history, time_step_s, system.contact_implementation)
     wall_history = walls.history
-    boundary = _layer_load(particles, motion, force, torque, walls.load)
+    boundary = _boundary_load(particles, motion, force, torque, walls)
     force, torque = force + walls.force_N, torque + walls.torque_Nm
     free = ~particles.fixed[:, None]
     gravity = jnp.asarray(system.gravity_m_per_s2, force.dtype)
     acceleration = jnp.where(free, force * particles.inverse_mass_per_kg[:, None] + gravity, 0.0)
     angular_acceleration = torque * particles.inverse_inertia[:, None]
     motion = replace(motion, acceleration_m_per_s2=acceleration, angular_acceleration_rad_per_s2=angular_acceleration)
-    max_overlap = jnp.maximum(largest_pair_overlap, walls.max_overlap_m)
-    statistics = _StepStatistics(
-        max_overlap_over_min_radius=max_overlap / jnp.min(particles.radius_m),
-        wall_contact_count=walls.touching_count,
-        nonfinite=~(jnp.all(jnp.isfinite(motion.position_m)) & jnp.all(jnp.isfinite(force)) & jnp.all(jnp.isfinite(torque))),
-        boundary=boundary,
-    )
+    max_overlap = jnp.maximum(largest_pair_overlap, jnp.max(walls.max_overlap_m, initial=0.0))
+    statistics = _StepStatistics(max_overlap_over_min_radius=max_overlap / jnp.min(particles.radius_m), boundary=boundary)
     return motion, contacts, wall_history, network, statistics
 
 
@@ -376,13 +398,41 @@ def _wrap_motion(space: Space, motion: Motion) -> tuple[Motion, Array]:
 
 
 def _wrap(
-    space: Space, motion: Motion, contacts: ContactList, wall_history: tuple[ContactHistory, ...]
+    space: Space,
+    motion: Motion,
+    contacts: ContactList,
+    wall_history: tuple[ContactHistory, ...],
+    batch_axis_name: str | tuple[str, ...] | None = None,
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
     """Map particles into the primary cell; rotate their vectors and their pair and wall contacts' springs.
 
-    A pair's spring lives in the frame of its first particle; a wall contact's in its particle's.
+    A pair's spring lives in the frame of its first particle; a wall contact's in its particle's. In a
+    periodic sector few steps move a particle across the seam: the rotations run under a `lax.cond` only
+    when one did (for a batch, when one did in any member, as `maybe_rebuild` decides), which spares a
+    small cell a pass over every vector at every step.
     """
-    motion, turns = _wrap_motion(space, motion)
+    if not isinstance(space, PeriodicSector):
+        return _wrapped(space, motion, contacts, wall_history, _wrap_motion(space, motion))
+    turns = space.turns(motion.position_m)
+    turned = jnp.any(turns != 0)
+    if batch_axis_name is not None:
+        turned = jax.lax.psum(turned.astype(jnp.int32), batch_axis_name) > 0
+    return jax.lax.cond(
+        turned,
+        lambda: _wrapped(space, motion, contacts, wall_history, _wrap_motion(space, motion)),
+        lambda: (motion, contacts, wall_history),
+    )
+
+
+def _wrapped(
+    space: Space,
+    motion: Motion,
+    contacts: ContactList,
+    wall_history: tuple[ContactHistory, ...],
+    wrapped_motion_and_turns: tuple[Motion, Array],
+) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
+    """The contacts' springs rotated by the turns of a wrap (`_wrap_motion`), with the wrapped motion."""
+    motion, turns = wrapped_motion_and_turns
     position = motion.position_m
     first = jnp.minimum(contacts.pairs[:, 0], position.shape[0] - 1)
     spring = space.rotate(contacts.history.tangential_spring_m, turns[first])
@@ -502,7 +552,7 @@ def make_step(
                 velocity_m_per_s=jnp.where(fixed, velocity, motion.velocity_m_per_s),
                 angular_velocity_rad_per_s=jnp.where(fixed, angular_velocity, motion.angular_velocity_rad_per_s),
             )
-            motion, contacts, wall_history = _wrap(space, motion, state.contacts, state.wall_history)
+            motion, contacts, wall_history = _wrap(space, motion, state.contacts, state.wall_history, batch_axis_name)
             contacts = maybe_rebuild(
                 space, spec, contacts, motion.position_m, particles.radius_m, particles.fixed, batch_axis_name,
                 system.contact_implementation,
@@ -530,14 +580,12 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | tuple[
 
     def chunk(state: SimulationState, law: ContactLaw, particles: Particles):
         def body(carry, index):
-            state, largest, nonfinite, recorded, _, boundary_sum = carry
+            state, largest, recorded, boundary_sum = carry
             state, (network, statistics) = step(state, law, particles, recorded, index == num_steps - 1)
             carry = (
                 state,
                 jnp.maximum(largest, statistics.max_overlap_over_min_radius),
-                nonfinite | statistics.nonfinite,
                 slot_record(network),
-                statistics.wall_contact_count,
                 jax.tree_util.tree_map(jnp.add, boundary_sum, statistics.boundary),
             )
             return carry, None
@@ -548,14 +596,10 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | tuple[
         initial = (
             state,
             jnp.zeros((), state.motion.position_m.dtype),
-            jnp.zeros((), bool),
             SlotRecord.empty(state.contacts.pairs.shape[0], state.motion.position_m.dtype),
-            jnp.zeros((), statistics_shape.wall_contact_count.dtype),
             jax.tree_util.tree_map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), statistics_shape.boundary),
         )
-        (state, largest, nonfinite, recorded, wall_count, boundary_sum), _ = jax.lax.scan(
-            body, initial, jnp.arange(num_steps)
-        )
+        (state, largest, recorded, boundary_sum), _ = jax.lax.scan(body, initial, jnp.arange(num_steps))
         boundary = jax.tree_util.tree_map(lambda total: total / num_steps, boundary_sum)
         contacts = state.contacts
         network = network_of(contacts, recorded)
@@ -563,9 +607,9 @@ def compiled_chunk(system: System, num_steps: int, batch_axis_name: str | tuple[
             kinetic_energy_J=kinetic_energy_J(particles, state.motion),
             max_overlap_over_min_radius=largest,
             contact_count=jnp.sum(network.overlap_m > 0.0, dtype=jnp.int32),
-            wall_contact_count=wall_count,
+            wall_contact_count=wall_contact_count(system.walls, particles, state.motion.position_m),
             overflow=contacts.overflow,
-            nonfinite=nonfinite,
+            nonfinite=motion_nonfinite(state.motion),
             needed_pairs=contacts.needed_pairs,
             needed_per_cell=contacts.needed_per_cell,
             rebuilds=contacts.rebuilds,

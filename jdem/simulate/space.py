@@ -134,10 +134,14 @@ class PeriodicSector:
         sine = (turns * math.sin(self.angle_rad)).astype(vectors.dtype)
         return _rotated_about_z(vectors, cosine, sine)
 
-    def wrap(self, position: Array) -> tuple[Array, Array]:
+    def turns(self, position: Array) -> Array:
+        """(...,) int8: the sector turns that map each position into the primary sector (0 for those inside)."""
         phi = jnp.mod(jnp.arctan2(position[..., 1], position[..., 0]), 2.0 * math.pi)
         turns = jnp.where(phi >= self.angle_rad, jnp.where(phi >= 0.5 * self.angle_rad + math.pi, 1, -1), 0)
-        turns = turns.astype(jnp.int8)
+        return turns.astype(jnp.int8)
+
+    def wrap(self, position: Array) -> tuple[Array, Array]:
+        turns = self.turns(position)
         return self.rotate(position, turns), turns
 
     @functools.lru_cache(maxsize=8)
