@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jdem  # noqa: F401
+from jdem.cli import main
 from jdem.config import from_mapping
 from jdem.simulate.engine import initialize, run_chunk
 from jdem.errors import ConfigError
@@ -16,6 +17,7 @@ from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_
 from jdem.scenarios.ring_cell import (
     RingRunConfig, _particles, _system, expected_filling_height_m, fill, filling_key, make_cell, particles_for_height,
 )
+from small_ring import small_ring_config
 
 TINY = {
     "run": {"duration_s": 0.01, "particle_count": 150, "seed": 3},
@@ -226,3 +228,14 @@ def test_boundary_torques_account_for_the_change_of_angular_momentum():
         for group, torque in enumerate((moving, resting)):
             alone_misses[group] += abs(change - torque * duration) > 0.2 * scale
     assert min(alone_misses) > 0, alone_misses  # both groups matter in some chunk
+
+
+def test_no_progress_hides_the_filling_bar_too(tmp_path, capfd) -> None:
+    """`jdem run --no-progress` of a ring cell that fills first shows no progress bar, the filling's neither
+    (`build_scenario(config, show_progress)`; it showed the filling's until 2026-12-20)."""
+    config = tmp_path / "cell.toml"
+    config.write_text(small_ring_config(tmp_path / "fill.npz", 50))
+    assert main(["run", str(config), "--out", str(tmp_path / "run.h5"), "--no-progress"]) == 0
+    captured = capfd.readouterr()
+    assert (tmp_path / "fill.npz").is_file() and "filled in" in captured.err
+    assert "filling:" not in captured.err and "it/s" not in captured.err and "chunk/s" not in captured.err

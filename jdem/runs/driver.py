@@ -506,7 +506,7 @@ def _start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progres
         listed = ", ".join(str(path) for path in existing)
         message = f"output exists: {listed} (use --force to overwrite or --resume to continue)"
         raise ConfigError("--out", str(paths.run), "a new output", message)
-    scenario = build_scenario(config)
+    scenario = build_scenario(config, show_progress)
     log(_describe(scenario, config, paths))
     system, state = _initial_state(scenario)
     with _writing(paths, 0.0):
@@ -724,7 +724,7 @@ def _check_resumable(paths: OutputPaths) -> None:
 
 
 def _resume(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log: Log, extend: bool) -> Outcome:
-    scenario = build_scenario(config)
+    scenario = build_scenario(config, show_progress)
     checkpoint = load_checkpoint(paths.checkpoint, state_template(scenario), scenario.particles)
     differences = config_differences(checkpoint.config_toml, config, EXTENSIBLE_KEYS if extend else frozenset())
     if differences:

@@ -462,7 +462,7 @@ def start_sweep(
             listed = ", ".join(str(path) for path in existing)
             message = f"output exists: {listed} (use --force to overwrite or --resume to continue)"
             raise ConfigError("--out", str(folder), "a new output", message)
-        sweep = _context(plan, build_scenario(plan.config), paths, uuid.uuid4().hex, devices)
+        sweep = _context(plan, build_scenario(plan.config, show_progress), paths, uuid.uuid4().hex, devices)
         log(_describe(sweep))
         scenario = sweep.scenario
         laws = [member.config.contact.law() for member in plan.members]
@@ -502,7 +502,7 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
         message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the sweep without --resume)"
         raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
     with writer_lock(paths.checkpoint):
-        scenario = build_scenario(plan.config)
+        scenario = build_scenario(plan.config, show_progress)
         template = batched_template(state_template(scenario), len(plan.members))
         checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
         differences = toml_differences(checkpoint.config_toml, plan.toml())

@@ -105,7 +105,7 @@ class ScenarioType:
     (`pending_preparation`: None when nothing is missing)."""
 
     config_class: type
-    build: Callable[[Any], Scenario]
+    build: Callable[[Any, bool], Scenario]
     pending_preparation: Callable[[Any], Preparation | None] = _nothing_to_prepare
 
 
@@ -145,12 +145,13 @@ def parse_config(table: Mapping[str, Any]) -> RunnableConfig:
     return from_mapping(registry[name].config_class, table)
 
 
-def build_scenario(config: RunnableConfig) -> Scenario:
+def build_scenario(config: RunnableConfig, show_progress: bool = True) -> Scenario:
     """Build the scenario of a validated config; raises `ConfigError` for what only building reveals, and
     (before allocating anything) for a run whose estimated peak memory exceeds the memory available
-    (`jdem.scenarios.memory.check_memory`)."""
+    (`jdem.scenarios.memory.check_memory`). `show_progress`: a progress bar for what building computes
+    first (a ring cell's filling)."""
     check_memory(config)
-    return _registry()[config.scenario].build(config)
+    return _registry()[config.scenario].build(config, show_progress)
 
 
 def pending_preparation(config: RunnableConfig) -> Preparation | None:

@@ -93,8 +93,8 @@ def escaped_from_box(position_m: np.ndarray, size_m: tuple[float, ...], periodic
     return np.flatnonzero(np.any(outside & closed, axis=-1))
 
 
-def build(config: BoxRunConfig) -> Scenario:
-    """The box scenario of `config`.
+def build(config: BoxRunConfig, show_progress: bool = True) -> Scenario:
+    """The box scenario of `config` (`show_progress` is the scenarios' common signature: a box computes nothing first).
 
     Raises `ConfigError` if the particles do not fit in the box or a periodic axis is too short for the cell list.
     """
