@@ -268,6 +268,27 @@ def test_wall_kernel_matches_the_reference(law_name, dtype, tolerance):
         np.testing.assert_array_equal(again[field], value)
 
 
+def test_wall_tiles_that_touch_nothing_are_skipped_with_the_results_of_the_law():
+    """The kernel skips a tile of 32 particles none of which touches the wall (active with a − d > 0) and writes
+    what the law gives them: no force, no torque, a reset history (their old δ_max and springs are not zero
+    here), the overlap a − d (−1 if inactive). Particles 0–95 stand clear (three whole tiles), 96–127 too but
+    for one that touches (a tile that is evaluated), the rest as `random_wall_scene`."""
+    law = LAWS["luding"]
+    radius, velocity, spin, distance, normal, surface_velocity, active, history = random_wall_scene(seed=10, count=400)
+    clear = np.asarray(radius)[:128] * np.linspace(1.01, 1.5, 128)
+    clear[100] = 0.9 * float(radius[100])
+    distance = distance.at[:128].set(clear)
+    active = active.at[100].set(True)
+    arguments = (radius, velocity, spin, distance, normal, surface_velocity, active, history)
+    native, reference = wall_outputs(native_wall_pass(law, *arguments)), wall_outputs(jax_wall_pass(law, *arguments))
+    assert np.all(reference["overlap_m"][:96] < 0.0) and reference["overlap_m"][100] > 0.0
+    assert np.all(np.asarray(history.max_overlap_m)[:96] > 0.0)  # a history to reset
+    for field, value in reference.items():
+        np.testing.assert_array_equal(native[field][:96], value[:96], err_msg=field)  # the skipped tiles, exactly
+    assert np.all(native["force_N"][:96] == 0.0) and np.all(native["max_overlap_m"][:96] == 0.0)
+    assert_close(native, reference, 1e-12)
+
+
 def test_wall_kernel_under_vmap_matches_each_member():
     laws = [luding_law(adhesive_over_elastic=kc, friction_coefficient=mu) for kc, mu in ((0.0, 0.01), (0.2, 0.3), (1.0, 0.5))]
     stacked = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(leaf) for leaf in leaves]), *laws)

@@ -135,10 +135,16 @@ class PeriodicSector:
         return _rotated_about_z(vectors, cosine, sine)
 
     def turns(self, position: Array) -> Array:
-        """(...,) int8: the sector turns that map each position into the primary sector (0 for those inside)."""
-        phi = jnp.mod(jnp.arctan2(position[..., 1], position[..., 0]), 2.0 * math.pi)
-        turns = jnp.where(phi >= self.angle_rad, jnp.where(phi >= 0.5 * self.angle_rad + math.pi, 1, -1), 0)
-        return turns.astype(jnp.int8)
+        """(...,) int8: the sector turns that map each position into the primary sector 0 ≤ φ < Φ (0 for those
+        inside; −1 for φ from Φ up to the sector's opposite direction Φ/2 + π, +1 beyond it), by the sides of
+        three lines through the axis (cross products, no arctangent: this runs for every particle at every step).
+        """
+        x, y = position[..., 0], position[..., 1]
+        above_start = y >= 0.0  # φ in [0, π] (the φ = 0 edge belongs to the sector)
+        below_end = math.cos(self.angle_rad) * y - math.sin(self.angle_rad) * x < 0.0  # φ in (Φ − π, Φ)
+        inside = (above_start & below_end) if self.angle_rad <= math.pi else (above_start | below_end)
+        past_end = math.cos(0.5 * self.angle_rad) * y - math.sin(0.5 * self.angle_rad) * x > 0.0  # φ in (Φ/2, Φ/2 + π)
+        return jnp.where(inside, 0, jnp.where(past_end, -1, 1)).astype(jnp.int8)
 
     def wrap(self, position: Array) -> tuple[Array, Array]:
         turns = self.turns(position)

@@ -640,12 +640,41 @@ void store_wall_tile(const WallTile<T>& t, const WallOperands<T>& o, int64_t beg
   }
 }
 
+// True if no particle of [begin, begin + count) touches the wall (active and overlap a - d > 0, as
+// compute_wall_tile decides). A cell's walls are mostly lined with glued grains and touch few free
+// particles, so most tiles are such tiles.
+template <typename T>
+inline bool none_touching(const WallOperands<T>& o, int64_t begin, int64_t count) {
+  bool any = false;
+  for (int64_t l = 0; l < count; ++l) {
+    const int64_t i = begin + l;
+    any |= o.active[i] && o.radius[i] - o.distance[i] > T(0);
+  }
+  return !any;
+}
+
+// The results of particles that do not touch the wall, what compute_wall_tile gives them (no force
+// or torque, a reset history; the overlap a - d, or -1 for an inactive particle), written without
+// evaluating the law.
+template <typename T>
+void store_untouched_wall_tile(const WallOperands<T>& o, int64_t begin, int64_t count) {
+  std::fill(o.force + 3 * begin, o.force + 3 * (begin + count), T(0));
+  std::fill(o.torque + 3 * begin, o.torque + 3 * (begin + count), T(0));
+  std::fill(o.new_max_overlap + begin, o.new_max_overlap + begin + count, T(0));
+  std::fill(o.new_spring + 3 * begin, o.new_spring + 3 * (begin + count), T(0));
+  for (int64_t i = begin; i < begin + count; ++i) o.overlap[i] = o.active[i] ? o.radius[i] - o.distance[i] : T(-1);
+}
+
 // Particles [begin, end) of one member.
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
 void run_wall_block_as(const WallOperands<T>& o, const T* parameters, int64_t begin, int64_t end) {
   WallTile<T> tile;
   for (int64_t first = begin; first < end; first += kTileSlots) {
     const int64_t count = std::min(kTileSlots, end - first);
+    if (none_touching(o, first, count)) {
+      store_untouched_wall_tile(o, first, count);
+      continue;
+    }
     load_wall_tile(o, first, count, tile);
     compute_wall_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
     store_wall_tile(tile, o, first, count);
