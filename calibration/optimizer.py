@@ -326,10 +326,7 @@ class _Sums:
     shear: list = dataclasses.field(default_factory=list)
 
     def __post_init__(self) -> None:
-        groups = self.edges.size + 1
-        self.count = np.zeros(groups)
-        self.residual = np.zeros(groups)
-        self.jacobian = np.zeros((groups, self.parameters))
+        self.jacobian = np.zeros((self.edges.size + 1, self.parameters))
         self.window_count: list[np.ndarray] = []  # per measured window: its bins per group (G,)
         self.window_residual: list[np.ndarray] = []  # and their summed residuals (G,)
 
@@ -341,13 +338,11 @@ class _Sums:
         weight = used.astype(np.float64)
         locus = measured.result.locus
         group = np.searchsorted(self.edges, np.asarray(locus.pressure_Pa)[used])
-        window_count, window_residual = np.zeros_like(self.count), np.zeros_like(self.residual)
+        window_count, window_residual = np.zeros(self.edges.size + 1), np.zeros(self.edges.size + 1)
         np.add.at(window_count, group, 1.0)
         np.add.at(window_residual, group, vector[used])
         self.window_count.append(window_count)
         self.window_residual.append(window_residual)
-        self.count += window_count
-        self.residual += window_residual
         np.add.at(self.jacobian, group, jacobian[used])
         self.chi_squared += float(vector @ vector)
         self.bins += float(weight.sum())
@@ -358,8 +353,10 @@ class _Sums:
 
     def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(count (G,), mean residual (G,), mean Jacobian (G, P)) of each group; 0 where a group has no bin."""
-        safe = np.maximum(self.count, 1.0)
-        return self.count, self.residual / safe, self.jacobian / safe[:, None]
+        no_bins = np.zeros(self.edges.size + 1)
+        count, residual = sum(self.window_count, no_bins), sum(self.window_residual, no_bins)
+        safe = np.maximum(count, 1.0)
+        return count, residual / safe, self.jacobian / safe[:, None]
 
 
 def between_window_scatter(count: np.ndarray, residual_sum: np.ndarray) -> tuple[float, float]:

@@ -130,9 +130,10 @@ def load_config_table(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     table = load_toml(path)
     for section, key in FILE_SETTINGS:
-        value = table.get(section, {}).get(key) if isinstance(table.get(section), dict) else None
+        settings = table.get(section)
+        value = settings.get(key) if isinstance(settings, dict) else None
         if isinstance(value, str) and not Path(value).is_absolute():
-            table[section] = {**table[section], key: str((path.parent / value).resolve())}
+            table[section] = {**settings, key: str((path.parent / value).resolve())}
     return table
 
 

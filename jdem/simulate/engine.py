@@ -387,14 +387,18 @@ def _evaluate(
 def _wrap_motion(space: Space, motion: Motion) -> tuple[Motion, Array]:
     """Map particles into the primary cell and rotate their vectors; also returns the turns (N,) (`Space.wrap`)."""
     position, turns = space.wrap(motion.position_m)
-    motion = Motion(
-        position_m=position,
+    return _moved_motion(space, motion, position, turns), turns
+
+
+def _moved_motion(space: Space, motion: Motion, position_m: Array, turns: Array) -> Motion:
+    """The motion at the mapped positions `position_m`, its vectors rotated by `turns` (N,)."""
+    return Motion(
+        position_m=position_m,
         velocity_m_per_s=space.rotate(motion.velocity_m_per_s, turns),
         angular_velocity_rad_per_s=space.rotate(motion.angular_velocity_rad_per_s, turns),
         acceleration_m_per_s2=space.rotate(motion.acceleration_m_per_s2, turns),
         angular_acceleration_rad_per_s2=space.rotate(motion.angular_acceleration_rad_per_s2, turns),
     )
-    return motion, turns
 
 
 def _wrap(
@@ -412,27 +416,24 @@ def _wrap(
     small cell a pass over every vector at every step.
     """
     if not isinstance(space, PeriodicSector):
-        return _wrapped(space, motion, contacts, wall_history, _wrap_motion(space, motion))
-    turns = space.turns(motion.position_m)
+        return _wrapped(space, *_wrap_motion(space, motion), contacts, wall_history)
+    turns = space.turns(motion.position_m)  # what `PeriodicSector.wrap` takes, once for the test and the rotations
     turned = jnp.any(turns != 0)
     if batch_axis_name is not None:
         turned = jax.lax.psum(turned.astype(jnp.int32), batch_axis_name) > 0
     return jax.lax.cond(
         turned,
-        lambda: _wrapped(space, motion, contacts, wall_history, _wrap_motion(space, motion)),
+        lambda: _wrapped(
+            space, _moved_motion(space, motion, space.rotate(motion.position_m, turns), turns), turns, contacts, wall_history
+        ),
         lambda: (motion, contacts, wall_history),
     )
 
 
 def _wrapped(
-    space: Space,
-    motion: Motion,
-    contacts: ContactList,
-    wall_history: tuple[ContactHistory, ...],
-    wrapped_motion_and_turns: tuple[Motion, Array],
+    space: Space, motion: Motion, turns: Array, contacts: ContactList, wall_history: tuple[ContactHistory, ...]
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
-    """The contacts' springs rotated by the turns of a wrap (`_wrap_motion`), with the wrapped motion."""
-    motion, turns = wrapped_motion_and_turns
+    """The wrapped `motion` with the contacts' springs rotated by its wrap's `turns` (N,)."""
     position = motion.position_m
     first = jnp.minimum(contacts.pairs[:, 0], position.shape[0] - 1)
     spring = space.rotate(contacts.history.tangential_spring_m, turns[first])
