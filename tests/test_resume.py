@@ -60,7 +60,9 @@ def assert_at_most_the_work_since_the_checkpoint_is_lost(out: Path, checkpoint: 
         assert run.snapshot_count >= checkpoint["snapshot_count"]
         steps = [run.snapshot(i).step for i in range(run.snapshot_count)]
     lost_steps = steps[-1] - checkpoint["chunks_done"] * STEPS_PER_CHUNK
-    assert steps == sorted(steps) and lost_steps < CHECKPOINT_CHUNKS * STEPS_PER_CHUNK
+    # at most one checkpoint interval: a kill between the snapshot of a checkpoint's chunk and that checkpoint
+    # (the driver appends the snapshot first) leaves the snapshot of the interval's last chunk, exactly an interval
+    assert steps == sorted(steps) and lost_steps <= CHECKPOINT_CHUNKS * STEPS_PER_CHUNK
 
 
 def test_sigkill_twice_then_resume_gives_the_uninterrupted_trajectory_bitwise(tmp_path):
