@@ -5,7 +5,7 @@
 - `/state/...`: every leaf of the simulation state to continue from (as a run's checkpoint,
   `jdem.runs.checkpoint`), `/optimizer/...`: the optax state's leaves, `/z`: the parameters (2,)
   in (log kc/k2, logit μ), `/last_locus/pressure_Pa`, `/last_locus/shear_stress_Pa`: the
-  usable bins of the last iteration's measured windows (for the plot), `/secant/...`: the secant
+  locus bins of the average of the last iteration's windows (for the plot), `/secant/...`: the secant
   correction of the Jacobian and the last iteration's group residuals (after the first iteration);
 - attributes: `format` = "jdem-calibration-checkpoint", `schema_version`, `identity` (the JSON
   of what the calibration is: target, settings, start, cell; a resume must match it),
@@ -36,7 +36,7 @@ from jdem.simulate.engine import SimulationState, System
 from calibration.optimizer import IterationRecord, Progress, SecantMemory
 
 FORMAT = "jdem-calibration-checkpoint"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2 (2026-12-20): residuals of the iteration's average, the groups' scatter in the history
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +98,12 @@ def load_calibration(
     handle, _ = open_h5(path)
     with handle:
         check_schema(path, handle.attrs, FORMAT, SCHEMA_VERSION)
+        if int(handle.attrs["schema_version"]) < SCHEMA_VERSION:
+            message = (
+                f"{path} was written by an older jdem whose objective was the measured windows' own loci; "
+                "its iterations cannot be continued with the average's: use --force to start again"
+            )
+            raise ConfigError("--resume", str(path), f"a calibration checkpoint of schema version {SCHEMA_VERSION}", message)
         metadata = {key: (value.item() if isinstance(value, np.generic) else value) for key, value in handle.attrs.items()}
         arrays = read_all(handle)
     stored = metadata.pop("sha256", None)

@@ -5,24 +5,29 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
 1. `relaxation_windows` windows of W steps run forward only (`jdem.forward`), so that the packing,
    which carries the previous parameters' structure, relaxes towards the current ones (each
    window continues the state of the last: the simulation never restarts);
-2. `measured_windows` windows of W steps, each giving the per-bin residual vector
-   r (B,) of its locus against the target (`calibration.objective.residuals`) and its Jacobian
-   J = ∂r/∂z (B, P) for the P free parameters, by **forward-mode** differentiation
+2. `measured_windows` windows of W steps, each giving the Jacobian J = ∂r/∂z (B, P) of the per-bin
+   residual vector r (B,) of its locus against the target (`calibration.objective.residuals`) for
+   the P free parameters, by **forward-mode** differentiation
    (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
    no checkpointing is needed; `python -m benchmarks.forward_mode` on the calibration cell,
    W = 1,000, quiet machine: 4.78 s against 1.63 s for a forward window (2.9×), XLA buffers 12.0
    against 10.9 MiB; the reverse-mode gradient of one scalar cost 6–9× a forward window);
-3. the locus bins are chosen once per iteration, on the average of all its windows (forward and
-   measured, `relaxation_windows` + `measured_windows` of them): occupied, with a valid γ̇ ≥ γ̇_c
-   of that average. A single window's velocity field fluctuates, so its own γ̇ passes the
-   threshold in bins that do not shear (and stand below yield), which biases |τ| low; the
-   longer average is closer to a run's, whose γ̇ is that of the mean flow. Each measured
-   window's residuals and Jacobian are taken on those bins;
+3. the residuals are those of the **average of all the iteration's windows** (forward and measured,
+   `relaxation_windows` + `measured_windows` of them: their `BinSums` added, `Windows.pooled_locus`),
+   on its locus: the bins occupied with a valid γ̇ ≥ γ̇_c of that average. Like the target's, this
+   locus is an average over many frames before |τ| is taken. Against the measured windows' own
+   loci it uses every window's information (on the calibration cell at the target's parameters,
+   the mean standardised residual scatters by 0.095 between blocks of 4 windows and by 0.068
+   between blocks of 44), and it avoids their biases: a single window's γ̇ passes the threshold
+   in bins that do not shear (and stand below yield), and its |τ|, the norm of a stress averaged
+   over 3.6 ms, is biased high by the stress's fluctuations (+0.01 on average against the
+   average of the same 44 windows, up to +0.17 in the group at 12 Pa);
 4. the bins are pooled into G groups by pressure, one per target point (edges at the midpoints
-   of the sorted target pressures): each group's mean residual R_g and mean window Jacobian J_g,
-   weighted by its bin count n_g. Groups keep their meaning from one iteration to the next (the
-   same stretch of the locus), which the secant update needs, and average out the noise of
-   single bins;
+   of the sorted target pressures, `grouped`): each group's mean residual R_g, weighted by its bin
+   count n_g, and the mean of the measured windows' Jacobians J_g over the same bins (the
+   derivative of a window stands for that of the average: the windows are the average's parts).
+   Groups keep their meaning from one iteration to the next (the same stretch of the locus),
+   which the secant update needs, and average out the noise of single bins;
 5. the Jacobian used is J_g + C_g: the window's Jacobian plus a **secant correction** C (G, P),
    updated from the last iteration by Broyden's rule (`secant_corrected`): the least change of
    J + C that maps the step Δz actually taken to the change ΔR of the relaxed residuals;
@@ -48,23 +53,21 @@ whole: A is the curvature without second derivatives, each step is scaled per pa
 kc–μ coupling (a steeper locus with less cohesion fits almost as well) is undone by A⁻¹ instead
 of zig-zagging along the valley; A is also what the uncertainty needs.
 
-**Stopping rule.** Each iteration has a standard error se_k of z from its own windows
+**Stopping rule.** Each iteration has a standard error se_k of z from its own groups
 (σ² A⁻¹, σ² the larger of the bins' own variance, Σr² / (bins − P) where the target has no
-standard deviations, else 1, and the scatter of the groups' means from window to window,
-`between_window_scatter`: a window, not a bin, is the independent sample). An
-iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parameter: the step is
+standard deviations, else 1, and the scatter of the group means about the linear model at ẑ,
+`group_misfit`: the bins of a group move together, so the groups, not the bins, are the samples).
+An iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parameter: the step is
 inside the noise. The loop stops after `patience` quiet iterations in a row, or at
 `max_iterations` (then the result is flagged not converged).
 
 **Estimate and uncertainty.** Each iteration's estimate of the optimum is ẑ_k = z_k + δ_k
 (before clipping). The result is the mean of ẑ over the last `patience` iterations; its standard
 error per parameter is the larger of (a) the Gauss–Newton error of the pooled iterations,
-σ² (Σ A)⁻¹ with σ² as above, pooled (bins of a window are not independent: the kernel spreads a
-particle over neighbouring bins and frames within a window are correlated, which the windows'
-scatter sees and the bins' own variance does not; consecutive windows are correlated too, so it
-is still a lower bound), and (b) the
-spread of the ẑ_k, sd/√K. Both are mapped to kc/k2 and μ by the delta method (dkc = kc dz₀,
-dμ = μ(1 − μ) dz₁); the kc–μ correlation is that of (a).
+σ² (Σ A)⁻¹ with σ² as above, pooled, and (b) the spread of the ẑ_k, sd/√K. Both are mapped to
+kc/k2 and μ by the delta method (dkc = kc dz₀, dμ = μ(1 − μ) dz₁); the kc–μ correlation is that
+of (a). Neither sees the noise of the target itself where it has no standard deviations (a
+synthetic target is an average over a finite run of the same noisy cell).
 """
 
 from __future__ import annotations
@@ -81,7 +84,7 @@ import optax
 from jax import Array
 
 from jdem.analysis.coarse_graining import BinSums, Kernel, combine, fields_from_sums
-from jdem.analysis.locus import locus_bins
+from jdem.analysis.locus import fit_parabolic_locus_weighted, locus_bins
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
 from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits
@@ -167,16 +170,15 @@ class Problem:
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True)
 class Measured:
-    """A measured window: residuals r (B,) and their Jacobian J (B, P) in the free z of every candidate bin (occupied,
+    """A measured window: the Jacobian J (B, P) in the free z of the residuals of every candidate bin (occupied,
     valid γ̇, inside the target's range: weight w (B,) 1, whatever its γ̇), and the window's result."""
 
     jacobian: Array
-    residuals: Array
     weight: Array
     result: WindowResult
 
     def tree_flatten(self):
-        return (self.jacobian, self.residuals, self.weight, self.result), None
+        return (self.jacobian, self.weight, self.result), None
 
     @classmethod
     def tree_unflatten(cls, _, children):
@@ -204,11 +206,10 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
         def residual_of(z_free: Array):
             result = window(state, problem.law_at(z.at[free].set(z_free)), particles)
             candidates = locus_bins(result.fields, 0.0)  # every occupied bin with a valid γ̇: selected on the host
-            vector = residuals(candidates, problem.target, problem.scale_Pa)
-            return vector, (vector, candidates, result)
+            return residuals(candidates, problem.target, problem.scale_Pa), (candidates, result)
 
-        jacobian, (vector, candidates, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
-        return Measured(jacobian, vector, bin_weights(candidates, problem.target, problem.scale_Pa), result)
+        jacobian, (candidates, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
+        return Measured(jacobian, bin_weights(candidates, problem.target, problem.scale_Pa), result)
 
     started = time.perf_counter()
     arguments = (state, jnp.asarray(z), problem.particles)
@@ -227,21 +228,21 @@ class IterationRecord:
     Attributes:
         iteration: 1, 2, ...
         kc_over_k2, mu: the parameters the iteration ran at.
-        loss: Σ r² / bins over its measured windows (the misfit of `calibration.objective.locus_misfit`).
-        chi_squared: Σ r² over its measured windows.
-        bins: usable bins summed over its measured windows.
-        curvature_z: A = Σ JᵀJ of its measured windows, (P, P) flattened row by row.
+        loss: Σ r² / bins over the bins of the average of its windows (the misfit of
+            `calibration.objective.locus_misfit`).
+        chi_squared: Σ r² over those bins.
+        bins: their number.
+        curvature_z: A = Σ_g n_g (J + C)_gᵀ(J + C)_g, (P, P) flattened row by row.
         estimate_kc_over_k2, estimate_mu: the parameters at ẑ = z + δ (module doc).
         step_z, standard_error_z: δ and se of the free parameters in z (lists, in `free_parameters` order).
         quiet: whether |δ| <= tolerance × se for every free parameter.
-        friction, cohesion_Pa: μ* and c2 of Eq. 5 at p_f, means over the measured windows' fits.
+        friction, cohesion_Pa: μ* and c2 of Eq. 5 at p_f fitted to the average's locus.
         time_s: the simulated time at the iteration's end (s).
         particle_steps: particle-steps it ran (all windows).
         forward_equivalent_steps: its cost in forward steps (measured windows weighted by their measured
             cost against a forward window).
         wall_s: its wall time (s), compilation excluded.
-        window_chi_squared, window_dof: the scatter of its measured windows' group means
-            (`between_window_scatter`; 0 in a checkpoint written before 2026-12-20).
+        group_chi_squared, group_dof: the scatter of its group means about the linear model at ẑ (`group_misfit`).
     """
 
     iteration: int
@@ -262,8 +263,8 @@ class IterationRecord:
     particle_steps: int
     forward_equivalent_steps: float
     wall_s: float
-    window_chi_squared: float = 0.0
-    window_dof: float = 0.0
+    group_chi_squared: float = 0.0
+    group_dof: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -276,8 +277,8 @@ class Progress:
         state: the simulation state to continue from.
         optimizer_state: the optax state.
         history: the iterations so far.
-        last_locus: (pressure_Pa, shear_stress_Pa), the locus bins (weight 1) of the last iteration's
-            measured windows, all windows' bins together (Pa; empty before the first iteration).
+        last_locus: (pressure_Pa, shear_stress_Pa), the locus bins of the average of the last iteration's
+            windows (Pa; empty before the first iteration).
         correction: C (G, P), the secant correction of the windows' Jacobian (zeros at the start).
         memory: the last iteration's groups for the next secant update (None before the first).
     """
@@ -312,73 +313,88 @@ def pressure_groups(target: Target) -> np.ndarray:
     return 0.5 * (pressure[1:] + pressure[:-1])
 
 
-@dataclasses.dataclass
-class _Sums:
-    """The measured windows of an iteration, summed per target-pressure group (module doc)."""
+class PooledLocus(NamedTuple):
+    """The locus of an iteration's average over all its windows, B bins (`Windows.pooled_locus`).
 
-    edges: np.ndarray
-    parameters: int
-    chi_squared: float = 0.0
-    bins: float = 0.0
-    friction: list = dataclasses.field(default_factory=list)
-    cohesion: list = dataclasses.field(default_factory=list)
-    pressure: list = dataclasses.field(default_factory=list)
-    shear: list = dataclasses.field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.jacobian = np.zeros((self.edges.size + 1, self.parameters))
-        self.window_count: list[np.ndarray] = []  # per measured window: its bins per group (G,)
-        self.window_residual: list[np.ndarray] = []  # and their summed residuals (G,)
-
-    def add(self, measured: Measured, selected: np.ndarray) -> None:
-        """Add a window's bins that are candidates and `selected` (B,) bool (the iteration's locus)."""
-        used = (np.asarray(measured.weight) > 0.0) & selected
-        jacobian = np.asarray(measured.jacobian, dtype=np.float64)
-        vector = np.where(used, np.asarray(measured.residuals, dtype=np.float64), 0.0)
-        weight = used.astype(np.float64)
-        locus = measured.result.locus
-        group = np.searchsorted(self.edges, np.asarray(locus.pressure_Pa)[used])
-        window_count, window_residual = np.zeros(self.edges.size + 1), np.zeros(self.edges.size + 1)
-        np.add.at(window_count, group, 1.0)
-        np.add.at(window_residual, group, vector[used])
-        self.window_count.append(window_count)
-        self.window_residual.append(window_residual)
-        np.add.at(self.jacobian, group, jacobian[used])
-        self.chi_squared += float(vector @ vector)
-        self.bins += float(weight.sum())
-        self.friction.append(float(measured.result.fit.friction))
-        self.cohesion.append(float(measured.result.fit.cohesion_Pa))
-        self.pressure.append(np.asarray(locus.pressure_Pa)[selected])
-        self.shear.append(np.asarray(locus.shear_stress_Pa)[selected])
-
-    def means(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(count (G,), mean residual (G,), mean Jacobian (G, P)) of each group; 0 where a group has no bin."""
-        no_bins = np.zeros(self.edges.size + 1)
-        count, residual = sum(self.window_count, no_bins), sum(self.window_residual, no_bins)
-        safe = np.maximum(count, 1.0)
-        return count, residual / safe, self.jacobian / safe[:, None]
-
-
-def between_window_scatter(count: np.ndarray, residual_sum: np.ndarray) -> tuple[float, float]:
-    """(χ²_w, dof_w): the scatter of the groups' window means about their iteration means, in bin units.
-
-    `count` (W, G): each measured window's bins per group; `residual_sum` (W, G): their summed residuals.
-    χ²_w = Σ_g Σ_w n_gw (R_gw − R̄_g)² with R_gw a window's group mean and R̄_g the iteration's, and
-    dof_w = Σ_g (W_g − 1) over the groups seen by W_g ≥ 2 windows. χ²_w / dof_w is the variance of one
-    bin's residual that the windows' scatter implies when a window, not a bin, is the independent
-    sample: σ²_w / n_g is the variance of a group's mean. Bins of one window share particles (the kernel)
-    and frames, so their residuals are correlated and σ²_w exceeds the per-bin variance Σ r² / (bins − P).
+    Attributes:
+        residuals: (B,) √w_b r_b against the target (`calibration.objective.residuals`).
+        weight: (B,) 1.0 for a candidate bin (occupied, valid γ̇, inside the target's range), else 0.0.
+        selected: (B,) bool, on the average's locus (occupied, valid γ̇ ≥ γ̇_c).
+        pressure_Pa, shear_stress_Pa: (B,) p and |τ| of every bin (Pa; meaningless where not a candidate).
+        friction, cohesion_Pa: () μ* and c2 of Eq. 5 at p_f fitted to the selected bins.
     """
-    count = np.asarray(count, dtype=np.float64)
-    residual_sum = np.asarray(residual_sum, dtype=np.float64)
+
+    residuals: Array
+    weight: Array
+    selected: Array
+    pressure_Pa: Array
+    shear_stress_Pa: Array
+    friction: Array
+    cohesion_Pa: Array
+
+    @property
+    def used(self) -> np.ndarray:
+        """(B,) bool: the bins the iteration compares with the target (candidates on the locus)."""
+        return (np.asarray(self.weight) > 0.0) & np.asarray(self.selected)
+
+
+@dataclasses.dataclass(frozen=True)
+class Groups:
+    """An iteration's bins pooled into G groups by pressure, one per target point (module doc, step 4).
+
+    Attributes:
+        count: (G,) n_g, the average's bins in each group (0 for a group without a measured derivative).
+        residual: (G,) R_g, their mean residual.
+        jacobian: (G, P) J_g, the mean over the measured windows of the Jacobian of the group's bins.
+        chi_squared: Σ r_b² over the average's bins.
+        bins: their number.
+    """
+
+    count: np.ndarray
+    residual: np.ndarray
+    jacobian: np.ndarray
+    chi_squared: float
+    bins: float
+
+
+def grouped(edges: np.ndarray, locus: PooledLocus, measured: list[Measured]) -> Groups:
+    """The groups (`Groups`) of the average's bins `locus`, split at the pressures `edges` (G − 1,), with the
+    Jacobians of the same bins in the `measured` windows (a bin counts where the window has it as a candidate)."""
+    used = locus.used
+    pressure = np.nan_to_num(np.asarray(locus.pressure_Pa, dtype=np.float64))
+    group = np.searchsorted(edges, pressure)
+    vector = np.asarray(locus.residuals, dtype=np.float64)
+    size = edges.size + 1
+    count = np.bincount(group[used], minlength=size).astype(np.float64)
+    residual = np.bincount(group[used], vector[used], minlength=size) / np.maximum(count, 1.0)
+    parameters = np.asarray(measured[0].jacobian).shape[1]
+    jacobian_sum, pairs = np.zeros((size, parameters)), np.zeros(size)
+    for window in measured:
+        seen = used & (np.asarray(window.weight) > 0.0)
+        np.add.at(jacobian_sum, group[seen], np.asarray(window.jacobian, dtype=np.float64)[seen])
+        np.add.at(pairs, group[seen], 1.0)
+    return Groups(
+        count=np.where(pairs > 0.0, count, 0.0),
+        residual=residual,
+        jacobian=jacobian_sum / np.maximum(pairs, 1.0)[:, None],
+        chi_squared=float(vector[used] @ vector[used]),
+        bins=float(used.sum()),
+    )
+
+
+def group_misfit(count: np.ndarray, residual: np.ndarray, jacobian: np.ndarray, step: np.ndarray) -> tuple[float, float]:
+    """(χ²_G, dof_G): the scatter of the group means about the linear model at ẑ = z + δ, in bin units.
+
+    χ²_G = Σ_g n_g (R_g + J_g δ)² over the G_seen groups with bins, dof_G = G_seen − P. χ²_G / dof_G is
+    the variance of one bin's residual that the groups' scatter implies: σ² / n_g is the variance of a
+    group's mean. The bins of a group are not independent (the kernel spreads a particle over
+    neighbouring bins; the packing's slow rearrangements move whole stretches of the locus), so this
+    exceeds the bins' own Σ r² / (bins − P) where the locus is noisy on scales longer than a bin.
+    """
     seen = count > 0.0
-    total = count.sum(axis=0)
-    mean = residual_sum.sum(axis=0) / np.maximum(total, 1.0)
-    window_mean = residual_sum / np.maximum(count, 1.0)
-    chi_squared = float(np.sum(np.where(seen, count * (window_mean - mean) ** 2, 0.0)))
-    windows = seen.sum(axis=0)
-    dof = float(np.sum(np.where(windows >= 2, windows - 1, 0)))
-    return chi_squared, dof
+    predicted = residual + jacobian @ step
+    chi_squared = float(np.sum(np.where(seen, count * predicted**2, 0.0)))
+    return chi_squared, float(max(int(seen.sum()) - jacobian.shape[1], 0))
 
 
 def secant_corrected(
@@ -413,12 +429,12 @@ class SecantMemory:
 
 
 def residual_variance(
-    chi_squared: float, bins: float, parameters: int, has_sd: bool, window_chi_squared: float = 0.0, window_dof: float = 0.0
+    chi_squared: float, bins: float, parameters: int, has_sd: bool, group_chi_squared: float = 0.0, group_dof: float = 0.0
 ) -> float:
     """σ² of the Gauss–Newton covariance σ² A⁻¹: the larger of the bins' own (1 with measured standard deviations,
-    else Σ r² / (bins − P)) and the windows' scatter χ²_w / dof_w (`between_window_scatter`; 0 without dof)."""
+    else Σ r² / (bins − P)) and the groups' scatter χ²_G / dof_G (`group_misfit`; 0 without dof)."""
     own = 1.0 if has_sd else chi_squared / max(bins - parameters, 1.0)
-    return max(own, window_chi_squared / window_dof if window_dof > 0.0 else 0.0)
+    return max(own, group_chi_squared / group_dof if group_dof > 0.0 else 0.0)
 
 
 def covariance_z(curvature: np.ndarray, variance: float) -> np.ndarray:
@@ -454,11 +470,16 @@ class Windows:
         self.compile_s = 0.0
         spec, kernel = problem.spec, problem.kernel
 
-        def selection(sums: BinSums) -> Array:
+        def pooled_locus(sums: BinSums) -> PooledLocus:
             fields = fields_from_sums(sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
-            return locus_bins(fields, spec.min_strain_rate_per_s).weight > 0.0
+            candidates, chosen = locus_bins(fields, 0.0), locus_bins(fields, spec.min_strain_rate_per_s)
+            fit = fit_parabolic_locus_weighted(chosen, spec.pressure_scale_Pa)
+            return PooledLocus(
+                residuals(candidates, problem.target, problem.scale_Pa), bin_weights(candidates, problem.target, problem.scale_Pa),
+                chosen.weight > 0.0, candidates.pressure_Pa, candidates.shear_stress_Pa, fit.friction, fit.cohesion_Pa,
+            )
 
-        self.selection = jax.jit(selection)
+        self.pooled_locus = jax.jit(pooled_locus)
 
     def for_system(self, system: System, state: SimulationState, z: Array) -> CompiledWindows:
         key = _compile_key(self.problem, system)
@@ -505,21 +526,16 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     pooled = window_sums[0]
     for more in window_sums[1:]:
         pooled = combine(pooled, more)
-    selected = np.asarray(windows.selection(pooled))  # the locus of the iteration's whole average (module doc)
-    sums = _Sums(pressure_groups(problem.target), len(free))
-    for measured in measured_windows:
-        sums.add(measured, selected)
+    locus = windows.pooled_locus(pooled)  # the locus of the iteration's whole average (module doc)
+    groups = grouped(pressure_groups(problem.target), locus, measured_windows)
 
-    count, residual, window_jacobian = sums.means()
+    count, residual = groups.count, groups.residual
     z_here = progress.z[free]
-    correction = progress.correction if progress.correction is not None else np.zeros_like(window_jacobian)
-    correction = secant_corrected(correction, window_jacobian, residual, count, progress.memory, z_here, settings.min_secant_step)
-    jacobian = np.where(count[:, None] > 0.0, window_jacobian + correction, 0.0)
+    correction = progress.correction if progress.correction is not None else np.zeros_like(groups.jacobian)
+    correction = secant_corrected(correction, groups.jacobian, residual, count, progress.memory, z_here, settings.min_secant_step)
+    jacobian = np.where(count[:, None] > 0.0, groups.jacobian + correction, 0.0)
     curvature = jacobian.T @ (count[:, None] * jacobian)
     gradient = jacobian.T @ (count * residual)
-    window_chi_squared, window_dof = between_window_scatter(np.array(sums.window_count), np.array(sums.window_residual))
-    variance = residual_variance(sums.chi_squared, sums.bins, len(free), problem.measured_sd, window_chi_squared, window_dof)
-    standard_error = np.sqrt(np.abs(np.diag(covariance_z(curvature, variance))))
     z_free = jnp.asarray(z_here)
     direction, _ = gauss_newton(settings.damping).update(
         jnp.asarray(gradient), GaussNewtonState(), z_free, curvature=jnp.asarray(curvature)
@@ -528,6 +544,9 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
         jnp.asarray(gradient), progress.optimizer_state, z_free, curvature=jnp.asarray(curvature)
     )
     direction = np.asarray(direction)
+    group_chi_squared, group_dof = group_misfit(count, residual, jacobian, direction)
+    variance = residual_variance(groups.chi_squared, groups.bins, len(free), problem.measured_sd, group_chi_squared, group_dof)
+    standard_error = np.sqrt(np.abs(np.diag(covariance_z(curvature, variance))))
     estimate = progress.z.copy()
     estimate[free] += direction
     new_z = progress.z.copy()
@@ -542,25 +561,26 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
         iteration=progress.iteration + 1,
         kc_over_k2=kc_over_k2,
         mu=mu,
-        loss=sums.chi_squared / sums.bins if sums.bins > 0 else math.nan,
-        chi_squared=sums.chi_squared,
-        bins=sums.bins,
+        loss=groups.chi_squared / groups.bins if groups.bins > 0 else math.nan,
+        chi_squared=groups.chi_squared,
+        bins=groups.bins,
         curvature_z=tuple(float(value) for value in curvature.ravel()),
         estimate_kc_over_k2=estimate_kc,
         estimate_mu=estimate_mu,
         step_z=tuple(float(value) for value in direction),
         standard_error_z=tuple(float(value) for value in standard_error),
         quiet=quiet,
-        friction=float(np.nanmean(sums.friction)),
-        cohesion_Pa=float(np.nanmean(sums.cohesion)),
+        friction=float(locus.friction),
+        cohesion_Pa=float(locus.cohesion_Pa),
         time_s=float(state.time_s),
         particle_steps=particle_count * steps * (settings.relaxation_windows + settings.measured_windows),
         forward_equivalent_steps=steps * (settings.relaxation_windows + settings.measured_windows * measured_cost),
         wall_s=time.perf_counter() - started - (windows.compile_s - compile_before),
-        window_chi_squared=window_chi_squared,
-        window_dof=window_dof,
+        group_chi_squared=group_chi_squared,
+        group_dof=group_dof,
     )
-    last_locus = (np.concatenate(sums.pressure), np.abs(np.concatenate(sums.shear)))
+    selected = np.asarray(locus.selected)
+    last_locus = (np.asarray(locus.pressure_Pa)[selected], np.abs(np.asarray(locus.shear_stress_Pa)[selected]))
     memory = SecantMemory(count, residual, z_here.copy())
     return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus, correction, memory)
 
@@ -612,9 +632,9 @@ def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...]
     curvature = sum(np.reshape(record.curvature_z, (size, size)) for record in last)
     chi_squared = sum(record.chi_squared for record in last)
     bins = sum(record.bins for record in last)
-    window_chi_squared = sum(record.window_chi_squared for record in last)
-    window_dof = sum(record.window_dof for record in last)
-    covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd, window_chi_squared, window_dof))
+    group_chi_squared = sum(record.group_chi_squared for record in last)
+    group_dof = sum(record.group_dof for record in last)
+    covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd, group_chi_squared, group_dof))
     gauss_newton_z = np.zeros(2)
     gauss_newton_z[free] = np.sqrt(np.abs(np.diag(covariance)))
     spread_z = z_hat.std(axis=0, ddof=1) / math.sqrt(len(last)) if len(last) > 1 else np.zeros(2)

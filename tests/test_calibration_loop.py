@@ -15,6 +15,7 @@ import math
 import shutil
 from pathlib import Path
 
+import h5py
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -33,11 +34,14 @@ from jdem.runs.run_file import differing_datasets
 from calibration.objective import default_scale_Pa, residuals, with_relative_uncertainty
 from calibration.optimizer import (
     IterationRecord,
+    Measured,
+    PooledLocus,
     Problem,
-    between_window_scatter,
     Windows,
     estimate,
     gauss_newton,
+    group_misfit,
+    grouped,
     SecantMemory,
     make_optimizer,
     residual_variance,
@@ -144,31 +148,58 @@ def test_the_cost_counts_the_windows_and_the_preshear_in_runs_of_the_targets_run
         ForwardRun(0, "target")
 
 
-def test_the_windows_scatter_is_the_variance_of_a_bin_when_a_window_is_the_sample() -> None:
-    count = np.array([[4.0, 2.0, 0.0], [2.0, 0.0, 0.0], [6.0, 2.0, 5.0]])  # 3 windows, 3 groups (the last seen once)
-    window_mean = np.array([[0.1, -0.2, 0.0], [0.4, 0.0, 0.0], [0.0, 0.2, 0.3]])
-    chi_squared, dof = between_window_scatter(count, count * window_mean)
-    expected, expected_dof = 0.0, 0.0
-    for group in range(3):
-        seen = count[:, group] > 0
-        mean = np.sum(count[seen, group] * window_mean[seen, group]) / np.sum(count[seen, group])
-        expected += np.sum(count[seen, group] * (window_mean[seen, group] - mean) ** 2)
-        expected_dof += max(int(seen.sum()) - 1, 0)
-    assert (chi_squared, dof) == (pytest.approx(expected, rel=1e-12), expected_dof) and dof == 3.0
-    same = np.tile([[0.5, -0.1, 0.2]], (3, 1))  # windows that agree: no scatter
-    assert between_window_scatter(count, count * same)[0] == pytest.approx(0.0, abs=1e-15)
-    # the estimate's variance is the windows' scatter where it exceeds the bins' own
+def _window(jacobian: np.ndarray, weight: np.ndarray) -> Measured:
+    return Measured(jnp.asarray(jacobian), jnp.asarray(weight), None)
+
+
+def test_the_groups_hold_the_averages_bins_and_the_measured_windows_jacobians_of_the_same_bins() -> None:
+    edges = np.array([10.0, 20.0, 28.0])  # 4 groups
+    locus = PooledLocus(
+        residuals=jnp.array([0.1, 0.3, -0.2, 0.5, 0.4, 9.0, 7.0]),
+        weight=jnp.array([1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0]),  # bin 5: not a candidate
+        selected=jnp.array([True, True, True, True, True, True, False]),  # bin 6: below γ̇_c
+        pressure_Pa=jnp.array([5.0, 8.0, 15.0, 25.0, 30.0, jnp.nan, 12.0]),
+        shear_stress_Pa=jnp.zeros(7), friction=jnp.array(0.5), cohesion_Pa=jnp.array(1.0),
+    )
+    first = np.arange(14.0).reshape(7, 2)
+    second = -np.arange(14.0).reshape(7, 2) + 1.0
+    windows = [_window(first, np.array([1, 1, 0, 1, 0, 1, 1.0])), _window(second, np.array([1, 1, 1, 1, 0, 1, 1.0]))]
+    groups = grouped(edges, locus, windows)
+    # group 3 (bin 4) has no measured derivative: it counts no bins
+    np.testing.assert_array_equal(groups.count, [2.0, 1.0, 1.0, 0.0])
+    np.testing.assert_allclose(groups.residual[:3], [0.2, -0.2, 0.5], rtol=1e-12)
+    expected = np.array([
+        (first[0] + first[1] + second[0] + second[1]) / 4,
+        second[2],  # the first window does not have bin 2
+        (first[3] + second[3]) / 2,
+        np.zeros(2),
+    ])
+    np.testing.assert_allclose(groups.jacobian, expected, rtol=1e-12)
+    assert groups.bins == 5.0 and groups.chi_squared == pytest.approx(0.01 + 0.09 + 0.04 + 0.25 + 0.16, rel=1e-12)
+
+
+def test_the_groups_scatter_is_their_misfit_to_the_linear_model_and_sets_the_variance_where_it_is_larger() -> None:
+    count = np.array([4.0, 2.0, 0.0, 5.0, 3.0])
+    jacobian = np.array([[1.0, 0.0], [0.5, 1.0], [9.0, 9.0], [0.0, 2.0], [1.0, 1.0]])
+    step = np.array([0.1, -0.2])
+    exact = -jacobian @ step  # group means the step explains exactly: no scatter
+    assert group_misfit(count, exact, jacobian, step) == (pytest.approx(0.0, abs=1e-15), 2.0)
+    noise = np.array([0.1, -0.3, 5.0, 0.2, 0.0])
+    chi_squared, dof = group_misfit(count, exact + noise, jacobian, step)
+    assert chi_squared == pytest.approx(4 * 0.01 + 2 * 0.09 + 5 * 0.04, rel=1e-12) and dof == 2.0  # the empty group ignored
+    # the estimate's variance is the groups' scatter where it exceeds the bins' own
     settings = CalibrationSettings(patience=2)
     curvature = np.array([[400.0, 120.0], [120.0, 100.0]])
     history = tuple(
-        dataclasses.replace(_record(i + 1, 0.2, 0.2, curvature), window_chi_squared=50.0, window_dof=10.0) for i in range(2)
+        dataclasses.replace(_record(i + 1, 0.2, 0.2, curvature), group_chi_squared=50.0, group_dof=10.0) for i in range(2)
     )
     result = estimate(settings, history, has_sd=False)
     own = 2 * 90.0 / (200.0 - 2.0)
     assert 5.0 > own
     mu_error = 0.2 * 0.8 * math.sqrt(5.0 * np.linalg.inv(2 * curvature)[1, 1])
     assert result.parameters["mu"].gauss_newton_error == pytest.approx(mu_error, rel=1e-9)
-    assert residual_variance(90.0, 100.0, 2, has_sd=True, window_chi_squared=5.0, window_dof=10.0) == 1.0
+    assert residual_variance(90.0, 100.0, 2, has_sd=True, group_chi_squared=5.0, group_dof=10.0) == 1.0
+    assert residual_variance(90.0, 100.0, 2, has_sd=True, group_chi_squared=50.0, group_dof=10.0) == 5.0
 
 
 def test_a_fixed_parameter_has_no_error_and_no_correlation() -> None:
@@ -250,7 +281,7 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
     windows = Windows(problem).for_system(restart.system, restart.state, z)  # compiled once for the tests of this module
     measured = windows.measured(restart.state, z, restart.particles)
     jacobian = np.asarray(measured.jacobian)
-    used = np.asarray(measured.residuals) != 0.0
+    used = np.asarray(residuals(locus_bins(measured.result.fields, 0.0), target, problem.scale_Pa)) != 0.0
     assert used.sum() >= 5 and np.all(np.isfinite(jacobian))
     h = 1e-6
     for i in range(2):
@@ -312,6 +343,14 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
     assert _calibrate(cell, straight, "--iterations", "3", "--resume", "--damping", "0.5") == 2
     assert "damping" in capsys.readouterr().err
     assert (straight / "result.json").read_bytes() == before
+
+    older = tmp_path / "older"  # a checkpoint of the former objective (schema 1) is refused, not continued
+    shutil.copytree(straight, older)
+    with h5py.File(older / "calibration.checkpoint.h5", "r+") as handle:
+        handle.attrs["schema_version"] = 1
+    capsys.readouterr()
+    assert _calibrate(cell, older, "--iterations", "3", "--resume") == 2
+    assert "older jdem" in capsys.readouterr().err
 
 
 @pytest.mark.slow
