@@ -6,7 +6,8 @@
   `jdem.runs.checkpoint`), `/optimizer/...`: the optax state's leaves, `/z`: the parameters (2,)
   in (log kc/k2, logit μ), `/last_locus/pressure_Pa`, `/last_locus/shear_stress_Pa`: the
   locus bins of the average of the last iteration's windows (for the plot), `/secant/...`: the secant
-  correction of the Jacobian and the last iteration's group residuals (after the first iteration);
+  correction of the Jacobian and the last iteration's group residuals (after the first iteration),
+  `/selection/...`: the running sums that select the locus (a `BinSums`, after the first iteration);
 - attributes: `format` = "jdem-calibration-checkpoint", `schema_version`, `identity` (the JSON
   of what the calibration is: target, settings, start, cell; a resume must match it),
   `history` (the JSON list of the iterations' `IterationRecord`s), the contact-list sizes,
@@ -24,9 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import h5py
+import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jdem.analysis.coarse_graining import BinSums
 from jdem.errors import ConfigError
 from jdem.runs.checkpoint import digest, leaves_by_name, tree_from_leaves
 from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all, write_hdf5_atomically
@@ -36,7 +39,7 @@ from jdem.simulate.engine import SimulationState, System
 from calibration.optimizer import IterationRecord, Progress, SecantMemory
 
 FORMAT = "jdem-calibration-checkpoint"
-SCHEMA_VERSION = 2  # 2 (2026-12-20): residuals of the iteration's average, the groups' scatter in the history
+SCHEMA_VERSION = 2  # 2 (2026-12-20): residuals of the iteration's average, its selection's running sums
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +65,8 @@ def save_calibration(
     arrays["last_locus/shear_stress_Pa"] = np.asarray(progress.last_locus[1], dtype=np.float64)
     if progress.correction is not None:
         arrays["secant/correction"] = np.asarray(progress.correction, dtype=np.float64)
+    if progress.selection_sums is not None:
+        arrays |= {f"selection/{name}": value for name, value in leaves_by_name(progress.selection_sums).items()}
     if progress.memory is not None:
         arrays |= {f"secant/{name}": np.asarray(getattr(progress.memory, name), dtype=np.float64) for name in ("count", "residual", "z_free")}
     metadata = {
@@ -127,8 +132,11 @@ def load_calibration(
     locus = (arrays["last_locus/pressure_Pa"], arrays["last_locus/shear_stress_Pa"])
     secant = group("secant")
     memory = SecantMemory(secant["count"], secant["residual"], secant["z_free"]) if "count" in secant else None
+    selection = group("selection")
+    selection_sums = BinSums(**{name: jnp.asarray(value) for name, value in selection.items()}) if selection else None
     progress = Progress(
-        np.asarray(arrays["z"], dtype=np.float64), system, state, optimizer_state, history, locus, secant.get("correction"), memory
+        np.asarray(arrays["z"], dtype=np.float64), system, state, optimizer_state, history, locus, secant.get("correction"),
+        memory, selection_sums,
     )
     return SavedCalibration(progress, float(metadata["compile_s"]))
 

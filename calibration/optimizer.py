@@ -14,7 +14,12 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
    against 10.9 MiB; the reverse-mode gradient of one scalar cost 6–9× a forward window);
 3. the residuals are those of the **average of all the iteration's windows** (forward and measured,
    `relaxation_windows` + `measured_windows` of them: their `BinSums` added, `Windows.pooled_locus`),
-   on its locus: the bins occupied with a valid γ̇ ≥ γ̇_c of that average. Like the target's, this
+   on its locus: the bins occupied in that average with a valid γ̇ ≥ γ̇_c in a longer one, the
+   running sums S_k = m S_{k−1} + (the iteration's), m = `selection_memory` (default 0.75: about
+   four iterations; the flow, which sets where the band is, changes little with the parameters,
+   and γ̇ from a short average is noisy: at the target's parameters, blocks of 44 windows
+   scatter by 0.06 in their mean standardised residual with their own selection and by 0.035
+   with the selection of 176 windows). Like the target's, this
    locus is an average over many frames before |τ| is taken. Against the measured windows' own
    loci it uses every window's information (on the calibration cell at the target's parameters,
    the mean standardised residual scatters by 0.095 between blocks of 4 windows and by 0.068
@@ -83,7 +88,7 @@ import numpy as np
 import optax
 from jax import Array
 
-from jdem.analysis.coarse_graining import BinSums, Kernel, combine, fields_from_sums
+from jdem.analysis.coarse_graining import BinSums, Kernel, ToroidalFields, combine, fields_from_sums
 from jdem.analysis.locus import fit_parabolic_locus_weighted, locus_bins
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
@@ -281,6 +286,8 @@ class Progress:
             windows (Pa; empty before the first iteration).
         correction: C (G, P), the secant correction of the windows' Jacobian (zeros at the start).
         memory: the last iteration's groups for the next secant update (None before the first).
+        selection_sums: the running sums S_k of the windows that select the locus (module doc, step 3;
+            None before the first iteration).
     """
 
     z: np.ndarray
@@ -291,6 +298,7 @@ class Progress:
     last_locus: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
     correction: np.ndarray | None = None
     memory: SecantMemory | None = None
+    selection_sums: BinSums | None = None
 
     @property
     def iteration(self) -> int:
@@ -319,7 +327,8 @@ class PooledLocus(NamedTuple):
     Attributes:
         residuals: (B,) √w_b r_b against the target (`calibration.objective.residuals`).
         weight: (B,) 1.0 for a candidate bin (occupied, valid γ̇, inside the target's range), else 0.0.
-        selected: (B,) bool, on the average's locus (occupied, valid γ̇ ≥ γ̇_c).
+        selected: (B,) bool, on the locus: occupied in the average, with a valid γ̇ ≥ γ̇_c in the running
+            average of the flow (`CalibrationSettings.selection_memory`).
         pressure_Pa, shear_stress_Pa: (B,) p and |τ| of every bin (Pa; meaningless where not a candidate).
         friction, cohesion_Pa: () μ* and c2 of Eq. 5 at p_f fitted to the selected bins.
     """
@@ -470,13 +479,17 @@ class Windows:
         self.compile_s = 0.0
         spec, kernel = problem.spec, problem.kernel
 
-        def pooled_locus(sums: BinSums) -> PooledLocus:
-            fields = fields_from_sums(sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
-            candidates, chosen = locus_bins(fields, 0.0), locus_bins(fields, spec.min_strain_rate_per_s)
-            fit = fit_parabolic_locus_weighted(chosen, spec.pressure_scale_Pa)
+        def fields_of(sums: BinSums) -> ToroidalFields:
+            return fields_from_sums(sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
+
+        def pooled_locus(sums: BinSums, selection_sums: BinSums) -> PooledLocus:
+            fields, flow = fields_of(sums), fields_of(selection_sums)
+            candidates = locus_bins(fields, 0.0)
+            selected = (locus_bins(flow, spec.min_strain_rate_per_s).weight > 0.0) & fields.occupied.reshape(-1)
+            fit = fit_parabolic_locus_weighted(dataclasses.replace(candidates, weight=selected * candidates.weight), spec.pressure_scale_Pa)
             return PooledLocus(
                 residuals(candidates, problem.target, problem.scale_Pa), bin_weights(candidates, problem.target, problem.scale_Pa),
-                chosen.weight > 0.0, candidates.pressure_Pa, candidates.shear_stress_Pa, fit.friction, fit.cohesion_Pa,
+                selected, candidates.pressure_Pa, candidates.shear_stress_Pa, fit.friction, fit.cohesion_Pa,
             )
 
         self.pooled_locus = jax.jit(pooled_locus)
@@ -526,7 +539,11 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     pooled = window_sums[0]
     for more in window_sums[1:]:
         pooled = combine(pooled, more)
-    locus = windows.pooled_locus(pooled)  # the locus of the iteration's whole average (module doc)
+    memory = settings.selection_memory
+    selection_sums = pooled if progress.selection_sums is None else combine(
+        jax.tree.map(lambda leaf: memory * leaf, progress.selection_sums), pooled
+    )
+    locus = windows.pooled_locus(pooled, selection_sums)  # the locus of the iteration's whole average (module doc)
     groups = grouped(pressure_groups(problem.target), locus, measured_windows)
 
     count, residual = groups.count, groups.residual
@@ -581,8 +598,10 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     )
     selected = np.asarray(locus.selected)
     last_locus = (np.asarray(locus.pressure_Pa)[selected], np.abs(np.asarray(locus.shear_stress_Pa)[selected]))
-    memory = SecantMemory(count, residual, z_here.copy())
-    return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus, correction, memory)
+    secant_memory = SecantMemory(count, residual, z_here.copy())
+    return Progress(
+        new_z, system, state, optimizer_state, progress.history + (record,), last_locus, correction, secant_memory, selection_sums
+    )
 
 
 def finished(settings: CalibrationSettings, progress: Progress) -> bool:

@@ -34,6 +34,9 @@ class CalibrationSettings:
         patience: quiet iterations in a row that stop the loop, and iterations averaged (>= 1).
         pressure_scale_Pa: p_f of Eq. 5 for the windows' fits (reported, not fitted).
         min_secant_step: the smallest step |Δz| between iterations that updates the secant correction.
+        selection_memory: m in [0, 1): the locus is selected (γ̇ ≥ γ̇_c) on the flow of the running sums
+            S_k = m S_{k−1} + (iteration k's windows), an exponentially weighted average over about
+            1/(1 − m) iterations (0: the iteration's own windows only).
     """
 
     free_parameters: tuple[str, ...] = PARAMETERS
@@ -49,6 +52,7 @@ class CalibrationSettings:
     patience: int = 3
     pressure_scale_Pa: float = 200.0
     min_secant_step: float = 0.05
+    selection_memory: float = 0.75
 
     def __post_init__(self) -> None:
         free = self.free_parameters
@@ -73,6 +77,8 @@ class CalibrationSettings:
                 raise ConfigError(name, value, "a finite number > 0")
         if not (math.isfinite(self.damping) and self.damping >= 0.0):
             raise ConfigError("damping", self.damping, "a finite number >= 0")
+        if not (math.isfinite(self.selection_memory) and 0.0 <= self.selection_memory < 1.0):
+            raise ConfigError("selection_memory", self.selection_memory, "a number in [0, 1)")
         if not (math.isfinite(self.learning_rate) and 0.0 < self.learning_rate <= 1.0):
             raise ConfigError("learning_rate", self.learning_rate, "a number in (0, 1]")
 

@@ -223,6 +223,8 @@ def test_a_fixed_parameter_has_no_error_and_no_correlation() -> None:
         ({"damping": -1.0}, "damping"),
         ({"learning_rate": 1.5}, "learning_rate"),
         ({"tolerance": 0.0}, "tolerance"),
+        ({"selection_memory": 1.0}, "selection_memory"),
+        ({"selection_memory": -0.1}, "selection_memory"),
     ],
 )
 def test_bad_settings_name_the_setting(options: dict, name: str) -> None:
@@ -296,6 +298,18 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
         np.testing.assert_allclose(column, expected[both], atol=0.05 * scale, rtol=0.0)
         correlation = np.corrcoef(column, expected[both])[0, 1]
         assert correlation > 0.999, f"parameter {i}: AD and FD columns correlate only {correlation}"
+
+    # the locus is selected on the flow of the selection sums; the residuals are those of the average's stresses
+    pooled_locus = Windows(problem).pooled_locus
+    own = pooled_locus(measured.result.sums, measured.result.sums)
+    at_rest = dataclasses.replace(
+        measured.result.sums, momentum_kg_m_per_s=0.0 * measured.result.sums.momentum_kg_m_per_s,
+        radial_momentum_kg_m2_per_s=0.0 * measured.result.sums.radial_momentum_kg_m2_per_s,
+    )
+    still = pooled_locus(measured.result.sums, at_rest)
+    assert np.asarray(own.selected).sum() >= 5 and not np.asarray(still.selected).any()
+    np.testing.assert_array_equal(np.asarray(own.residuals), np.asarray(still.residuals))
+    np.testing.assert_allclose(np.asarray(own.residuals), residuals(locus_bins(measured.result.fields, 0.0), target, problem.scale_Pa), rtol=1e-12, atol=1e-15)
 
 
 def _calibrate(cell: dict[str, Path], out: Path, *extra: str) -> int:

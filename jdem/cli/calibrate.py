@@ -23,7 +23,7 @@ Options beyond the files:
   one row per coarse-graining bin) is averaged into N pressure bins first; 0 never.
 - The loop: `--iterations`, `--window-steps`, `--steps-per-frame`, `--relaxation-windows`,
   `--measured-windows`, `--damping`, `--max-step`, `--tolerance`, `--patience`,
-  `--pressure-scale` (`calibration.optimizer.CalibrationSettings`).
+  `--selection-memory`, `--pressure-scale` (`calibration.settings.CalibrationSettings`).
 - `--set KEY=VALUE` overrides a key of the cell's config (as `jdem run`).
 
 Exit codes: 0 done (also when the iteration limit ended it: result.json says `converged`),
@@ -71,6 +71,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-step", type=float, default=defaults.max_step, help=f"largest step in (log kc/k2, logit mu) (default {defaults.max_step})")
     parser.add_argument("--tolerance", type=float, default=defaults.tolerance, help=f"quiet when every step <= this x its standard error (default {defaults.tolerance})")
     parser.add_argument("--patience", type=int, default=defaults.patience, help=f"quiet iterations that stop, and are averaged (default {defaults.patience})")
+    parser.add_argument(
+        "--selection-memory", type=float, default=defaults.selection_memory,
+        help=f"select the locus on the flow averaged over about 1/(1 - m) iterations (default {defaults.selection_memory:g}; 0: each iteration's own)",
+    )
     parser.add_argument("--pressure-scale", type=float, default=defaults.pressure_scale_Pa, help=f"p_f of Eq. 5 for the reported fits (Pa, default {defaults.pressure_scale_Pa:g})")
     units = parser.add_mutually_exclusive_group()
     units.add_argument("--stress-factor", type=float, metavar="F", help="multiply the target's stresses by F")
@@ -135,6 +139,7 @@ def handle(args: argparse.Namespace) -> int:
         window_steps=args.window_steps,
         steps_per_frame=args.steps_per_frame,
         relaxation_windows=args.relaxation_windows,
+        selection_memory=args.selection_memory,
         measured_windows=args.measured_windows,
         max_iterations=args.iterations,
         damping=args.damping,
