@@ -14,7 +14,7 @@ describes the method and what it recovers.
   standard deviations.
 - `calibration.settings`: `CalibrationSettings`, the loop's options (no JAX).
 - `calibration.optimizer`: the loop: forward windows to relax, windows with the forward-mode
-  Jacobian of the residuals, the secant correction, the damped Gauss–Newton step as an optax
+  Jacobian of the residuals, the regressed Jacobian, the damped Gauss–Newton step as an optax
   transformation, the stopping rule and the estimate with its errors.
 - `calibration.checkpoint`, `calibration.report`: the checkpoint after every iteration, and
   result.json, history.csv and calibration.png.

@@ -5,8 +5,8 @@
 - `/state/...`: every leaf of the simulation state to continue from (as a run's checkpoint,
   `jdem.runs.checkpoint`), `/optimizer/...`: the optax state's leaves, `/z`: the parameters (2,)
   in (log kc/k2, logit μ), `/last_locus/pressure_Pa`, `/last_locus/shear_stress_Pa`: the
-  locus bins of the average of the last iteration's windows (for the plot), `/secant/...`: the secant
-  correction of the Jacobian and the last iteration's group residuals (after the first iteration),
+  locus bins of the average of the last iteration's windows (for the plot), `/responses/...`: every
+  iteration's z, group residuals and counts, for the regressed Jacobian (after the first iteration),
   `/selection/...`: the running sums that select the locus (a `BinSums`, after the first iteration);
 - attributes: `format` = "jdem-calibration-checkpoint", `schema_version`, `identity` (the JSON
   of what the calibration is: target, settings, start, cell; a resume must match it),
@@ -36,10 +36,10 @@ from jdem.runs.run_file import CorruptFileError, check_schema, open_h5, read_all
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import SimulationState, System
 
-from calibration.optimizer import IterationRecord, Progress, SecantMemory
+from calibration.optimizer import IterationRecord, Progress, ResponseHistory
 
 FORMAT = "jdem-calibration-checkpoint"
-SCHEMA_VERSION = 2  # 2 (2026-12-20): residuals of the iteration's average, its selection's running sums
+SCHEMA_VERSION = 2  # 2 (2026-12-20): residuals of the iteration's average, its selection's sums, the responses
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,12 +63,10 @@ def save_calibration(
     arrays["z"] = np.asarray(progress.z, dtype=np.float64)
     arrays["last_locus/pressure_Pa"] = np.asarray(progress.last_locus[0], dtype=np.float64)
     arrays["last_locus/shear_stress_Pa"] = np.asarray(progress.last_locus[1], dtype=np.float64)
-    if progress.correction is not None:
-        arrays["secant/correction"] = np.asarray(progress.correction, dtype=np.float64)
     if progress.selection_sums is not None:
         arrays |= {f"selection/{name}": value for name, value in leaves_by_name(progress.selection_sums).items()}
-    if progress.memory is not None:
-        arrays |= {f"secant/{name}": np.asarray(getattr(progress.memory, name), dtype=np.float64) for name in ("count", "residual", "z_free")}
+    if progress.responses is not None:
+        arrays |= {f"responses/{name}": np.asarray(getattr(progress.responses, name), dtype=np.float64) for name in ("count", "residual", "z_free")}
     metadata = {
         "format": FORMAT,
         "schema_version": SCHEMA_VERSION,
@@ -130,13 +128,12 @@ def load_calibration(
     system = dataclasses.replace(system, contact_list=ContactListSpec(**json.loads(metadata["contact_list"])))
     history = tuple(_record(row) for row in json.loads(metadata["history"]))
     locus = (arrays["last_locus/pressure_Pa"], arrays["last_locus/shear_stress_Pa"])
-    secant = group("secant")
-    memory = SecantMemory(secant["count"], secant["residual"], secant["z_free"]) if "count" in secant else None
+    stored = group("responses")
+    responses = ResponseHistory(stored["z_free"], stored["residual"], stored["count"]) if stored else None
     selection = group("selection")
     selection_sums = BinSums(**{name: jnp.asarray(value) for name, value in selection.items()}) if selection else None
     progress = Progress(
-        np.asarray(arrays["z"], dtype=np.float64), system, state, optimizer_state, history, locus, secant.get("correction"),
-        memory, selection_sums,
+        np.asarray(arrays["z"], dtype=np.float64), system, state, optimizer_state, history, locus, responses, selection_sums,
     )
     return SavedCalibration(progress, float(metadata["compile_s"]))
 

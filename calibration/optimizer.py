@@ -32,26 +32,32 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
    count n_g, and the mean of the measured windows' Jacobians J_g over the same bins (the
    derivative of a window stands for that of the average: the windows are the average's parts).
    Groups keep their meaning from one iteration to the next (the same stretch of the locus),
-   which the secant update needs, and average out the noise of single bins;
-5. the Jacobian used is J_g + C_g: the window's Jacobian plus a **secant correction** C (G, P),
-   updated from the last iteration by Broyden's rule (`secant_corrected`): the least change of
-   J + C that maps the step Δz actually taken to the change ΔR of the relaxed residuals;
-6. the normal equations A = Σ_g n_g (J + C)_gᵀ(J + C)_g, g = Σ_g n_g (J + C)_gᵀ R_g go to the optax
+   which the regressed Jacobian needs, and average out the noise of single bins;
+5. the Jacobian used is the **regressed Jacobian** (`regressed_jacobian`): per group, the slope of
+   the iterations' R_g against their z, by least squares over every iteration so far, pulled
+   towards the measured windows' J_g by a ridge of weight `jacobian_prior_weight`;
+6. the normal equations A = Σ_g n_g J_gᵀJ_g, g = Σ_g n_g J_gᵀ R_g go to the optax
    transformation `gauss_newton(damping)` (the Levenberg–Marquardt step δ = −(A + λ diag A)⁻¹ g),
    chained with `optax.clip_by_global_norm` (`max_step`, in z) and `optax.scale(learning_rate)`;
    z ← z + δ.
 
-**Why a secant correction.** A window's Jacobian is the response of the *current packing* to the
+**Why a regressed Jacobian.** A window's Jacobian is the response of the *current packing* to the
 parameters: the contact forces change at once (friction limits every sliding contact, so its
 instantaneous effect on τ is large; adhesion acts only on the contacts in their attractive
 branch). The locus in steady shear responds differently, because the packing's structure
 adapts over a strain of order one: friction matters less and adhesion more (the paper's μ* moves
 little with μ, its cohesion much with kc). On the calibration cell the window's Jacobian alone
-sent μ down where the target needed it up (docs/calibration.md). Broyden's update learns the
-steady response along the directions the loop explores, starting from the window's, and the
-fixed point of the loop (the relaxed locus matching the target) does not depend on it; the
-window's Jacobian is what makes the first steps informed and keeps every later one anchored in
-the current state.
+sent μ down where the target needed it up, and it is about ten times weaker in kc than the
+steady response (docs/calibration.md). The iterations themselves measure the steady response:
+each runs at its own z after relaxing. A secant (Broyden) update learnt it from the last step
+alone, ΔR/Δz, and as the steps shrank to the size of the noise it divided the noise of R (0.04–0.06
+between iterations) by ever smaller steps: on the calibration cell the Gauss–Newton curvature grew
+170-fold in six iterations at the target's own parameters, the steps and standard errors shrank
+with it, and the loop froze wherever it stood. The regression's slope is that of the whole
+explored range, so its noise falls as the loop explores; the windows' Jacobian is the prior, what
+the first steps go by and what stands for the directions not explored. The fixed point of the
+loop (the relaxed locus matching the target) does not depend on the Jacobian, only the path to
+it and the standard errors.
 
 **Why Gauss–Newton.** The misfit is a sum of squares whose Jacobian the forward-mode pass gives
 whole: A is the curvature without second derivatives, each step is scaled per parameter and the
@@ -284,8 +290,7 @@ class Progress:
         history: the iterations so far.
         last_locus: (pressure_Pa, shear_stress_Pa), the locus bins of the average of the last iteration's
             windows (Pa; empty before the first iteration).
-        correction: C (G, P), the secant correction of the windows' Jacobian (zeros at the start).
-        memory: the last iteration's groups for the next secant update (None before the first).
+        responses: the iterations' groups for the regressed Jacobian (None before the first).
         selection_sums: the running sums S_k of the windows that select the locus (module doc, step 3;
             None before the first iteration).
     """
@@ -296,8 +301,7 @@ class Progress:
     optimizer_state: optax.OptState
     history: tuple[IterationRecord, ...]
     last_locus: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-    correction: np.ndarray | None = None
-    memory: SecantMemory | None = None
+    responses: ResponseHistory | None = None
     selection_sums: BinSums | None = None
 
     @property
@@ -406,35 +410,62 @@ def group_misfit(count: np.ndarray, residual: np.ndarray, jacobian: np.ndarray, 
     return chi_squared, float(max(int(seen.sum()) - jacobian.shape[1], 0))
 
 
-def secant_corrected(
-    correction: np.ndarray, jacobian: np.ndarray, residual: np.ndarray, count: np.ndarray,
-    previous: "SecantMemory | None", z_free: np.ndarray, min_step: float,
-) -> np.ndarray:
-    """The correction C (G, P) of the windows' Jacobian after Broyden's update from the last iteration (module doc).
-
-    With ΔR = R_k − R_{k−1} and Δz = z_k − z_{k−1} on the groups both iterations saw,
-    C ← C + (ΔR − (J_k + C) Δz) Δzᵀ / |Δz|², the least change of J_k + C that maps Δz to ΔR; no update
-    without a previous iteration or for |Δz| < `min_step`.
-    """
-    if previous is None:
-        return correction
-    step = z_free - previous.z_free
-    size = float(step @ step)
-    if size < min_step**2:
-        return correction
-    common = (count > 0.0) & (previous.count > 0.0)
-    change = residual - previous.residual
-    mismatch = np.where(common, change - (jacobian + correction) @ step, 0.0)
-    return correction + np.outer(mismatch, step) / size
-
-
 @dataclasses.dataclass(frozen=True)
-class SecantMemory:
-    """What the next iteration's secant update needs: this iteration's group counts (G,), mean residuals (G,) and z (P,)."""
+class ResponseHistory:
+    """The iterations' responses so far, for the regressed Jacobian: K iterations, G groups, P free parameters.
 
-    count: np.ndarray
-    residual: np.ndarray
+    Attributes:
+        z_free: (K, P) the free parameters each iteration ran at (z).
+        residual: (K, G) its group mean residuals R_g.
+        count: (K, G) its bins per group n_g (0: the group was not seen).
+    """
+
     z_free: np.ndarray
+    residual: np.ndarray
+    count: np.ndarray
+
+    @classmethod
+    def first(cls, z_free: np.ndarray, residual: np.ndarray, count: np.ndarray) -> "ResponseHistory":
+        return cls(np.asarray(z_free, np.float64)[None], np.asarray(residual, np.float64)[None], np.asarray(count, np.float64)[None])
+
+    def appended(self, z_free: np.ndarray, residual: np.ndarray, count: np.ndarray) -> "ResponseHistory":
+        """This history with one more iteration."""
+        return ResponseHistory(
+            np.concatenate([self.z_free, np.asarray(z_free, np.float64)[None]]),
+            np.concatenate([self.residual, np.asarray(residual, np.float64)[None]]),
+            np.concatenate([self.count, np.asarray(count, np.float64)[None]]),
+        )
+
+
+def regressed_jacobian(window_jacobian: np.ndarray, history: ResponseHistory, prior_weight: float) -> np.ndarray:
+    """The steady response J (G, P): per group, the ridge regression of the iterations' R_g on their z (module doc).
+
+    For group g, with ω_k = n_gk / mean n_g over the iterations that saw it (each iteration weighs about 1),
+    z̄ and R̄ their ω-weighted means, S_zz = Σ_k ω_k (z_k − z̄)(z_k − z̄)ᵀ and S_zR = Σ_k ω_k (z_k − z̄)(R_gk − R̄):
+
+        J_g = (S_zz + ρ I)⁻¹ (S_zR + ρ J^w_g),
+
+    the least-squares slope pulled towards the measured windows' Jacobian J^w_g with the weight ρ =
+    `prior_weight` (z²: the windows' Jacobian counts as much as one iteration √ρ away in z). With one
+    iteration, or along directions the iterations have not explored, J_g = J^w_g; a group no iteration
+    saw keeps J^w_g. Unlike a secant (Broyden) update, noise in R does not grow as the steps shrink: the
+    slope is that of the whole explored range.
+    """
+    window_jacobian = np.asarray(window_jacobian, np.float64)
+    parameters = window_jacobian.shape[1]
+    jacobian = window_jacobian.copy()
+    for group in range(window_jacobian.shape[0]):
+        seen = history.count[:, group] > 0.0
+        if not seen.any():
+            continue
+        weight = history.count[seen, group] / history.count[seen, group].mean()
+        z, residual = history.z_free[seen], history.residual[seen, group]
+        z_mean = weight @ z / weight.sum()
+        residual_mean = weight @ residual / weight.sum()
+        spread = (z - z_mean) * weight[:, None]
+        scatter = spread.T @ (z - z_mean) + prior_weight * np.eye(parameters)
+        jacobian[group] = np.linalg.solve(scatter, spread.T @ (residual - residual_mean) + prior_weight * window_jacobian[group])
+    return jacobian
 
 
 def residual_variance(
@@ -548,9 +579,10 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
 
     count, residual = groups.count, groups.residual
     z_here = progress.z[free]
-    correction = progress.correction if progress.correction is not None else np.zeros_like(groups.jacobian)
-    correction = secant_corrected(correction, groups.jacobian, residual, count, progress.memory, z_here, settings.min_secant_step)
-    jacobian = np.where(count[:, None] > 0.0, groups.jacobian + correction, 0.0)
+    responses = (
+        ResponseHistory.first(z_here, residual, count) if progress.responses is None else progress.responses.appended(z_here, residual, count)
+    )
+    jacobian = np.where(count[:, None] > 0.0, regressed_jacobian(groups.jacobian, responses, settings.jacobian_prior_weight), 0.0)
     curvature = jacobian.T @ (count[:, None] * jacobian)
     gradient = jacobian.T @ (count * residual)
     z_free = jnp.asarray(z_here)
@@ -598,10 +630,7 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     )
     selected = np.asarray(locus.selected)
     last_locus = (np.asarray(locus.pressure_Pa)[selected], np.abs(np.asarray(locus.shear_stress_Pa)[selected]))
-    secant_memory = SecantMemory(count, residual, z_here.copy())
-    return Progress(
-        new_z, system, state, optimizer_state, progress.history + (record,), last_locus, correction, secant_memory, selection_sums
-    )
+    return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus, responses, selection_sums)
 
 
 def finished(settings: CalibrationSettings, progress: Progress) -> bool:

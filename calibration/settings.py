@@ -33,7 +33,9 @@ class CalibrationSettings:
         tolerance: an iteration is quiet when every |δ_i| <= tolerance × se_i (> 0).
         patience: quiet iterations in a row that stop the loop, and iterations averaged (>= 1).
         pressure_scale_Pa: p_f of Eq. 5 for the windows' fits (reported, not fitted).
-        min_secant_step: the smallest step |Δz| between iterations that updates the secant correction.
+        jacobian_prior_weight: ρ (z², > 0), the weight of the measured windows' Jacobian against the
+            iterations' responses in the regressed Jacobian (`calibration.optimizer.regressed_jacobian`):
+            as much as one iteration √ρ away in z.
         selection_memory: m in [0, 1): the locus is selected (γ̇ ≥ γ̇_c) on the flow of the running sums
             S_k = m S_{k−1} + (iteration k's windows), an exponentially weighted average over about
             1/(1 − m) iterations (0: the iteration's own windows only).
@@ -51,7 +53,7 @@ class CalibrationSettings:
     tolerance: float = 1.0
     patience: int = 3
     pressure_scale_Pa: float = 200.0
-    min_secant_step: float = 0.05
+    jacobian_prior_weight: float = 0.05
     selection_memory: float = 0.75
 
     def __post_init__(self) -> None:
@@ -70,7 +72,7 @@ class CalibrationSettings:
             raise ConfigError("steps_per_frame", self.steps_per_frame, f"a divisor of window_steps = {self.window_steps}")
         positive = (
             ("max_step", self.max_step), ("tolerance", self.tolerance), ("pressure_scale_Pa", self.pressure_scale_Pa),
-            ("min_secant_step", self.min_secant_step),
+            ("jacobian_prior_weight", self.jacobian_prior_weight),
         )
         for name, value in positive:
             if not (math.isfinite(value) and value > 0.0):

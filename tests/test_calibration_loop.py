@@ -42,10 +42,10 @@ from calibration.optimizer import (
     gauss_newton,
     group_misfit,
     grouped,
-    SecantMemory,
+    ResponseHistory,
     make_optimizer,
     residual_variance,
-    secant_corrected,
+    regressed_jacobian,
     to_z,
 )
 from calibration.report import ForwardRun, cost
@@ -386,33 +386,56 @@ def test_bad_calibration_input_exits_with_2_naming_the_problem(cell: dict[str, P
     shutil.rmtree(tmp_path, ignore_errors=True)
 
 
-def test_the_secant_correction_turns_a_wrong_window_jacobian_into_the_steady_one() -> None:
-    """A linear steady state R(z) = J_ss (z − z*) seen through a window Jacobian that weighs the parameters
-    wrongly (the second 10× too strongly, the first 3× too weakly): with the secant correction the damped
-    Gauss–Newton loop converges to z*; with the window Jacobian alone its steps point elsewhere."""
-    generator = np.random.default_rng(3)
-    steady = generator.normal(size=(8, 2)) + np.array([1.0, 0.5])
-    window = steady @ np.diag([1.0 / 3.0, 10.0])
-    optimum = np.array([-2.0, 0.8])
-    count = np.full(8, 5.0)
+def _loop(steady: np.ndarray, window: np.ndarray, optimum: np.ndarray, iterations: int, regressed: bool, noise: float = 0.0,
+          seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss–Newton loop on a linear steady state R(z) = J_ss (z − z*) + noise; returns the last z and Jacobian."""
+    generator = np.random.default_rng(seed)
+    count = np.full(steady.shape[0], 5.0)
     settings = CalibrationSettings(damping=0.0, max_step=0.5)
     optimizer = make_optimizer(settings)
+    z, state, responses = np.array([0.0, 0.0]), optimizer.init(jnp.zeros(2)), None
+    jacobian = window
+    for _ in range(iterations):
+        residual = steady @ (z - optimum) + noise * generator.normal(size=steady.shape[0])
+        responses = ResponseHistory.first(z, residual, count) if responses is None else responses.appended(z, residual, count)
+        jacobian = regressed_jacobian(window, responses, settings.jacobian_prior_weight) if regressed else window
+        gradient = jacobian.T @ (count * residual)
+        curvature = jacobian.T @ (count[:, None] * jacobian)
+        updates, state = optimizer.update(jnp.asarray(gradient), state, jnp.asarray(z), curvature=jnp.asarray(curvature))
+        z = z + np.asarray(updates)
+    return z, jacobian
 
-    def run(corrected: bool, iterations: int) -> np.ndarray:
-        z, state, correction, memory = np.array([0.0, 0.0]), optimizer.init(jnp.zeros(2)), np.zeros((8, 2)), None
-        for _ in range(iterations):
-            residual = steady @ (z - optimum)
-            if corrected:
-                correction = secant_corrected(correction, window, residual, count, memory, z, settings.min_secant_step)
-            jacobian = window + correction
-            gradient = jacobian.T @ (count * residual)
-            curvature = jacobian.T @ (count[:, None] * jacobian)
-            updates, state = optimizer.update(jnp.asarray(gradient), state, jnp.asarray(z), curvature=jnp.asarray(curvature))
-            memory = SecantMemory(count, residual, z.copy())
-            z = z + np.asarray(updates)
-        return z
 
-    np.testing.assert_allclose(run(corrected=True, iterations=40), optimum, atol=1e-6)
-    assert np.linalg.norm(run(corrected=False, iterations=40) - optimum) > 0.1  # it overshoots the first parameter 3×
-    first_uncorrected = run(corrected=False, iterations=1)
-    assert np.allclose(first_uncorrected, run(corrected=True, iterations=1))  # the first step has no secant yet
+def _steady_and_window() -> tuple[np.ndarray, np.ndarray]:
+    generator = np.random.default_rng(3)
+    steady = generator.normal(size=(8, 2)) + np.array([1.0, 0.5])
+    return steady, steady @ np.diag([1.0 / 3.0, 10.0])  # the window weighs the first 3x too weakly, the second 10x too strongly
+
+
+def test_the_regressed_jacobian_turns_a_wrong_window_jacobian_into_the_steady_one() -> None:
+    """With the iterations' responses the damped Gauss–Newton loop converges to z* on a linear steady state seen
+    through a wrong window Jacobian; with the window Jacobian alone its steps point elsewhere."""
+    steady, window = _steady_and_window()
+    optimum = np.array([-2.0, 0.8])
+    z, jacobian = _loop(steady, window, optimum, 40, regressed=True)
+    np.testing.assert_allclose(z, optimum, atol=1e-3)
+    assert np.linalg.norm(jacobian - steady) < 0.1 * np.linalg.norm(window - steady)  # the prior's pull stays where unexplored
+    assert np.linalg.norm(_loop(steady, window, optimum, 40, regressed=False)[0] - optimum) > 0.1  # overshoots 3x
+    np.testing.assert_allclose(_loop(steady, window, optimum, 1, regressed=True)[0], _loop(steady, window, optimum, 1, regressed=False)[0])
+    # one iteration, or a group no iteration saw: the windows' Jacobian
+    one = ResponseHistory.first(np.zeros(2), np.ones(8), np.full(8, 5.0))
+    np.testing.assert_allclose(regressed_jacobian(window, one, 0.05), window, rtol=1e-12)
+    unseen = ResponseHistory(np.array([[0.0, 0.0], [1.0, 0.5]]), np.ones((2, 8)), np.zeros((2, 8)))
+    np.testing.assert_array_equal(regressed_jacobian(window, unseen, 0.05), window)
+
+
+def test_the_regressed_jacobian_stays_near_the_steady_one_when_the_residuals_are_noisy() -> None:
+    """Noisy residuals (sd 0.05 per group, as between the calibration cell's iterations): the slope over the explored
+    range keeps the Jacobian within a fraction of the steady one, where a secant update would divide the noise by
+    ever smaller steps, and the loop ends within the noise of z*."""
+    steady, window = _steady_and_window()
+    optimum = np.array([-2.0, 0.8])
+    for seed in range(5):
+        z, jacobian = _loop(steady, window, optimum, 25, regressed=True, noise=0.05, seed=seed)
+        assert np.linalg.norm(jacobian - steady) < 0.5 * np.linalg.norm(steady), seed
+        assert np.linalg.norm(z - optimum) < 0.2, seed
