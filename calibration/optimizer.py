@@ -17,16 +17,15 @@ One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
    on its locus: the bins occupied in that average with a valid γ̇ ≥ γ̇_c in a longer one, the
    running sums S_k = m S_{k−1} + (the iteration's), m = `selection_memory` (default 0.75: about
    four iterations; the flow, which sets where the band is, changes little with the parameters,
-   and γ̇ from a short average is noisy: at the target's parameters, blocks of 44 windows
-   scatter by 0.06 in their mean standardised residual with their own selection and by 0.035
-   with the selection of 176 windows). Like the target's, this
-   locus is an average over many frames before |τ| is taken. Against the measured windows' own
-   loci it uses every window's information (on the calibration cell at the target's parameters,
-   the mean standardised residual scatters by 0.095 between blocks of 4 windows and by 0.068
-   between blocks of 44), and it avoids their biases: a single window's γ̇ passes the threshold
-   in bins that do not shear (and stand below yield), and its |τ|, the norm of a stress averaged
-   over 3.6 ms, is biased high by the stress's fluctuations (+0.01 on average against the
-   average of the same 44 windows, up to +0.17 in the group at 12 Pa);
+   and γ̇ from a short average is noisy). Like the target's, this
+   locus is an average over many frames before |τ| is taken; against the measured windows' own
+   loci it uses every window's information. Measured on the calibration cell at the target's own
+   parameters (`experiments/locus_noise.py`, 176 windows against a target averaged over 2.6 s):
+   the mean standardised residual scatters by 0.083 between blocks of 4 windows and by 0.064
+   between blocks of 44 (0.053 and 0.035 with the selection of all 176); single windows with
+   their own selection stand at −0.068, their γ̇ passing the threshold in bins that do not shear
+   (and stand below yield); the norm of a stress averaged over a single window is biased by
+   +0.006 only against the average of the same 44 windows;
 4. the bins are pooled into G groups by pressure, one per target point (edges at the midpoints
    of the sorted target pressures, `grouped`): each group's mean residual R_g, weighted by its bin
    count n_g, and the mean of the measured windows' Jacobians J_g over the same bins (the

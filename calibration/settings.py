@@ -44,8 +44,8 @@ class CalibrationSettings:
     free_parameters: tuple[str, ...] = PARAMETERS
     window_steps: int = 1000
     steps_per_frame: int = 50
-    relaxation_windows: int = 8
-    measured_windows: int = 4
+    relaxation_windows: int = 40
+    measured_windows: int = 1
     max_iterations: int = 15
     damping: float = 0.01
     max_step: float = 0.5
