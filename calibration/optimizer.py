@@ -68,7 +68,9 @@ of zig-zagging along the valley; A is also what the uncertainty needs.
 standard deviations, else 1, and the scatter of the group means about the linear model at ẑ,
 `group_misfit`: the bins of a group move together, so the groups, not the bins, are the samples).
 An iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parameter: the step is
-inside the noise. The loop stops after `patience` quiet iterations in a row, or at
+inside the noise; the first P iterations never are (before P + 1 responses the regressed Jacobian
+is still mostly the windows' prior, whose weakness in kc makes se_k large and every step look
+quiet). The loop stops after `patience` quiet iterations in a row, or at
 `max_iterations` (then the result is flagged not converged).
 
 **Estimate and uncertainty.** Each iteration's estimate of the optimum is ẑ_k = z_k + δ_k
@@ -245,7 +247,7 @@ class IterationRecord:
         curvature_z: A = Σ_g n_g (J + C)_gᵀ(J + C)_g, (P, P) flattened row by row.
         estimate_kc_over_k2, estimate_mu: the parameters at ẑ = z + δ (module doc).
         step_z, standard_error_z: δ and se of the free parameters in z (lists, in `free_parameters` order).
-        quiet: whether |δ| <= tolerance × se for every free parameter.
+        quiet: whether |δ| <= tolerance × se for every free parameter (never in the first P iterations).
         friction, cohesion_Pa: μ* and c2 of Eq. 5 at p_f fitted to the average's locus.
         time_s: the simulated time at the iteration's end (s).
         particle_steps: particle-steps it ran (all windows).
@@ -599,7 +601,7 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     estimate[free] += direction
     new_z = progress.z.copy()
     new_z[free] = np.asarray(optax.apply_updates(z_free, updates))
-    quiet = bool(np.all(np.abs(direction) <= settings.tolerance * standard_error))
+    quiet = is_quiet(direction, standard_error, settings.tolerance, len(responses.z_free))
     kc_over_k2, mu = (float(value) for value in from_unconstrained(jnp.asarray(progress.z)))
     estimate_kc, estimate_mu = (float(value) for value in from_unconstrained(jnp.asarray(estimate)))
     forward_per_window = timings["forward"] / settings.relaxation_windows
@@ -630,6 +632,12 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     selected = np.asarray(locus.selected)
     last_locus = (np.asarray(locus.pressure_Pa)[selected], np.abs(np.asarray(locus.shear_stress_Pa)[selected]))
     return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus, responses, selection_sums)
+
+
+def is_quiet(step: np.ndarray, standard_error: np.ndarray, tolerance: float, responses: int) -> bool:
+    """Whether an iteration is quiet (module doc, stopping rule): |δ_i| <= tolerance × se_i for every one of the P free
+    parameters, and the regressed Jacobian has more than P `responses` (iterations) to go by."""
+    return responses > len(step) and bool(np.all(np.abs(step) <= tolerance * standard_error))
 
 
 def finished(settings: CalibrationSettings, progress: Progress) -> bool:

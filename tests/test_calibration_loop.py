@@ -42,6 +42,7 @@ from calibration.optimizer import (
     gauss_newton,
     group_misfit,
     grouped,
+    is_quiet,
     ResponseHistory,
     make_optimizer,
     residual_variance,
@@ -200,6 +201,14 @@ def test_the_groups_scatter_is_their_misfit_to_the_linear_model_and_sets_the_var
     assert result.parameters["mu"].gauss_newton_error == pytest.approx(mu_error, rel=1e-9)
     assert residual_variance(90.0, 100.0, 2, has_sd=True, group_chi_squared=5.0, group_dof=10.0) == 1.0
     assert residual_variance(90.0, 100.0, 2, has_sd=True, group_chi_squared=50.0, group_dof=10.0) == 5.0
+
+
+def test_a_step_inside_its_errors_is_quiet_once_the_regression_has_more_responses_than_parameters() -> None:
+    step, error = np.array([0.1, -0.05]), np.array([0.2, 0.1])
+    assert [is_quiet(step, error, 1.0, responses) for responses in (1, 2, 3, 4)] == [False, False, True, True]
+    assert not is_quiet(np.array([0.1, -0.15]), error, 1.0, 5)  # one step outside its error
+    assert is_quiet(np.array([0.1, -0.15]), error, 2.0, 5)
+    assert [is_quiet(np.array([0.1]), np.array([0.2]), 1.0, responses) for responses in (1, 2)] == [False, True]
 
 
 def test_a_fixed_parameter_has_no_error_and_no_correlation() -> None:
