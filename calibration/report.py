@@ -11,8 +11,8 @@
   target's description and scalings, the settings, the start and the cell.
 - `history.csv`: one row per iteration, the columns of `calibration.optimizer.IterationRecord`
   (tuples as `;`-separated values).
-- `calibration.png`: the target and the simulated locus of the last iteration (its bins and the
-  Eq. 5 curve of its windows' fits), the parameters' paths with the result's ± 1 standard error,
+- `calibration.png`: the target and the simulated locus of the last iteration (the bins of the
+  average of its windows and their Eq. 5 fit), the parameters' paths with the result's ± 1 standard error,
   and the loss.
 
 All three are written to a temporary and renamed (`jdem.runs.run_file.replace_atomically`).
