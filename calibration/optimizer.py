@@ -95,11 +95,11 @@ import numpy as np
 import optax
 from jax import Array
 
-from jdem.analysis.coarse_graining import BinSums, Kernel, ToroidalFields, combine, fields_from_sums
+from jdem.analysis.coarse_graining import BinSums, Kernel, combine, combine_all
 from jdem.analysis.locus import fit_parabolic_locus_weighted, locus_bins
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
-from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits
+from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits, window_fields
 from jdem.simulate.engine import SimulationState, System
 from jdem.simulate.particles import Particles
 
@@ -511,11 +511,8 @@ class Windows:
         self.compile_s = 0.0
         spec, kernel = problem.spec, problem.kernel
 
-        def fields_of(sums: BinSums) -> ToroidalFields:
-            return fields_from_sums(sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
-
         def pooled_locus(sums: BinSums, selection_sums: BinSums) -> PooledLocus:
-            fields, flow = fields_of(sums), fields_of(selection_sums)
+            fields, flow = window_fields(spec, kernel, sums), window_fields(spec, kernel, selection_sums)
             candidates = locus_bins(fields, 0.0)
             selected = (locus_bins(flow, spec.min_strain_rate_per_s).weight > 0.0) & fields.occupied.reshape(-1)
             fit = fit_parabolic_locus_weighted(dataclasses.replace(candidates, weight=selected * candidates.weight), spec.pressure_scale_Pa)
@@ -568,9 +565,7 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
         state = measured.result.state
         window_sums.append(measured.result.sums)
         measured_windows.append(measured)
-    pooled = window_sums[0]
-    for more in window_sums[1:]:
-        pooled = combine(pooled, more)
+    pooled = combine_all(window_sums)
     memory = settings.selection_memory
     selection_sums = pooled if progress.selection_sums is None else combine(
         jax.tree.map(lambda leaf: memory * leaf, progress.selection_sums), pooled

@@ -25,9 +25,9 @@ import jax
 import numpy as np
 
 import jdem  # noqa: F401  (float64)
-from jdem.analysis.coarse_graining import BinSums, combine, fields_from_sums
+from jdem.analysis.coarse_graining import BinSums, combine_all
 from jdem.analysis.locus import locus_bins
-from jdem.forward import ring_window_spec, run_window
+from jdem.forward import ring_window_spec, run_window, window_fields
 from jdem.runs.restart import load_restart
 
 from calibration.objective import residuals, with_relative_uncertainty
@@ -67,14 +67,8 @@ def main() -> None:
     edges = pressure_groups(target)
     sums, spec, kernel = window_sums(args.checkpoint, args.kc_over_k2, args.mu, args.windows, args.window_steps, args.steps_per_frame)
 
-    def added(block: list[BinSums]) -> BinSums:
-        total = block[0]
-        for more in block[1:]:
-            total = combine(total, more)
-        return total
-
     def bins_of(block_sums: BinSums):
-        fields = fields_from_sums(block_sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
+        fields = window_fields(spec, kernel, block_sums)
         candidates = locus_bins(fields, 0.0)
         selected = np.asarray(locus_bins(fields, spec.min_strain_rate_per_s).weight) > 0.0
         return np.asarray(residuals(candidates, target, None)), np.asarray(candidates.weight) > 0.0, selected
@@ -84,13 +78,13 @@ def main() -> None:
         used = candidate & (own if selected is None else selected)
         return float(vector[used].mean()) if used.any() else float("nan")
 
-    everything = added(sums)
+    everything = combine_all(sums)
     long_selection = bins_of(everything)[2]
     print(f"{len(sums)} windows of {args.window_steps} steps at kc/k2 = {args.kc_over_k2:g}, mu = {args.mu:g}; "
           f"target {args.target} in {target.count} groups from {edges[0]:.3g} to {edges[-1]:.3g} Pa")
     print("block  blocks  own selection: mean  scatter   selection of all windows: mean  scatter")
     for size in sorted({1, 4, 11, BLOCK_OF_AN_ITERATION, len(sums)}):
-        blocks = [added(sums[start:start + size]) for start in range(0, len(sums) - size + 1, size)]
+        blocks = [combine_all(sums[start:start + size]) for start in range(0, len(sums) - size + 1, size)]
         own = np.array([mean_residual(block) for block in blocks])
         shared = np.array([mean_residual(block, long_selection) for block in blocks])
         scatter = lambda values: float(np.nanstd(values, ddof=1)) if len(values) > 1 else float("nan")  # noqa: E731
@@ -99,9 +93,9 @@ def main() -> None:
     print("blocks of 44: single windows' mean residual against their average's (selection of the block's average)")
     for start in range(0, len(sums) - BLOCK_OF_AN_ITERATION + 1, BLOCK_OF_AN_ITERATION):
         block = sums[start:start + BLOCK_OF_AN_ITERATION]
-        selection = bins_of(added(block))[2]
+        selection = bins_of(combine_all(block))[2]
         singles = np.nanmean([mean_residual(window, selection) for window in block])
-        print(f"  windows {start + 1}-{start + len(block)}: single {singles:+.4f}, average {mean_residual(added(block)):+.4f}")
+        print(f"  windows {start + 1}-{start + len(block)}: single {singles:+.4f}, average {mean_residual(combine_all(block)):+.4f}")
 
 
 if __name__ == "__main__":

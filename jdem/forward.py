@@ -181,6 +181,11 @@ class WindowResult:
     resting_boundary_torque_Nm: Array
 
 
+def window_fields(spec: WindowSpec, kernel: Kernel, sums: BinSums) -> ToroidalFields:
+    """The (r, z) fields of `sums` (one window's, or several windows' added) averaged as the window `spec` says."""
+    return fields_from_sums(sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction)
+
+
 def frame_of(state: SimulationState, network: ContactNetwork) -> Frame:
     """The frame of a state and the contact network of the step that produced it (as a run file's snapshot)."""
     return Frame(state.motion.position_m, state.motion.velocity_m_per_s, network)
@@ -241,9 +246,7 @@ def make_window_map(
         zero = jnp.zeros((), dtype)
         carry = _Carry(state, zero_sums, jnp.zeros((), bool), zero, zero)
         carry, _ = jax.lax.scan(advance_segment, carry, None, length=segments)
-        fields = fields_from_sums(
-            carry.sums, spec.grid, kernel, spec.bounds, spec.include_tangential, spec.occupied_volume_fraction
-        )
+        fields = window_fields(spec, kernel, carry.sums)
         bins = locus_bins(fields, spec.min_strain_rate_per_s)
         contacts = carry.state.contacts
         return WindowResult(

@@ -346,6 +346,11 @@ def combine(first: BinSums, second: BinSums) -> BinSums:
     return jax.tree.map(jnp.add, first, second)
 
 
+def combine_all(sums: Sequence[BinSums]) -> BinSums:
+    """The sums of one or more sets of snapshots (e.g. consecutive windows), added in order."""
+    return functools.reduce(combine, sums)
+
+
 @pytree_dataclass
 class StressInvariants:
     """Scalar measures of a stress tensor σ (Pa), shapes (...,); S = (σ + σᵀ)/2 is the symmetric part.
