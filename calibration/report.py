@@ -4,7 +4,7 @@
   "standard_error", "gauss_newton_error", "spread_error", "fitted"}`; `correlation` (kc–μ);
   `converged`, `iterations`, `iterations_averaged`, `loss` (the last iteration's misfit),
   `particle_steps`, `forward_run_equivalents` (the cost in forward runs, `ForwardRun`: the
-  pre-shear's particle-steps plus the windows', forward windows at their particle-steps and
+  start's particle-steps (`start_particle_steps`: the pre-shear, or a start sweep's members) plus the windows', forward windows at their particle-steps and
   differentiated ones at theirs times their measured cost against a forward window, over the
   particle-steps of the run that made the target), `window_run_equivalents` (the windows'
   alone), `forward_run` (that unit and where it comes from), `wall_s`, `compile_s`, the
@@ -86,16 +86,17 @@ class ForwardRun:
             raise ValueError(f"a forward run of {self.particle_steps} particle-steps from {self.source!r}")
 
 
-def cost(history: tuple[IterationRecord, ...], particle_count: int, preshear_particle_steps: int, unit: ForwardRun) -> dict[str, Any]:
-    """The cost of the iterations `history` on a cell of `particle_count` particles started from a pre-shear of
-    `preshear_particle_steps`, in particle-steps and in forward runs `unit` (module doc), and their wall time."""
+def cost(history: tuple[IterationRecord, ...], particle_count: int, start_particle_steps: int, unit: ForwardRun) -> dict[str, Any]:
+    """The cost of the iterations `history` on a cell of `particle_count` particles from a start (a pre-shear, or a
+    whole sweep) that took `start_particle_steps`, in particle-steps and in forward runs `unit` (module doc), and
+    their wall time."""
     windows = float(sum(record.forward_equivalent_steps for record in history)) * particle_count
     return {
         "particle_steps": int(sum(record.particle_steps for record in history)),
         "forward_equivalent_particle_steps": windows,
-        "preshear_particle_steps": int(preshear_particle_steps),
+        "start_particle_steps": int(start_particle_steps),
         "forward_run": dataclasses.asdict(unit),
-        "forward_run_equivalents": (windows + preshear_particle_steps) / unit.particle_steps,
+        "forward_run_equivalents": (windows + start_particle_steps) / unit.particle_steps,
         "window_run_equivalents": windows / unit.particle_steps,
         "wall_s": float(sum(record.wall_s for record in history)),
     }

@@ -5,8 +5,8 @@
 1. reads the target (`calibration.targets.read_target`), refuses a normal-stress target unless
    told to take σ_n as p, converts its units (`calibration.units.scaled`), averages it in pressure
    bins if it has many points (`calibration.targets.binned`), and prints what it did;
-2. loads the pre-sheared start (`calibration.start`) and sets up the window of the cell
-   (`jdem.forward.ring_window_spec`);
+2. loads the start (`calibration.start`: the cached pre-shear, a given checkpoint, or the best
+   member of a sweep) and sets up the window of the cell (`jdem.forward.ring_window_spec`);
 3. iterates (`calibration.optimizer.iterate`) with a progress bar (iteration, loss, parameters,
    ETA), writing the checkpoint and history.csv after every iteration, until the stopping rule
    or the iteration limit, and writes result.json and calibration.png (`calibration.report`).
@@ -22,7 +22,6 @@ interrupt (Ctrl-C) loses at most the iteration in progress. One writer: the outp
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -34,7 +33,6 @@ from jdem.errors import ConfigError
 from jdem.forward import ring_window_spec
 from jdem.runs.driver import canonical_config_toml
 from jdem.runs.file_safety import writer_lock
-from jdem.runs.restart import load_restart
 from jdem.scenarios import RunnableConfig
 
 from calibration.checkpoint import check_resumable, load_calibration, save_calibration
@@ -64,7 +62,7 @@ from calibration.report import (
     write_result,
 )
 from calibration.settings import CalibrationSettings
-from calibration.start import presheared_start
+from calibration.start import CalibrationStart, checkpoint_start, file_sha256, presheared_start, sweep_start
 from calibration.targets import Target, binned, read_target
 from calibration.units import StressScaling, scaled
 
@@ -88,6 +86,9 @@ class CalibrationJob:
             of equal counts (0: never).
         start_checkpoint: a pre-sheared checkpoint to start from (None: the cached pre-shear of `config`).
         cache_folder: where the pre-shear is cached.
+        start_sweep: a `jdem sweep` folder of the cell whose best member is the start (`calibration.start.sweep_start`;
+            None: the checkpoint start). Not with `start_checkpoint`.
+        sweep_from_s: the members' locus is averaged over t ≥ this (s; None: the second half of their run).
     """
 
     target_path: Path
@@ -102,6 +103,8 @@ class CalibrationJob:
     target_bins: int
     start_checkpoint: Path | None
     cache_folder: Path
+    start_sweep: Path | None = None
+    sweep_from_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.config.scenario != "ring_cell":
@@ -112,6 +115,12 @@ class CalibrationJob:
             raise ConfigError("--start mu", self.start_mu, "a number in (0, 1)")
         if self.target_bins < 0:
             raise ConfigError("--target-bins", self.target_bins, "an integer >= 0")
+        if self.start_sweep is not None and self.start_checkpoint is not None:
+            raise ConfigError("--start-sweep", str(self.start_sweep), "not given with --start-checkpoint (one start)")
+        if self.sweep_from_s is not None and not (np.isfinite(self.sweep_from_s) and self.sweep_from_s >= 0.0):
+            raise ConfigError("--sweep-from", self.sweep_from_s, "a finite time >= 0 (s)")
+        if self.sweep_from_s is not None and self.start_sweep is None:
+            raise ConfigError("--sweep-from", self.sweep_from_s, "given only with --start-sweep")
 
 
 def prepared_target(job: CalibrationJob, log: Log) -> Target:
@@ -141,8 +150,11 @@ def forward_run(target: Target, config: RunnableConfig, particle_count: int, tim
     return ForwardRun(particle_count * max(1, round(config.run.duration_s / time_step_s)), "config")
 
 
-def _file_digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def calibration_start(job: CalibrationJob, target: Target, show_progress: bool, log: Log) -> CalibrationStart:
+    """The start of `job`: the best member of its sweep, its checkpoint, or the config's cached pre-shear."""
+    if job.start_sweep is not None:
+        return sweep_start(job.start_sweep, job.config, target, job.sweep_from_s, log)
+    return checkpoint_start(job.start_checkpoint or presheared_start(job.config, job.cache_folder, show_progress, log))
 
 
 def calibrate(job: CalibrationJob, resume: bool, force: bool, show_progress: bool, log: Log) -> CalibrationEstimate:
@@ -164,8 +176,8 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     if not measured_sd:
         target = with_relative_uncertainty(target)
         log(f"target: {target.scalings[-1]}")
-    checkpoint = job.start_checkpoint or presheared_start(job.config, job.cache_folder, show_progress, log)
-    restart = load_restart(checkpoint)
+    start = calibration_start(job, target, show_progress, log)
+    restart = start.restart
     settings = job.settings
     spec, kernel = ring_window_spec(
         restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
@@ -180,21 +192,24 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     z0 = to_z(start_kc, start_mu)
     free = list(settings.free_index)
     identity: dict[str, Any] = {
-        "target_sha256": _file_digest(job.target_path),
+        "target_sha256": file_sha256(job.target_path),
         "target_scalings": list(target.scalings),
         "target_points": target.count,
         "config_toml": canonical_config_toml(job.config),
-        "start_checkpoint_sha256": _file_digest(Path(checkpoint)),
+        "start_checkpoint_sha256": start.sha256,
         "start": {"kc_over_k2": start_kc, "mu": start_mu},
         "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key != "max_iterations"},
     }  # max_iterations may change on a resume: it extends the calibration
+    if start.ranking:
+        identity["start_sweep"] = {"member": start.ranking[0].label, "from_s": job.sweep_from_s}
     context = {
         "target": {"file": str(job.target_path), "description": target.describe(), "scalings": list(target.scalings),
                    "pressure_kind": target.pressure_kind, "normal_stress_as_pressure": job.normal_stress_as_pressure,
                    "drop_tensile": job.drop_tensile,
                    "measured_sd": measured_sd, "run_particle_steps": target.run_particle_steps},
-        "start": {"kc_over_k2": start_kc, "mu": start_mu, "checkpoint": str(checkpoint),
-                  "time_s": float(restart.state.time_s)},
+        "start": {"kc_over_k2": start_kc, "mu": start_mu, "checkpoint": start.source,
+                  "time_s": float(restart.state.time_s), "particle_steps": start.particle_steps,
+                  "sweep_ranking": [dataclasses.asdict(candidate) for candidate in start.ranking]},
         "cell": {"particles": particle_count, "time_step_s": float(restart.system.time_step_s),
                  "window": {"steps": spec.steps, "steps_per_frame": spec.steps_per_frame,
                             "min_strain_rate_per_s": spec.min_strain_rate_per_s,
@@ -209,12 +224,11 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         progress = Progress(z0, restart.system, restart.state, optimizer.init(z0[free]), ())
         compile_before = 0.0
     unit = forward_run(target, restart.config, particle_count, float(restart.system.time_step_s))
-    preshear_particle_steps = particle_count * round(float(restart.state.time_s) / float(restart.system.time_step_s))
     log(
         f"cost unit: one forward run = {unit.particle_steps:.4g} particle-steps ("
         + ("the target's run, from its run_particle_steps column" if unit.source == "target" else
            "the config's run: the target does not say what made it")
-        + f"); the pre-shear start took {preshear_particle_steps:.4g}"
+        + f"); the start ({start.source}) took {start.particle_steps:.4g}"
     )
     log(
         f"calibrating {', '.join(settings.free_parameters)} from kc/k2 = {start_kc:g}, mu = {start_mu:g}: windows of "
@@ -240,7 +254,7 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
                     f"{' (quiet)' if record.quiet else ''}; {record.wall_s:.1f} s"
                 )
     result = estimate(settings, progress.history, measured_sd)
-    run_cost = cost(progress.history, particle_count, preshear_particle_steps, unit)
+    run_cost = cost(progress.history, particle_count, start.particle_steps, unit)
     document = result_document(result, settings, progress, run_cost, compile_before + windows.compile_s, context)
     write_result(job.out / RESULT_FILE, document)
     write_atomically(job.out / PLOT_FILE, calibration_png(target, progress, result, settings), "the calibration plot")

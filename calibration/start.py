@@ -9,18 +9,41 @@ checkpoints, resumable if interrupted), every later one with the same config loa
 A different config (another cell, another pre-shear duration, other start parameters) is
 another file. A run made by hand (`jdem run ... --out run.h5`) can be given instead
 (`--start-checkpoint run.checkpoint.h5`).
+
+**A start from a sweep** (`--start-sweep sweep/`, `sweep_start`): a pre-shear at the config's
+parameters leaves a packing whose memory of them outlasts the calibration (docs/calibration.md:
+at the true parameters the residual of a packing pre-sheared elsewhere still drifts after 0.6 s).
+A coarse `jdem sweep` of the cell over a grid of (kc/k2, μ) shears the same packing at each
+grid point as one vmapped program; `sweep_start` ranks its completed members by the misfit of
+their locus to the target (`calibration.objective.locus_misfit` of the member's fields over
+t ≥ `from_s`, as `jdem fields` averages them by default, on the bins with γ̇ ≥ γ̇_c of the
+calibration's windows), and the calibration continues the best member's final state at that
+member's parameters: a packing already sheared near the target's parameters. Its cost is the
+whole sweep's particle-steps (every member's, not the chosen one's).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import math
 import os
 from pathlib import Path
 from typing import Callable
 
-from jdem.runs.driver import OutputPaths, Outcome, canonical_config_toml, resume, start
-from jdem.errors import SimulationError
+import numpy as np
+
+from jdem.analysis.locus import locus_bins, scaled_min_strain_rate_per_s
+from jdem.errors import ConfigError, SimulationError
+from jdem.runs.driver import OutputPaths, Outcome, canonical_config_toml, resume, start, toml_differences
+from jdem.runs.restart import Restart, load_restart
+from jdem.runs.run_averaging import default_window_fields
+from jdem.runs.run_file import open_run
+from jdem.runs.sweep import SweepPaths, member_start, recorded_plan
 from jdem.scenarios import RunnableConfig
+
+from calibration.objective import locus_misfit
+from calibration.targets import Target
 
 
 def default_cache_folder() -> Path:
@@ -50,3 +73,101 @@ def presheared_start(config: RunnableConfig, cache_folder: Path, show_progress: 
     if outcome is Outcome.INTERRUPTED:
         raise SimulationError(f"the pre-shear run {paths.run} was interrupted; run the calibration again to continue it")
     return paths.checkpoint
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of the file at `path` (hex)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationStart:
+    """Where a calibration starts.
+
+    Attributes:
+        restart: the state it continues, with its config (whose `[contact]` gives the default start values).
+        source: what it was read from, for the log and result.json (a checkpoint path, or a sweep's member).
+        sha256: the SHA-256 of the file it was read from (a resume must find the same).
+        particle_steps: what making it cost (counted in the calibration's forward-run equivalents).
+        ranking: for a start from a sweep, the members' `RankedMember`s, best first; else empty.
+    """
+
+    restart: Restart
+    source: str
+    sha256: str
+    particle_steps: int
+    ranking: tuple["RankedMember", ...] = ()
+
+
+def checkpoint_start(checkpoint: Path) -> CalibrationStart:
+    """The start from a run's checkpoint (the cached pre-shear or `--start-checkpoint`); its cost is its steps."""
+    restart = load_restart(checkpoint)
+    steps = round(float(restart.state.time_s) / float(restart.system.time_step_s))
+    return CalibrationStart(restart, str(checkpoint), file_sha256(checkpoint), steps * restart.particles.count)
+
+
+@dataclasses.dataclass(frozen=True)
+class RankedMember:
+    """A sweep member as a candidate start: its label, parameters, usable bins and misfit to the target
+    (`locus_misfit`; inf where no bin is usable)."""
+
+    label: str
+    kc_over_k2: float
+    mu: float
+    bins: int
+    misfit: float
+
+
+def sweep_start(
+    folder: Path, cell: RunnableConfig, target: Target, from_s: float | None, log: Callable[[str], None]
+) -> CalibrationStart:
+    """The start from the best member of the ring-cell sweep in `folder` (module doc).
+
+    Args:
+        folder: a completed `jdem sweep` of the calibration cell.
+        cell: the calibration cell's config (`--config`): the sweep's must be the same outside `[contact]` and `[run]`.
+        target: the target as the calibration compares it (model units, with its standard deviations).
+        from_s: the members' locus is averaged over t ≥ this (s); None: the second half of the sweep's run.
+        log: where the ranking is written.
+
+    Raises `ConfigError` for a folder that is not a sweep of a ring cell, a sweep of another cell, a window
+    without snapshots, or a sweep none of whose members has a bin inside the target's pressure range.
+    """
+    plan = recorded_plan(folder)
+    config = plan.config
+    if config.scenario != "ring_cell":
+        raise ConfigError("--start-sweep scenario", config.scenario, '"ring_cell" (a calibration needs a locus)')
+    differences = [
+        line for line in toml_differences(canonical_config_toml(config), canonical_config_toml(cell))
+        if not line.startswith(("contact.", "run."))
+    ]
+    if differences:
+        allowed = "a sweep of the --config cell (the same outside [contact] and [run])"
+        message = f"invalid --start-sweep {folder}: its cell is not the --config cell:\n  " + "\n  ".join(differences)
+        raise ConfigError("--start-sweep", str(folder), allowed, message.replace(" in the run,", " in the sweep,"))
+    window_start_s = 0.5 * config.run.duration_s if from_s is None else from_s
+    min_rate = scaled_min_strain_rate_per_s(config.ring.rotation_frequency_per_s, config.ring.split_radius_m)
+    paths = SweepPaths(folder)
+    ranking = []
+    for member in plan.members:
+        member_paths = paths.member(member)
+        if member_paths.fault.exists():
+            log(f"start sweep: {member.label} faulted; left out")
+            continue
+        with open_run(member_paths.run) as run:
+            fields = default_window_fields(run, window_start_s)
+        misfit, count = locus_misfit(locus_bins(fields, min_rate), target)
+        contact = member.config.contact
+        value = float(misfit) if float(count) > 0 else math.inf
+        ranking.append(RankedMember(member.label, contact.adhesive_over_elastic, contact.friction_coefficient, int(count), value))
+    ranking.sort(key=lambda candidate: candidate.misfit)
+    if not ranking or not np.isfinite(ranking[0].misfit):
+        allowed = "a sweep with a member whose locus reaches into the target's pressure range"
+        raise ConfigError("--start-sweep", str(folder), allowed)
+    log(f"start sweep: {len(ranking)} members ranked by their locus over t >= {window_start_s:g} s (bins at >= {min_rate:.3g} 1/s):")
+    for candidate in ranking:
+        log(f"  {candidate.label}: kc/k2 = {candidate.kc_over_k2:g}, mu = {candidate.mu:g}, misfit {candidate.misfit:.4g} over {candidate.bins} bins")
+    best = next(member for member in plan.members if member.label == ranking[0].label)
+    chosen = member_start(folder, plan, best)
+    source = f"{paths.checkpoint} member {best.label} (t = {float(chosen.restart.state.time_s):.4g} s)"
+    return CalibrationStart(chosen.restart, source, file_sha256(paths.checkpoint), chosen.sweep_particle_steps, tuple(ranking))

@@ -43,7 +43,8 @@ from matplotlib.figure import Figure
 
 from jdem.analysis.band_state import PAPER_FIGURE_PRESSURE_CLASSES_PA, SURFACE_MARGIN_KERNEL_WIDTHS, band_state_by_pressure
 from jdem.analysis.coarse_graining import ToroidalFields
-from jdem.cli.options import parse_assignment, with_overrides
+from jdem.cli.options import parse_assignment
+from jdem.config import with_overrides
 from jdem.runs.fields_file import read_fields
 from jdem.runs.run_file import open_run
 from jdem.analysis.locus import (

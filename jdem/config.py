@@ -10,6 +10,7 @@ physics checks (k1 < k2, dt ≤ t_c/10, ...) live in each section's `check()`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import math
@@ -182,6 +183,20 @@ def to_mapping(config: Any) -> dict[str, Any]:
             value = list(value)
         out[field.name] = value
     return out
+
+
+def with_overrides(table: dict[str, Any], overrides: list[tuple[str, list[str], Any]]) -> dict[str, Any]:
+    """A copy of the config `table` with each (option text, key path, value) of `overrides` set."""
+    table = copy.deepcopy(table)
+    for text, path, value in overrides:
+        section = table
+        for depth, name in enumerate(path[:-1]):
+            section = section.setdefault(name, {})
+            if not isinstance(section, dict):
+                dotted = ".".join(path[: depth + 1])
+                raise ConfigError("--set", text, f"a key inside a table ({dotted} is not a table)")
+        section[path[-1]] = value
+    return table
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

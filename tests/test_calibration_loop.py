@@ -134,7 +134,7 @@ def test_the_cost_counts_the_windows_and_the_preshear_in_runs_of_the_targets_run
         for i, steps in enumerate((1_500.0, 1_700.0))
     )
     unit = ForwardRun(638 * 276_723, "target")
-    document = cost(history, particle_count=638, preshear_particle_steps=638 * 166_034, unit=unit)
+    document = cost(history, particle_count=638, start_particle_steps=638 * 166_034, unit=unit)
     assert document["particle_steps"] == 2 * 12 * 100 * 638
     assert document["forward_equivalent_particle_steps"] == 3_200.0 * 638
     assert document["window_run_equivalents"] == pytest.approx(3_200.0 / 276_723, rel=1e-12)
@@ -341,7 +341,7 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
     assert document["iterations"] == 2
     assert document["particle_steps"] == 2 * (1 + 1) * 100 * document["cell"]["particles"]
     assert document["forward_run"]["source"] == "config" and "loss" in document  # an Eq. 5 target states no run
-    preshear = document["preshear_particle_steps"]
+    preshear = document["start_particle_steps"]
     assert preshear == document["cell"]["particles"] * round(document["start"]["time_s"] / document["cell"]["time_step_s"]) > 0
     assert document["forward_run_equivalents"] == pytest.approx(
         (document["forward_equivalent_particle_steps"] + preshear) / document["forward_run"]["particle_steps"], rel=1e-12
@@ -393,6 +393,55 @@ def test_bad_calibration_input_exits_with_2_naming_the_problem(cell: dict[str, P
     assert "--start mu" in capsys.readouterr().err
     assert not any((tmp_path / name).exists() for name in "abcd")
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("calibration")
+def test_a_start_sweep_gives_its_member_nearest_the_target_at_that_members_parameters(cell: dict[str, Path], tmp_path: Path, capsys) -> None:
+    """The target is member 1's own locus (every bin a target point): its misfit is 0 but for the CSV's rounding, the other's is not, and the
+    calibration continues member 1's state at its parameters, costing the whole sweep."""
+    sweep = tmp_path / "sweep"
+    values = "contact.friction_coefficient=0.05,0.5"
+    assert main(["sweep", str(cell["config"]), "--values", values, "--out", str(sweep), "--no-progress"]) == 0
+    member = sweep / "member_001_mu0.5.h5"
+    assert main(["fields", str(member), "--from", "0", "--out", str(tmp_path / "fields.h5"), "--no-progress"]) == 0
+    target = tmp_path / "member_locus.csv"
+    assert main(["locus", str(tmp_path / "fields.h5"), "--min-strain-rate", "0", "--out", str(target)]) == 0
+    out = tmp_path / "calib"
+    arguments = [
+        "calibrate", "--target", str(target), "--config", str(cell["config"]), "--out", str(out), "--drop-tensile",
+        "--target-bins", "0", "--window-steps", "100", "--steps-per-frame", "50", "--relaxation-windows", "1",
+        "--measured-windows", "1", "--iterations", "1", "--no-progress",
+    ]
+    capsys.readouterr()
+    assert main([*arguments, "--start-sweep", str(sweep), "--sweep-from", "0"]) == 0
+    document = json.loads((out / "result.json").read_text())
+    ranking = document["start"]["sweep_ranking"]
+    assert [candidate["label"] for candidate in ranking] == ["member_001_mu0.5", "member_000_mu0.05"]
+    assert ranking[0]["misfit"] < 1e-8 < 0.01 < ranking[1]["misfit"] and ranking[0]["bins"] >= 3
+    assert (document["start"]["kc_over_k2"], document["start"]["mu"]) == (0.2, 0.5)
+    assert "member_001_mu0.5" in document["start"]["checkpoint"]
+    with h5py.File(sweep / "sweep.checkpoint.h5") as handle:
+        member_steps = handle["state/step"][()]
+    assert document["start_particle_steps"] == int(member_steps.sum()) * document["cell"]["particles"] > 0
+    from calibration.start import sweep_start  # the state continued is the member's at the sweep's end, bit for bit
+    from jdem.runs.run_file import open_run
+    start = sweep_start(sweep, parse_config(load_toml(cell["config"])), with_relative_uncertainty(read_target(target, drop_tensile=True)), 0.0, print)
+    with open_run(member) as run:
+        last = run.snapshot(run.snapshot_count - 1)
+    assert last.step == int(start.restart.state.step) == int(member_steps[1])
+    np.testing.assert_array_equal(np.asarray(start.restart.state.motion.position_m), last.position_m)
+    capsys.readouterr()
+
+    other = tmp_path / "other.toml"  # a sweep of another cell is refused, naming the difference
+    other.write_text(cell["config"].read_text().replace("sector_angle_deg = 60.0", "sector_angle_deg = 50.0"))
+    assert main([*arguments, "--start-sweep", str(sweep), "--config", str(other), "--out", str(tmp_path / "a")]) == 2
+    assert "ring.sector_angle_deg" in capsys.readouterr().err
+    assert main([*arguments, "--start-sweep", str(sweep), "--start-checkpoint", str(cell["checkpoint"]), "--out", str(tmp_path / "b")]) == 2
+    assert "--start-checkpoint" in capsys.readouterr().err
+    assert main([*arguments, "--start-sweep", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
+    assert "sweep.checkpoint.h5" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in "abc")
 
 
 def _loop(steady: np.ndarray, window: np.ndarray, optimum: np.ndarray, iterations: int, regressed: bool, noise: float = 0.0,

@@ -24,6 +24,10 @@ Options beyond the files:
 - The loop: `--iterations`, `--window-steps`, `--steps-per-frame`, `--relaxation-windows`,
   `--measured-windows`, `--damping`, `--max-step`, `--tolerance`, `--patience`,
   `--selection-memory`, `--pressure-scale` (`calibration.settings.CalibrationSettings`).
+- `--start-sweep SWEEP` starts from the best member of a `jdem sweep` of the cell over a coarse
+  grid of (kc/k2, μ): the member whose locus (over t ≥ `--sweep-from`, default the second half of
+  its run) is nearest the target, at its own parameters and with its sheared packing
+  (`calibration.start.sweep_start`); the sweep's particle-steps count in the cost.
 - `--set KEY=VALUE` overrides a key of the cell's config (as `jdem run`).
 
 Exit codes: 0 done (also when the iteration limit ended it: result.json says `converged`),
@@ -38,7 +42,8 @@ import sys
 from pathlib import Path
 
 from jdem.cli import EXIT_INTERRUPTED
-from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
+from jdem.cli.options import SET_EXAMPLE, parse_assignment
+from jdem.config import with_overrides
 from jdem.errors import ConfigError
 from jdem.scenarios import load_config_table, parse_config
 
@@ -84,6 +89,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--drop-tensile", action="store_true", help="leave out target rows with a negative pressure (tensile bins of jdem locus)")
     parser.add_argument("--target-bins", type=int, default=8, help="average a target of more than 2N points into N pressure bins (default 8; 0 never)")
     parser.add_argument("--start-checkpoint", type=Path, help="start from this pre-sheared run checkpoint instead of the config's cached pre-shear")
+    parser.add_argument(
+        "--start-sweep", type=Path, metavar="SWEEP",
+        help="start from the best member of this jdem sweep of the cell (its locus nearest the target) at its parameters",
+    )
+    parser.add_argument(
+        "--sweep-from", type=float, metavar="T",
+        help="with --start-sweep: rank the members by their locus over t >= T (s; default the second half of their run)",
+    )
     parser.add_argument("--cache", type=Path, help="where the pre-shear is cached (default ~/.cache/jdem/calibration_starts)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=f"override a key of the cell's config ({SET_EXAMPLE})")
     mode = parser.add_mutually_exclusive_group()
@@ -161,6 +174,8 @@ def handle(args: argparse.Namespace) -> int:
         target_bins=args.target_bins,
         start_checkpoint=args.start_checkpoint,
         cache_folder=args.cache or default_cache_folder(),
+        start_sweep=args.start_sweep,
+        sweep_from_s=args.sweep_from,
     )
     try:
         result = calibrate(job, args.resume, args.force, not args.no_progress, lambda message: print(message, flush=True))

@@ -28,7 +28,8 @@ from pathlib import Path
 import tomli_w
 
 from jdem.cli import EXIT_INTERRUPTED
-from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
+from jdem.cli.options import SET_EXAMPLE, parse_assignment
+from jdem.config import with_overrides
 from jdem.errors import ConfigError
 from jdem.scenarios import load_config_table, parse_config
 

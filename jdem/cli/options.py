@@ -3,7 +3,8 @@
 - `parse_floats`: a comma-separated list of finite numbers (`--z`,
   `--heights`, `--classes-mm-per-s`);
 - `--set KEY=VALUE` overrides of a config table (`jdem run`, `jdem demo`):
-  `SET_EXAMPLE`, `parse_assignment` and `with_overrides`.
+  `SET_EXAMPLE` and `parse_assignment` (the table takes them with
+  `jdem.config.with_overrides`).
 
 Errors are `ConfigError`s naming the option (exit code 2). Subcommand modules
 import these from here, never from each other.
@@ -11,7 +12,6 @@ import these from here, never from each other.
 
 from __future__ import annotations
 
-import copy
 import math
 import tomllib
 from typing import Any
@@ -42,17 +42,3 @@ def parse_assignment(text: str) -> tuple[list[str], Any]:
         return path, tomllib.loads(f"value = {value}")["value"]
     except tomllib.TOMLDecodeError:
         return path, value
-
-
-def with_overrides(table: dict[str, Any], overrides: list[tuple[str, list[str], Any]]) -> dict[str, Any]:
-    """A copy of the config `table` with each (option text, key path, value) of `overrides` set."""
-    table = copy.deepcopy(table)
-    for text, path, value in overrides:
-        section = table
-        for depth, name in enumerate(path[:-1]):
-            section = section.setdefault(name, {})
-            if not isinstance(section, dict):
-                dotted = ".".join(path[: depth + 1])
-                raise ConfigError("--set", text, f"a key inside a table ({dotted} is not a table)")
-        section[path[-1]] = value
-    return table

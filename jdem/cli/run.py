@@ -31,7 +31,8 @@ import sys
 from pathlib import Path
 
 from jdem.cli import EXIT_INTERRUPTED
-from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
+from jdem.cli.options import SET_EXAMPLE, parse_assignment
+from jdem.config import with_overrides
 from jdem.errors import ConfigError
 from jdem.runs import driver
 from jdem.scenarios import RunnableConfig, load_config_table, parse_config

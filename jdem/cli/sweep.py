@@ -36,11 +36,11 @@ import jax
 
 from jdem.analysis.locus import PAPER_MIN_STRAIN_RATE_PER_S
 from jdem.cli import EXIT_INTERRUPTED, EXIT_SIMULATION_ERROR
-from jdem.cli.options import SET_EXAMPLE, parse_assignment, with_overrides
+from jdem.cli.options import SET_EXAMPLE, parse_assignment
 from jdem.errors import ConfigError
 from jdem.runs.driver import Outcome
-from jdem.runs.sweep import Assignment, SweepAxis, SweepPlan, SweepPaths, member_loci, plan_sweep, resume_sweep, start_sweep
-from jdem.scenarios import RunnableConfig, load_config_table, parse_config
+from jdem.runs.sweep import SweepAxis, SweepPlan, SweepPaths, member_configure, member_loci, plan_sweep, resume_sweep, start_sweep
+from jdem.scenarios import load_config_table
 
 VALUES_EXAMPLE = "KEY=V1,V2,... with a [contact] key, e.g. contact.adhesive_over_elastic=0,0.1,0.2,0.4,0.6,1"
 
@@ -94,13 +94,8 @@ def parse_values(text: str) -> SweepAxis:
 
 def build_plan(args: argparse.Namespace) -> SweepPlan:
     """The validated plan of CONFIG with `--set` and `--values`; raises `ConfigError`."""
-    table = load_config_table(args.config)
     overrides = [(text, *parse_assignment(text)) for text in args.set]
-
-    def configure(assignment: Assignment) -> RunnableConfig:
-        member = [(f"--values {key}={value}", key.split("."), value) for key, value in assignment]
-        return parse_config(with_overrides(table, overrides + member))
-
+    configure = member_configure(load_config_table(args.config), overrides)
     return plan_sweep([parse_values(text) for text in args.values], configure)
 
 

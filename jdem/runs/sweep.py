@@ -53,6 +53,7 @@ import itertools
 import json
 import math
 import time
+import tomllib
 import uuid
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -69,10 +70,10 @@ from jdem.analysis.locus import (
     fit_parabolic_locus,
     select_locus_points,
 )
-from jdem.config import to_mapping
+from jdem.config import to_mapping, with_overrides
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError
-from jdem.runs.checkpoint import Checkpoint, RunProgress, load_checkpoint, save_checkpoint
+from jdem.runs.checkpoint import Checkpoint, RunProgress, load_checkpoint, read_checkpoint_file, save_checkpoint
 from jdem.runs.csv_files import SweepLocusRow, SweepRow, write_rows_csv
 from jdem.runs.driver import (
     FaultLimits,
@@ -96,10 +97,10 @@ from jdem.runs.driver import (
     writes_advising,
 )
 from jdem.runs.file_safety import writer_lock
-from jdem.runs.restart import state_template
+from jdem.runs.restart import Restart, state_template
 from jdem.runs.run_averaging import default_window_fields
 from jdem.runs.run_file import append_snapshot, create_run_file, fsync_path, open_run, truncate_run, write_xdmf
-from jdem.scenarios import RunnableConfig, Scenario, build_scenario
+from jdem.scenarios import RunnableConfig, Scenario, build_scenario, parse_config
 from jdem.scenarios.run_config import RunSchedule, resolve_time_step
 from jdem.simulate.batch import (
     BatchChunkResult,
@@ -170,6 +171,19 @@ class SweepPlan:
         """What the sweep's checkpoint records and a resume must match: the axes and the full base config."""
         sweep = {"keys": [axis.key for axis in self.axes], "values": {axis.key: list(axis.values) for axis in self.axes}}
         return tomli_w.dumps({"sweep": sweep, "config": to_mapping(self.config)})
+
+
+def member_configure(
+    table: dict[str, Any], overrides: list[tuple[str, list[str], Any]]
+) -> Callable[[Assignment], RunnableConfig]:
+    """The `configure` of `plan_sweep` for the config `table` with the `--set` `overrides` (option text, key path,
+    value): a member's config is the table with the overrides and then the member's values set, validated."""
+
+    def configure(assignment: Assignment) -> RunnableConfig:
+        member = [(f"--values {key}={value}", key.split("."), value) for key, value in assignment]
+        return parse_config(with_overrides(table, overrides + member))
+
+    return configure
 
 
 def plan_sweep(axes: Sequence[SweepAxis], configure: Callable[[Assignment], RunnableConfig]) -> SweepPlan:
@@ -531,6 +545,51 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
         log(_describe(sweep))
         log(f"resuming from chunk {checkpoint.progress.chunks_done} (t = {time_s:.6g} s)")
         return _advance(sweep, system, checkpoint.state, checkpoint.progress, active, show_progress, log)
+
+
+def recorded_plan(folder: Path) -> SweepPlan:
+    """The plan of the sweep in `folder` as its checkpoint records it (`SweepPlan.toml`: the axes and the base
+    config, `--set` included). Raises `ConfigError` without a checkpoint, `CorruptFileError` for a corrupt one."""
+    paths = SweepPaths(folder)
+    if not paths.checkpoint.is_file():
+        allowed = "a folder of jdem sweep (with its sweep.checkpoint.h5)"
+        raise ConfigError("sweep", str(folder), allowed, f"invalid sweep folder {folder}: no {paths.checkpoint}; allowed {allowed}")
+    _, metadata = read_checkpoint_file(paths.checkpoint)
+    recorded = tomllib.loads(metadata["config_toml"])
+    axes = [SweepAxis(key, tuple(recorded["sweep"]["values"][key])) for key in recorded["sweep"]["keys"]]
+    return plan_sweep(axes, member_configure(recorded["config"], []))
+
+
+@dataclasses.dataclass(frozen=True)
+class MemberStart:
+    """A member's state at the sweep's checkpoint as a start in memory (`member_start`).
+
+    Attributes:
+        member: the member.
+        restart: its config, the sweep's system (contact-list sizes of the checkpoint), its law, the particles
+            and its state.
+        sweep_particle_steps: the particle-steps of all members up to the checkpoint (what the sweep cost).
+    """
+
+    member: Member
+    restart: Restart
+    sweep_particle_steps: int
+
+
+def member_start(folder: Path, plan: SweepPlan, member: Member) -> MemberStart:
+    """The state of `member` of the sweep `plan` in `folder` at its checkpoint (the end, for a completed sweep),
+    bit for bit, as a start for the forward map or a calibration."""
+    paths = SweepPaths(folder)
+    scenario = build_scenario(plan.config, show_progress=False)
+    template = batched_template(state_template(scenario), len(plan.members))
+    checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+    system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
+    restart = Restart(
+        config=member.config, system=system, law=member.config.contact.law(), particles=checkpoint.particles,
+        state=_member_of(checkpoint.state, member.index),
+    )
+    steps = int(np.sum(np.asarray(checkpoint.state.step)))
+    return MemberStart(member, restart, steps * scenario.particles.count)
 
 
 @dataclasses.dataclass(frozen=True)
