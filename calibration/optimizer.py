@@ -687,7 +687,9 @@ def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...]
     covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd, group_chi_squared, group_dof))
     gauss_newton_z = np.zeros(2)
     gauss_newton_z[free] = np.sqrt(np.abs(np.diag(covariance)))
-    spread_z = z_hat.std(axis=0, ddof=1) / math.sqrt(len(last)) if len(last) > 1 else np.zeros(2)
+    spread_z = np.zeros(2)  # a fixed parameter's ẑ differs between iterations by round-off only: no error
+    if len(last) > 1:
+        spread_z[free] = z_hat[:, free].std(axis=0, ddof=1) / math.sqrt(len(last))
     kc_over_k2, mu = (float(value) for value in from_unconstrained(jnp.asarray(mean)))
     jacobian = np.array([kc_over_k2, mu * (1.0 - mu)])  # d(kc/k2, μ)/dz
     parameters = {

@@ -213,12 +213,20 @@ def test_a_step_inside_its_errors_is_quiet_once_the_regression_has_more_response
 
 def test_a_fixed_parameter_has_no_error_and_no_correlation() -> None:
     settings = CalibrationSettings(free_parameters=("kc",), patience=2)
-    history = tuple(_record(i + 1, kc, 0.01, np.array([[50.0]])) for i, kc in enumerate((0.1, 0.12)))
+    mu_with_round_off = (0.01, 0.01 * (1.0 + 1e-15))  # a fixed parameter's estimates as a calibration records them
+    history = tuple(_record(i + 1, kc, mu, np.array([[50.0]])) for i, (kc, mu) in enumerate(zip((0.1, 0.12), mu_with_round_off)))
     result = estimate(settings, history, has_sd=True)
-    assert result.parameters["mu"].standard_error == 0.0
+    assert result.parameters["mu"].standard_error == 0.0 == result.parameters["mu"].spread_error
     assert result.parameters["mu"].value == pytest.approx(0.01, rel=1e-9)
     assert result.parameters["kc"].gauss_newton_error == pytest.approx(result.parameters["kc"].value / math.sqrt(100.0), rel=1e-9)
     assert math.isnan(result.correlation)
+
+
+def test_a_strong_kc_mu_correlation_is_pointed_out_and_a_weak_or_undefined_one_is_not() -> None:
+    from jdem.cli.calibrate import correlation_note
+
+    assert "strongly correlated (-0.93)" in correlation_note(-0.93) and "--params kc" in correlation_note(0.95)
+    assert correlation_note(-0.5) == "" == correlation_note(math.nan)
 
 
 @pytest.mark.parametrize(

@@ -47,6 +47,7 @@ from jdem.config import with_overrides
 from jdem.errors import ConfigError
 from jdem.scenarios import load_config_table, parse_config
 
+STRONG_CORRELATION = 0.9  # |kc-mu correlation| from which the output says that the pair is hardly separable
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -188,4 +189,18 @@ def handle(args: argparse.Namespace) -> int:
         print(f"{label} = {estimate.value:.4g} ± {estimate.standard_error:.2g} ({fitted})")
     status = "converged" if result.converged else "not converged (the iteration limit ended it)"
     print(f"correlation kc-mu {result.correlation:.3g}; {status}; results in {args.out / 'result.json'}")
+    note = correlation_note(result.correlation)
+    if note:
+        print(note)
     return 0
+
+
+def correlation_note(correlation: float) -> str:
+    """What the output says about a kc–μ `correlation` of |ρ| ≥ `STRONG_CORRELATION` ("" otherwise, and for NaN: one
+    parameter fitted)."""
+    if not abs(correlation) >= STRONG_CORRELATION:
+        return ""
+    return (
+        f"note: kc/k2 and mu are strongly correlated ({correlation:.2f}): the locus fixes a combination of them more "
+        "than either (docs/calibration.md, \"Identifiability\"); to fit one, fix the other (e.g. --params kc --start mu=0.3)"
+    )
