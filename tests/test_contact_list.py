@@ -333,28 +333,26 @@ def test_native_search_gives_the_jax_search_list_in_both_precisions_and_under_vm
         (PeriodicBox((0.0, 0.0, 0.0), (10.5e-3, 12e-3, 11e-3), (True, True, False)),
          np.random.default_rng(34).uniform(0.0, 10.5e-3, (150, 3)), np.random.default_rng(35).uniform(0.0, 10.5e-3, (150, 3))),
     ]
+    args = (jnp.asarray(radius, dtype), jnp.asarray(fixed))
     for space, first, second in cases:
+        positions = jnp.stack([jnp.asarray(first, dtype), jnp.asarray(second, dtype)])
+        full_spec = ContactListSpec(SKIN_M, float(radius.max()), 4000, cell_capacity=64)
+        # the reference batch only: a vmapped JAX program is, member by member, the program of one member
+        full = [np.asarray(a) for a in jax.jit(jax.vmap(lambda x: reference_candidates(space, full_spec, x, *args)))(positions)]
+        assert np.all(full[2] > 100)
         for capacity in (4000, 60):
-            spec = ContactListSpec(SKIN_M, float(radius.max()), capacity, cell_capacity=64)
-            args = (jnp.asarray(radius, dtype), jnp.asarray(fixed))
+            spec = dataclasses.replace(full_spec, pair_capacity=capacity)
             native = jax.jit(lambda x: find_candidates(space, spec, x, *args, "native"))
-            reference = jax.jit(lambda x: reference_candidates(space, spec, x, *args))
-            positions = jnp.stack([jnp.asarray(first, dtype), jnp.asarray(second, dtype)])
-            for got, want in [(native(positions[0]), reference(positions[0])),
-                              (jax.vmap(native)(positions), jax.vmap(reference)(positions))]:
+            for got, member in [(native(positions[0]), 0), (jax.vmap(native)(positions), slice(None))]:
                 got_pairs, got_keys, got_needed, got_per_cell = (np.asarray(a) for a in got)
-                want_pairs, want_keys, want_needed, want_per_cell = (np.asarray(a) for a in want)
-                np.testing.assert_array_equal(got_needed, want_needed)
+                want_pairs, want_keys, want_needed, want_per_cell = (a[member] for a in full)
+                np.testing.assert_array_equal(got_needed, want_needed)  # the need does not depend on the capacity
                 np.testing.assert_array_equal(got_per_cell, want_per_cell)
                 if capacity == 4000:
-                    assert np.all(want_needed > 100)
                     np.testing.assert_array_equal(got_pairs, want_pairs)
                     np.testing.assert_array_equal(got_keys, want_keys)
                 else:  # overflowed: the native search keeps the first `capacity` keys of the full list
-                    full = reference_candidates(
-                        space, dataclasses.replace(spec, pair_capacity=4000), positions[0], *args
-                    )[1]
-                    np.testing.assert_array_equal(np.asarray(got_keys).reshape(-1, capacity)[0], np.asarray(full)[:capacity])
+                    np.testing.assert_array_equal(got_keys.reshape(-1, capacity), np.reshape(want_keys, (-1, 4000))[:, :capacity])
 
 
 @pytest.mark.parametrize("grid", [
