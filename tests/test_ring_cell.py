@@ -12,7 +12,8 @@ import jdem  # noqa: F401
 from jdem.cli import main
 from jdem.config import from_mapping
 from jdem.simulate.engine import initialize, run_chunk
-from jdem.errors import ConfigError
+from jdem.errors import ConfigError, FileWriteError
+from jdem.scenarios import ring_cell
 from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, wall_particles
 from jdem.scenarios.ring_cell import (
     RingRunConfig, _particles, _system, expected_filling_height_m, fill, filling_key, make_cell, particles_for_height,
@@ -239,3 +240,23 @@ def test_no_progress_hides_the_filling_bar_too(tmp_path, capfd) -> None:
     captured = capfd.readouterr()
     assert (tmp_path / "fill.npz").is_file() and "filled in" in captured.err
     assert "filling:" not in captured.err and "it/s" not in captured.err and "chunk/s" not in captured.err
+
+
+def test_a_failed_write_of_the_filling_cache_stops_with_the_file_named_and_leaves_no_file(tmp_path, monkeypatch) -> None:
+    """The settled packing is written to a temporary, fsynced and renamed; a failure (here a full disk at the
+    fsync) is a `FileWriteError` naming the file and the OS error, and leaves neither the file nor the temporary."""
+    table = {key: dict(value) for key, value in TINY.items()} | {"filling": {"file": str(tmp_path / "cache" / "fill.npz")}}
+    config = from_mapping(RingRunConfig, table)
+    cell = make_cell(config)
+    monkeypatch.setattr(ring_cell, "fill", lambda config, cell, show_progress: (cell.lattice_position_m, 0.0))
+    written = ring_cell._fill_and_cache(config, cell, show_progress=False)
+    np.testing.assert_array_equal(np.load(tmp_path / "cache" / "fill.npz")["position_m"], written)
+    (tmp_path / "cache" / "fill.npz").unlink()
+
+    def full_disk(descriptor: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ring_cell.os, "fsync", full_disk)
+    with pytest.raises(FileWriteError, match=r"filling cache .*fill\.npz failed: No space left on device \(errno 28\)"):
+        ring_cell._fill_and_cache(config, cell, show_progress=False)
+    assert list((tmp_path / "cache").iterdir()) == []

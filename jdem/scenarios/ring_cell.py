@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from jdem.config import ContactConfig, ParticlesConfig, param, to_mapping
 from jdem.simulate.engine import System, initialize, run_chunk
-from jdem.errors import ConfigError
+from jdem.errors import ConfigError, FileWriteError
 from jdem.simulate.particles import Particles, make_particles, sample_radii_m
 from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, surface_height_m, wall_particles
 from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
@@ -303,7 +303,8 @@ def settled_positions(config: RingRunConfig, cell: Cell, show_progress: bool = T
 
 
 def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> np.ndarray:
-    """`fill`, report the packing and cache it atomically."""
+    """`fill`, report the packing and cache it atomically (written to a temporary, fsynced, renamed); raises
+    `FileWriteError` if the write fails, leaving no file behind."""
     path = filling_path(config)
     position, settling_time_s = fill(config, cell, show_progress)
     report = filling_report(config, position, cell)
@@ -314,10 +315,18 @@ def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> n
         f"{report['free_particles']} free + {report['fixed_particles']} fixed particles",
         file=sys.stderr,
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")  # one per process: two fills of one cell do not share it
-    np.savez(temporary, position_m=position)
-    os.replace(temporary, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(temporary, "wb") as stream:
+            np.savez(stream, position_m=position)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except OSError as error:  # a full disk, no permission: stop, leave no partial file (the fill is redone next time)
+        temporary.unlink(missing_ok=True)
+        problem = f"{error.strerror} (errno {error.errno})" if error.strerror else str(error)
+        raise FileWriteError(path, "the filling cache", problem, "free space or fix the folder, then run again") from error
     return position
 
 
