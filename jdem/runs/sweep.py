@@ -577,12 +577,20 @@ class MemberStart:
 
 
 def member_start(folder: Path, plan: SweepPlan, member: Member) -> MemberStart:
-    """The state of `member` of the sweep `plan` in `folder` at its checkpoint (the end, for a completed sweep),
-    bit for bit, as a start for the forward map or a calibration."""
+    """The state of `member` of the sweep `plan` in `folder` at the sweep's end, bit for bit, as a start for the
+    forward map or a calibration. Raises `ConfigError` if the member has not reached the end (an interrupted sweep:
+    `jdem sweep --resume` finishes it)."""
     paths = SweepPaths(folder)
     scenario = build_scenario(plan.config, show_progress=False)
     template = batched_template(state_template(scenario), len(plan.members))
     checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+    step, end = int(np.asarray(checkpoint.state.step)[member.index]), scenario.schedule.total_steps
+    if step != end:
+        message = (
+            f"invalid sweep {folder}: {member.label} is at step {step} of {end}; allowed a completed sweep "
+            "(finish it with jdem sweep --resume)"
+        )
+        raise ConfigError("sweep", str(folder), "a completed sweep", message)
     system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
     restart = Restart(
         config=member.config, system=system, law=member.config.contact.law(), particles=checkpoint.particles,
