@@ -138,13 +138,13 @@ def sweep_start(
     if config.scenario != "ring_cell":
         raise ConfigError("--start-sweep scenario", config.scenario, '"ring_cell" (a calibration needs a locus)')
     differences = [
-        line for line in toml_differences(canonical_config_toml(config), canonical_config_toml(cell))
+        line for line in toml_differences(canonical_config_toml(config), canonical_config_toml(cell), stored_as="the sweep")
         if not line.startswith(("contact.", "run."))
     ]
     if differences:
         allowed = "a sweep of the --config cell (the same outside [contact] and [run])"
         message = f"invalid --start-sweep {folder}: its cell is not the --config cell:\n  " + "\n  ".join(differences)
-        raise ConfigError("--start-sweep", str(folder), allowed, message.replace(" in the run,", " in the sweep,"))
+        raise ConfigError("--start-sweep", str(folder), allowed, message)
     window_start_s = 0.5 * config.run.duration_s if from_s is None else from_s
     min_rate = scaled_min_strain_rate_per_s(config.ring.rotation_frequency_per_s, config.ring.split_radius_m)
     paths = SweepPaths(folder)

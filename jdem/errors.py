@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import errno as errno_codes
+import os
+import re
 from typing import Any
+
+_ERRNO_IN_MESSAGE = re.compile(r"errno = (\d+)")  # how HDF5's messages state the OS error
 
 
 class ConfigError(ValueError):
@@ -36,3 +41,14 @@ class FileWriteError(SimulationError):
         self.advice = advice
         text = f"writing {what} {path} failed: {problem}"
         super().__init__(f"{text}; {advice}" if advice else text)
+
+
+def describe(error: BaseException) -> str:
+    """An OS error on one line: "No space left on device (errno 28, ENOSPC)", without HDF5's multi-line details."""
+    code = getattr(error, "errno", None)
+    if not isinstance(code, int):
+        found = _ERRNO_IN_MESSAGE.search(str(error))
+        code = int(found.group(1)) if found else None
+    if isinstance(code, int) and code in errno_codes.errorcode:
+        return f"{os.strerror(code)} (errno {code}, {errno_codes.errorcode[code]})"
+    return " ".join(str(error).split()) or type(error).__name__

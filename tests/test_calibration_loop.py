@@ -449,7 +449,7 @@ def test_a_start_sweep_gives_its_member_nearest_the_target_at_that_members_param
     other = tmp_path / "other.toml"  # a sweep of another cell is refused, naming the difference
     other.write_text(cell["config"].read_text().replace("sector_angle_deg = 60.0", "sector_angle_deg = 50.0"))
     assert main([*arguments, "--start-sweep", str(sweep), "--config", str(other), "--out", str(tmp_path / "a")]) == 2
-    assert "ring.sector_angle_deg" in capsys.readouterr().err
+    assert "ring.sector_angle_deg: 60.0 in the sweep, 50.0 in the config" in capsys.readouterr().err
     assert main([*arguments, "--start-sweep", str(sweep), "--start-checkpoint", str(cell["checkpoint"]), "--out", str(tmp_path / "b")]) == 2
     assert "--start-checkpoint" in capsys.readouterr().err
     assert main([*arguments, "--start-sweep", str(tmp_path), "--out", str(tmp_path / "c")]) == 2

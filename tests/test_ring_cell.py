@@ -257,6 +257,6 @@ def test_a_failed_write_of_the_filling_cache_stops_with_the_file_named_and_leave
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(ring_cell.os, "fsync", full_disk)
-    with pytest.raises(FileWriteError, match=r"filling cache .*fill\.npz failed: No space left on device \(errno 28\)"):
+    with pytest.raises(FileWriteError, match=r"filling cache .*fill\.npz failed: No space left on device \(errno 28, ENOSPC\)"):
         ring_cell._fill_and_cache(config, cell, show_progress=False)
     assert list((tmp_path / "cache").iterdir()) == []

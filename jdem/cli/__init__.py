@@ -17,7 +17,7 @@ import os
 import sys
 from typing import Sequence
 
-from jdem.errors import ConfigError, FileWriteError, SimulationError
+from jdem.errors import ConfigError, FileWriteError, SimulationError, describe
 
 EXIT_CONFIG_ERROR = 2
 EXIT_SIMULATION_ERROR = 3
@@ -61,8 +61,6 @@ def _handled(args: argparse.Namespace) -> int:
         print(f"jdem {args.command}: simulation stopped: {error}", file=sys.stderr)
         return EXIT_SIMULATION_ERROR
     except OSError as error:  # a write outside the checked ones (a CSV or PNG file)
-        from jdem.runs.file_safety import describe
-
         where = f"{error.filename}: " if error.filename else ""
         print(f"jdem {args.command}: error: {where}{describe(error)}", file=sys.stderr)
         return EXIT_SIMULATION_ERROR

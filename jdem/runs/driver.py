@@ -84,8 +84,8 @@ from jdem.simulate.engine import (
     pair_forces,
     run_chunk,
 )
-from jdem.errors import ConfigError, FileWriteError, SimulationError
-from jdem.runs.file_safety import checked_writes, describe, temporary_for, writer_lock
+from jdem.errors import ConfigError, FileWriteError, SimulationError, describe
+from jdem.runs.file_safety import checked_writes, temporary_for, writer_lock
 from jdem.runs.run_file import (
     LIBVER,
     Contacts,
@@ -187,9 +187,11 @@ def config_differences(stored_toml: str, config: RunnableConfig, ignored: frozen
     return toml_differences(stored_toml, canonical_config_toml(config), ignored)
 
 
-def toml_differences(stored_toml: str, given_toml: str, ignored: frozenset[str] = frozenset()) -> list[str]:
+def toml_differences(
+    stored_toml: str, given_toml: str, ignored: frozenset[str] = frozenset(), stored_as: str = "the run"
+) -> list[str]:
     """One line per key (dotted), other than those `ignored`, whose value differs between two TOML documents:
-    the stored one (the run's) and the given one (the config's)."""
+    the stored one (`stored_as`, the run's by default) and the given one (the config's)."""
     stored = _flatten(tomllib.loads(stored_toml))
     given = _flatten(tomllib.loads(given_toml))
 
@@ -197,7 +199,7 @@ def toml_differences(stored_toml: str, given_toml: str, ignored: frozenset[str] 
         return "(not set)" if value is _ABSENT else repr(value)
 
     return [
-        f"{key}: {shown(stored.get(key, _ABSENT))} in the run, {shown(given.get(key, _ABSENT))} in the config"
+        f"{key}: {shown(stored.get(key, _ABSENT))} in {stored_as}, {shown(given.get(key, _ABSENT))} in the config"
         for key in sorted((stored.keys() | given.keys()) - ignored)
         if stored.get(key, _ABSENT) != given.get(key, _ABSENT)
     ]

@@ -31,16 +31,14 @@ import datetime
 import errno as errno_codes
 import fcntl
 import os
-import re
 import socket
 import sys
 from pathlib import Path
 from typing import Iterator
 
-from jdem.errors import ConfigError, FileWriteError, SimulationError
+from jdem.errors import ConfigError, FileWriteError, SimulationError, describe
 
 LOCK_SUFFIX = ".lock"
-_ERRNO_IN_MESSAGE = re.compile(r"errno = (\d+)")
 
 
 def lock_path(path: Path) -> Path:
@@ -144,17 +142,6 @@ def _remove_empty(folders: list[Path]) -> None:
     for folder in folders:
         with contextlib.suppress(OSError):
             folder.rmdir()
-
-
-def describe(error: BaseException) -> str:
-    """An OS error on one line: "No space left on device (errno 28)", without HDF5's multi-line details."""
-    code = getattr(error, "errno", None)
-    if not isinstance(code, int):
-        found = _ERRNO_IN_MESSAGE.search(str(error))
-        code = int(found.group(1)) if found else None
-    if isinstance(code, int) and code in errno_codes.errorcode:
-        return f"{os.strerror(code)} (errno {code}, {errno_codes.errorcode[code]})"
-    return " ".join(str(error).split()) or type(error).__name__
 
 
 class _Failures:

@@ -506,6 +506,14 @@ def batched_template(template: Any, size: int) -> Any:
     return jax.tree_util.tree_map(lambda leaf: jax.ShapeDtypeStruct((size, *leaf.shape), leaf.dtype), template)
 
 
+def _load_batch(plan: SweepPlan, paths: SweepPaths, show_progress: bool) -> tuple[Scenario, Checkpoint, System]:
+    """The scenario of `plan`, the sweep's checkpoint (every member's state) and the system with its contact-list sizes."""
+    scenario = build_scenario(plan.config, show_progress)
+    template = batched_template(state_template(scenario), len(plan.members))
+    checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+    return scenario, checkpoint, dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
+
+
 def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: bool, log: Log) -> SweepOutcome:
     """Continue the sweep in `folder` from its checkpoint (same plan required) on `devices` devices.
 
@@ -516,9 +524,7 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
         message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the sweep without --resume)"
         raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
     with writer_lock(paths.checkpoint):
-        scenario = build_scenario(plan.config, show_progress)
-        template = batched_template(state_template(scenario), len(plan.members))
-        checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+        scenario, checkpoint, system = _load_batch(plan, paths, show_progress)
         differences = toml_differences(checkpoint.config_toml, plan.toml())
         if differences:
             raise ConfigError(
@@ -538,7 +544,6 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
                 write_xdmf(member_paths.run, member_paths.xdmf)
                 if active[member.index]:
                     member_paths.fault.unlink(missing_ok=True)  # it faulted after the checkpoint: it runs again
-        system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
         if checkpoint.progress.chunks_done == schedule.chunk_count or not active.any():
             log(f"the sweep in {folder} is already complete (t = {time_s:.6g} s)")
             return SweepOutcome(Outcome.ALREADY_COMPLETE, _write_summary(sweep, checkpoint.state))
@@ -580,10 +585,7 @@ def member_start(folder: Path, plan: SweepPlan, member: Member) -> MemberStart:
     """The state of `member` of the sweep `plan` in `folder` at the sweep's end, bit for bit, as a start for the
     forward map or a calibration. Raises `ConfigError` if the member has not reached the end (an interrupted sweep:
     `jdem sweep --resume` finishes it)."""
-    paths = SweepPaths(folder)
-    scenario = build_scenario(plan.config, show_progress=False)
-    template = batched_template(state_template(scenario), len(plan.members))
-    checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+    scenario, checkpoint, system = _load_batch(plan, SweepPaths(folder), show_progress=False)
     step, end = int(np.asarray(checkpoint.state.step)[member.index]), scenario.schedule.total_steps
     if step != end:
         message = (
@@ -591,7 +593,6 @@ def member_start(folder: Path, plan: SweepPlan, member: Member) -> MemberStart:
             "(finish it with jdem sweep --resume)"
         )
         raise ConfigError("sweep", str(folder), "a completed sweep", message)
-    system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
     restart = Restart(
         config=member.config, system=system, law=member.config.contact.law(), particles=checkpoint.particles,
         state=_member_of(checkpoint.state, member.index),

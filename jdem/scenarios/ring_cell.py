@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from jdem.config import ContactConfig, ParticlesConfig, param, to_mapping
 from jdem.simulate.engine import System, initialize, run_chunk
-from jdem.errors import ConfigError, FileWriteError
+from jdem.errors import ConfigError, FileWriteError, describe
 from jdem.simulate.particles import Particles, make_particles, sample_radii_m
 from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, surface_height_m, wall_particles
 from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
@@ -325,8 +325,7 @@ def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> n
         os.replace(temporary, path)
     except OSError as error:  # a full disk, no permission: stop, leave no partial file (the fill is redone next time)
         temporary.unlink(missing_ok=True)
-        problem = f"{error.strerror} (errno {error.errno})" if error.strerror else str(error)
-        raise FileWriteError(path, "the filling cache", problem, "free space or fix the folder, then run again") from error
+        raise FileWriteError(path, "the filling cache", describe(error), "free space or fix the folder, then run again") from error
     return position
 
 
