@@ -20,8 +20,18 @@ calibration cell's start-up went from 28.7 s to 5.7 s on a loaded machine, docs/
 the same executable, so results are bitwise those of a fresh compile. `JAX_ENABLE_COMPILATION_CACHE=false`
 turns it off; `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` and `JAX_COMPILATION_CACHE_MAX_SIZE`
 (bytes) override the two limits.
+
+And, where the C library is glibc, it fixes malloc's mmap and trim thresholds at 128 KiB
+(`mallopt(M_MMAP_THRESHOLD)`, `mallopt(M_TRIM_THRESHOLD)`) unless `MALLOC_MMAP_THRESHOLD_` or
+`MALLOC_TRIM_THRESHOLD_` set them: every larger block is mapped on its own and given back to the system
+when freed. glibc's default raises the threshold to the size of each large block freed (up to 32 MiB), so
+that XLA's per-call buffers, freed and allocated again in other sizes, pile up in the heap: on the settled
+bed of 98,000 particles the peak resident memory fell from 876 to 597 MiB with this, and the run was not
+slower (docs/performance.md, sixth pass). It holds for the blocks allocated after jdem's import, so
+import jdem before the first large arrays.
 """
 
+import ctypes
 import os
 import sys
 
@@ -45,5 +55,28 @@ for name, (text, value) in COMPILATION_CACHE_DEFAULTS.items():
         os.environ[name] = text
         if "jax" in sys.modules:
             sys.modules["jax"].config.update(name.lower(), value)
+
+MALLOC_THRESHOLD_BYTES = 128 * 1024
+MALLOC_THRESHOLD_VARIABLES = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's <malloc.h>
+
+
+def _c_library() -> str:
+    """The C library's name and version ("glibc 2.36"), or "" where the system does not say."""
+    try:
+        return os.confstr("CS_GNU_LIBC_VERSION") or ""
+    except (ValueError, OSError):
+        return ""
+
+
+def _fix_malloc_thresholds() -> None:
+    """glibc's mmap and trim thresholds at `MALLOC_THRESHOLD_BYTES`, unless the environment sets either."""
+    if _c_library().startswith("glibc") and not any(name in os.environ for name in MALLOC_THRESHOLD_VARIABLES):
+        libc = ctypes.CDLL(None)
+        for option in (M_MMAP_THRESHOLD, M_TRIM_THRESHOLD):
+            libc.mallopt(option, MALLOC_THRESHOLD_BYTES)
+
+
+_fix_malloc_thresholds()
 
 __version__ = "0.1.0"

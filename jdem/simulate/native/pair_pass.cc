@@ -418,37 +418,56 @@ T run_participant(const Operands<T>& o, int64_t member, int64_t participant, int
 }
 
 
-// Work items (member, participant); participant p > 0 accumulates into its own zeroed buffer.
+// The accumulators of participants 1 .. P-1, (members, P - 1, 2, N, 3), kept by the calling thread from one
+// call to the next (a buffer allocated, zeroed and freed at every step cost a step's page faults whenever the
+// allocator returned it to the system: docs/performance.md); it grows to the largest call's need and is
+// zeroed by the participants that use it.
+template <typename T>
+T* scratch_accumulators(size_t size) {
+  thread_local std::vector<T> buffer;
+  if (buffer.size() < size) buffer.resize(size);
+  return buffer.data();
+}
+
+constexpr int64_t kSumChunk = 16384;  // accumulator elements per work item of the final sum
+
+// Work items (member, participant); each zeroes the accumulator it adds into (participant 0 the results,
+// p > 0 its own scratch), then the accumulators are summed into the results in participant order, in
+// work items of kSumChunk elements.
 template <typename T>
 void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   const int64_t n3 = 3 * o.particles_per_member;
   const int64_t blocks = (o.slots_per_member + kBlockSlots - 1) / kBlockSlots;
   const int64_t participants = std::max<int64_t>(1, std::min(kParticipants, blocks));
-  std::fill(o.force, o.force + o.members * n3, T(0));
-  std::fill(o.torque, o.torque + o.members * n3, T(0));
-  // accumulators of participants 1 .. P-1 of every member: (members, P - 1, 2, N, 3)
-  std::vector<T> partial(static_cast<size_t>(o.members * (participants - 1) * 2 * n3), T(0));
-  auto accumulators = [&o, &partial, participants, n3](int64_t member, int64_t participant) {
+  T* partial = scratch_accumulators<T>(static_cast<size_t>(o.members * (participants - 1) * 2 * n3));
+  auto accumulators = [&o, partial, participants, n3](int64_t member, int64_t participant) {
     if (participant == 0) return std::make_pair(o.force + member * n3, o.torque + member * n3);
-    T* base = partial.data() + ((member * (participants - 1) + participant - 1) * 2) * n3;
+    T* base = partial + ((member * (participants - 1) + participant - 1) * 2) * n3;
     return std::make_pair(base, base + n3);
   };
   std::vector<T> largest(static_cast<size_t>(o.members * participants), T(-1));
-  run_items(pool, o.members * participants, [&o, participants, &accumulators, &largest](int64_t item) {
+  run_items(pool, o.members * participants, [participants, n3, &o, &accumulators, &largest](int64_t item) {
     const int64_t member = item / participants, participant = item % participants;
     auto [force, torque] = accumulators(member, participant);
+    std::fill(force, force + n3, T(0));
+    std::fill(torque, torque + n3, T(0));
     largest[item] = run_participant(o, member, participant, participants, force, torque);
   });
   for (int64_t member = 0; member < o.members; ++member) {
     const T* member_largest = largest.data() + member * participants;
     o.largest_overlap[member] = *std::max_element(member_largest, member_largest + participants);
+  }
+  if (participants == 1) return;
+  const int64_t chunks = (n3 + kSumChunk - 1) / kSumChunk;
+  run_items(pool, o.members * chunks, [participants, n3, chunks, &o, &accumulators](int64_t item) {
+    const int64_t member = item / chunks, begin = (item % chunks) * kSumChunk, end = std::min(n3, begin + kSumChunk);
+    T* total_force = o.force + member * n3;
+    T* total_torque = o.torque + member * n3;
     for (int64_t participant = 1; participant < participants; ++participant) {
       auto [force, torque] = accumulators(member, participant);
-      T* total_force = o.force + member * n3;
-      T* total_torque = o.torque + member * n3;
-      for (int64_t k = 0; k < n3; ++k) total_force[k] += force[k], total_torque[k] += torque[k];
+      for (int64_t k = begin; k < end; ++k) total_force[k] += force[k], total_torque[k] += torque[k];
     }
-  }
+  });
 }
 
 template <typename T>
