@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 import jdem  # noqa: F401  (float64)
-from jdem.analysis.locus import scaled_min_strain_rate_per_s, select_locus_points
+from jdem.analysis.locus import select_locus_points
 from jdem.runs.run_averaging import default_window_fields
 from jdem.runs.run_file import open_run
-from jdem.runs.sweep import SweepPaths, recorded_plan
+
+from sweep_halves import sweep_halves
 
 
 def grouped_volume_fraction(run_path: Path, start_s: float, end_s: float, min_rate_per_s: float,
@@ -64,20 +65,15 @@ def main() -> None:
     parser.add_argument("--block", type=float, default=0.2, help="block length of the bed's height series (s)")
     args = parser.parse_args()
 
-    plan = recorded_plan(args.sweep)
-    ring = plan.config.ring
-    min_rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, ring.split_radius_m)
-    end_s = plan.config.run.duration_s
-    middle_s = 0.5 * (args.start_s + end_s)
+    sweep = sweep_halves(args.sweep, args.start_s)
+    paths, min_rate, middle_s, end_s = sweep.paths, sweep.min_rate_per_s, sweep.middle_s, sweep.end_s
     edges = np.asarray(args.pressure_edges)
-    paths = SweepPaths(args.sweep)
-    members = [member for member in plan.members if not paths.member(member).fault.exists()]
     groups = " | ".join(f"{low:g}-{high:g} Pa" for low, high in zip(edges[:-1], edges[1:]))
     print(f"nu on the locus (bins at >= {min_rate:.3g} 1/s), {args.start_s:g}-{middle_s:g} s / {middle_s:g}-{end_s:g} s; "
           f"then the bed's mean height (mm) per {args.block:g} s")
     print(f"| kc/k2, mu | {groups} | mean height z (mm) |")
     print("|---|" + "---:|" * (len(edges) - 1) + "---|")
-    for member in members:
+    for member in sweep.members:
         run_path = paths.member(member).run
         halves = [grouped_volume_fraction(run_path, start, end, min_rate, edges)
                   for start, end in ((args.start_s, middle_s), (middle_s, end_s))]

@@ -21,13 +21,13 @@ from pathlib import Path
 import numpy as np
 
 import jdem  # noqa: F401  (float64)
-from jdem.analysis.locus import locus_bins, scaled_min_strain_rate_per_s, select_locus_points
+from jdem.analysis.locus import locus_bins, select_locus_points
 from jdem.runs.run_averaging import default_window_fields
 from jdem.runs.run_file import open_run
-from jdem.runs.sweep import SweepPaths, recorded_plan
 
 from calibration.objective import locus_misfit, with_relative_uncertainty
 from calibration.targets import Target, binned
+from sweep_halves import sweep_halves
 
 
 def main() -> None:
@@ -37,13 +37,8 @@ def main() -> None:
     parser.add_argument("--target-bins", type=int, default=8, help="pressure groups of the target locus (default 8)")
     args = parser.parse_args()
 
-    plan = recorded_plan(args.sweep)
-    ring = plan.config.ring
-    min_rate = scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, ring.split_radius_m)
-    end_s = plan.config.run.duration_s
-    middle_s = 0.5 * (args.start_s + end_s)
-    paths = SweepPaths(args.sweep)
-    members = [member for member in plan.members if not paths.member(member).fault.exists()]
+    sweep = sweep_halves(args.sweep, args.start_s)
+    paths, members, min_rate, middle_s, end_s = sweep.paths, sweep.members, sweep.min_rate_per_s, sweep.middle_s, sweep.end_s
     first, targets = [], []
     for member in members:
         with open_run(paths.member(member).run) as run:
