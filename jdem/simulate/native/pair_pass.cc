@@ -39,6 +39,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <mutex>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -418,15 +419,50 @@ T run_participant(const Operands<T>& o, int64_t member, int64_t participant, int
 }
 
 
-// The accumulators of participants 1 .. P-1, (members, P - 1, 2, N, 3), kept by the calling thread from one
-// call to the next (a buffer allocated, zeroed and freed at every step cost a step's page faults whenever the
-// allocator returned it to the system: docs/performance.md); it grows to the largest call's need and is
-// zeroed by the participants that use it.
+// The accumulators of participants 1 .. P-1, (members, P - 1, 2, N, 3), kept from one call to the next (a
+// buffer allocated, zeroed and freed at every step cost a step's page faults whenever the allocator returned it
+// to the system: docs/performance.md). A call takes a buffer from the pool (or a new one) and gives it back at
+// its end, so there are as many buffers as calls ever ran at once (one per device running a step), each grown
+// to the largest need it met; the participants that use a buffer zero it.
 template <typename T>
-T* scratch_accumulators(size_t size) {
-  thread_local std::vector<T> buffer;
-  if (buffer.size() < size) buffer.resize(size);
-  return buffer.data();
+class ScratchPool {
+ public:
+  class Lease {
+   public:
+    Lease(ScratchPool& pool, size_t size) : pool_(pool), buffer_(pool.take()) {
+      if (buffer_.size() < size) buffer_.resize(size);
+    }
+    ~Lease() { pool_.give(std::move(buffer_)); }
+    Lease(const Lease&) = delete;
+    Lease& operator=(const Lease&) = delete;
+    T* data() { return buffer_.data(); }
+
+   private:
+    ScratchPool& pool_;
+    std::vector<T> buffer_;
+  };
+
+ private:
+  std::vector<T> take() {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (free_.empty()) return {};
+    std::vector<T> buffer = std::move(free_.back());
+    free_.pop_back();
+    return buffer;
+  }
+  void give(std::vector<T> buffer) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    free_.push_back(std::move(buffer));
+  }
+
+  std::mutex mutex_;
+  std::vector<std::vector<T>> free_;
+};
+
+template <typename T>
+ScratchPool<T>& accumulator_pool() {
+  static ScratchPool<T> pool;
+  return pool;
 }
 
 constexpr int64_t kSumChunk = 16384;  // accumulator elements per work item of the final sum
@@ -439,7 +475,8 @@ void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   const int64_t n3 = 3 * o.particles_per_member;
   const int64_t blocks = (o.slots_per_member + kBlockSlots - 1) / kBlockSlots;
   const int64_t participants = std::max<int64_t>(1, std::min(kParticipants, blocks));
-  T* partial = scratch_accumulators<T>(static_cast<size_t>(o.members * (participants - 1) * 2 * n3));
+  typename ScratchPool<T>::Lease lease(accumulator_pool<T>(), static_cast<size_t>(o.members * (participants - 1) * 2 * n3));
+  T* partial = lease.data();
   auto accumulators = [&o, partial, participants, n3](int64_t member, int64_t participant) {
     if (participant == 0) return std::make_pair(o.force + member * n3, o.torque + member * n3);
     T* base = partial + ((member * (participants - 1) + participant - 1) * 2) * n3;
