@@ -66,17 +66,18 @@ def main() -> None:
     args = parser.parse_args()
 
     sweep = sweep_halves(args.sweep, args.start_s)
-    paths, min_rate, middle_s, end_s = sweep.paths, sweep.min_rate_per_s, sweep.middle_s, sweep.end_s
+    paths, min_rate = sweep.paths, sweep.min_rate_per_s
+    start_s, middle_s, end_s = sweep.start_s, sweep.middle_s, sweep.end_s
     edges = np.asarray(args.pressure_edges)
     groups = " | ".join(f"{low:g}-{high:g} Pa" for low, high in zip(edges[:-1], edges[1:]))
-    print(f"nu on the locus (bins at >= {min_rate:.3g} 1/s), {args.start_s:g}-{middle_s:g} s / {middle_s:g}-{end_s:g} s; "
+    print(f"nu on the locus (bins at >= {min_rate:.3g} 1/s), {start_s:g}-{middle_s:g} s / {middle_s:g}-{end_s:g} s; "
           f"then the bed's mean height (mm) per {args.block:g} s")
     print(f"| kc/k2, mu | {groups} | mean height z (mm) |")
     print("|---|" + "---:|" * (len(edges) - 1) + "---|")
     for member in sweep.members:
         run_path = paths.member(member).run
         halves = [grouped_volume_fraction(run_path, start, end, min_rate, edges)
-                  for start, end in ((args.start_s, middle_s), (middle_s, end_s))]
+                  for start, end in ((start_s, middle_s), (middle_s, end_s))]
         fractions = " | ".join(f"{first:.3f} / {second:.3f}" for first, second in zip(*halves))
         heights = " ".join(f"{height:.3f}" for height in mean_height_blocks_mm(run_path, args.block))
         contact = member.config.contact

@@ -7,15 +7,14 @@ import dataclasses
 from pathlib import Path
 
 from jdem.analysis.locus import scaled_min_strain_rate_per_s
-from jdem.runs.sweep import Member, SweepPaths, SweepPlan, recorded_plan
+from jdem.runs.sweep import Member, SweepPaths, recorded_plan
 
 
 @dataclasses.dataclass(frozen=True)
 class SweepHalves:
-    """The sweep's plan and paths, its members that did not fault, γ̇_c of its cell (1/s) and the halves'
-    bounds (s): start_s–middle_s and middle_s–end_s, end_s the run's duration."""
+    """The sweep's paths, its members that did not fault, γ̇_c of its cell (1/s) and the halves' bounds (s):
+    start_s–middle_s and middle_s–end_s, end_s the run's duration."""
 
-    plan: SweepPlan
     paths: SweepPaths
     members: tuple[Member, ...]
     min_rate_per_s: float
@@ -30,7 +29,6 @@ def sweep_halves(folder: Path, start_s: float) -> SweepHalves:
     paths = SweepPaths(folder)
     end_s = plan.config.run.duration_s
     return SweepHalves(
-        plan=plan,
         paths=paths,
         members=tuple(member for member in plan.members if not paths.member(member).fault.exists()),
         min_rate_per_s=scaled_min_strain_rate_per_s(ring.rotation_frequency_per_s, ring.split_radius_m),

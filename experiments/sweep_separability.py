@@ -38,16 +38,17 @@ def main() -> None:
     args = parser.parse_args()
 
     sweep = sweep_halves(args.sweep, args.start_s)
-    paths, members, min_rate, middle_s, end_s = sweep.paths, sweep.members, sweep.min_rate_per_s, sweep.middle_s, sweep.end_s
+    paths, members, min_rate = sweep.paths, sweep.members, sweep.min_rate_per_s
+    start_s, middle_s, end_s = sweep.start_s, sweep.middle_s, sweep.end_s
     first, targets = [], []
     for member in members:
         with open_run(paths.member(member).run) as run:
-            first.append(locus_bins(default_window_fields(run, args.start_s, middle_s), min_rate))
+            first.append(locus_bins(default_window_fields(run, start_s, middle_s), min_rate))
             points = select_locus_points(default_window_fields(run, middle_s, end_s), min_rate)
         compressive = points.pressure_Pa > 0.0
         target = Target(points.pressure_Pa[compressive], np.abs(points.shear_stress_Pa[compressive]))
         targets.append(with_relative_uncertainty(binned(target, args.target_bins)))
-    print(f"misfit of member i's locus over {args.start_s:g}-{middle_s:g} s (rows) to member j's over "
+    print(f"misfit of member i's locus over {start_s:g}-{middle_s:g} s (rows) to member j's over "
           f"{middle_s:g}-{end_s:g} s (columns); bins at >= {min_rate:.3g} 1/s")
     labels = [f"({member.config.contact.adhesive_over_elastic:g}, {member.config.contact.friction_coefficient:g})" for member in members]
     print("| kc/k2, mu | " + " | ".join(labels) + " |")
