@@ -32,7 +32,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from jdem.simulate.pair_pass import CONTACT_IMPLEMENTATIONS
+from jdem.simulate.native_library import CONTACT_IMPLEMENTATIONS
 
 from benchmarks.peers import WORK
 from benchmarks.same_work import TOLERANCE, flagged

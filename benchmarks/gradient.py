@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     del restart
     print(
         f"start state {args.checkpoint}: t = {cell['time_s']:.4g} s, N = {cell['particles']} ({free} free), "
-        f"dt = {cell['time_step_s']:.3g} s; grid {grid.radial_bins} x {grid.height_bins} bins of "
+        f"dt = {cell['time_step_s']:.3g} s; grid {description['radial_bins']} x {description['height_bins']} bins of "
         f"{description['bin_size_m'] * 1e3:.3g} mm; p0 = kc {cell['p0']['kc']:.4g} N/m, mu {cell['p0']['mu']:.4g}; "
         f"frames every {args.steps_per_frame} steps; load {cell['load_average_start']}", flush=True,
     )

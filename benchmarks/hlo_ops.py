@@ -19,7 +19,6 @@ import argparse
 import collections
 import re
 import tomllib
-from pathlib import Path
 
 import jdem  # noqa: F401  (enables float64)
 import jax

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw, linear_law, luding_law
-from jdem.simulate.pair_pass import CONTACT_IMPLEMENTATIONS, ContactImplementation
+from jdem.simulate.native_library import CONTACT_IMPLEMENTATIONS, ContactImplementation
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import System, compiled_chunk, initialize, run_chunk, wall_forces
 from jdem.scenarios.packing import loose_lattice

@@ -15,7 +15,7 @@
   average of its windows and their Eq. 5 fit), the parameters' paths with the result's ± 1 standard error,
   and the loss.
 
-All three are written to a temporary and renamed (`jdem.runs.run_file.replace_atomically`).
+All three are written to a temporary and renamed (`jdem.atomic_files.write_bytes_atomically`).
 """
 
 from __future__ import annotations
@@ -32,8 +32,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from jdem.analysis.locus import parabolic_locus_Pa
-from jdem.runs.file_safety import checked_writes, temporary_for
-from jdem.runs.run_file import replace_atomically, write_image
+from jdem.atomic_files import write_bytes_atomically
 
 from calibration.optimizer import CalibrationEstimate, IterationRecord, Progress
 from calibration.settings import PARAMETER_KEYS, PARAMETERS, CalibrationSettings
@@ -43,13 +42,6 @@ RESULT_FILE = "result.json"
 HISTORY_FILE = "history.csv"
 PLOT_FILE = "calibration.png"
 CHECKPOINT_FILE = "calibration.checkpoint.h5"
-
-
-def write_atomically(path: Path, data: bytes, what: str) -> None:
-    """`data` to `path` through a temporary and a rename (`FileWriteError` on a failed write)."""
-    with temporary_for(path) as temporary, checked_writes(path, what):
-        write_image(temporary, memoryview(data))
-        replace_atomically(temporary, path)
 
 
 def history_csv(history: tuple[IterationRecord, ...]) -> bytes:
@@ -135,7 +127,7 @@ def result_document(
 
 def write_result(path: Path, document: dict[str, Any]) -> None:
     """result.json, indented."""
-    write_atomically(path, (json.dumps(document, indent=2, default=_json) + "\n").encode(), "the calibration result")
+    write_bytes_atomically(path, (json.dumps(document, indent=2, default=_json) + "\n").encode(), "the calibration result")
 
 
 def _json(value: Any) -> Any:

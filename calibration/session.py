@@ -29,6 +29,7 @@ from typing import Any, Callable
 import numpy as np
 from tqdm import tqdm
 
+from jdem.atomic_files import write_bytes_atomically
 from jdem.errors import ConfigError
 from jdem.forward import ring_window_spec
 from jdem.runs.driver import canonical_config_toml
@@ -58,7 +59,6 @@ from calibration.report import (
     cost,
     history_csv,
     result_document,
-    write_atomically,
     write_result,
 )
 from calibration.settings import CalibrationSettings
@@ -242,7 +242,7 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         while not finished(settings, progress):
             progress = iterate(problem, windows, progress, optimizer)
             save_calibration(checkpoint_file, identity, progress, compile_before + windows.compile_s)
-            write_atomically(job.out / HISTORY_FILE, history_csv(progress.history), "the calibration history")
+            write_bytes_atomically(job.out / HISTORY_FILE, history_csv(progress.history), "the calibration history")
             record = progress.history[-1]
             bar.update(1)
             bar.set_postfix(loss=f"{record.loss:.3g}", kc_over_k2=f"{record.estimate_kc_over_k2:.3g}",
@@ -257,5 +257,5 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     run_cost = cost(progress.history, particle_count, start.particle_steps, unit)
     document = result_document(result, settings, progress, run_cost, compile_before + windows.compile_s, context)
     write_result(job.out / RESULT_FILE, document)
-    write_atomically(job.out / PLOT_FILE, calibration_png(target, progress, result, settings), "the calibration plot")
+    write_bytes_atomically(job.out / PLOT_FILE, calibration_png(target, progress, result, settings), "the calibration plot")
     return result

@@ -8,7 +8,6 @@ the expected selections and averages are known in closed form.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 from ring_helpers import RING_TABLE, SECTOR_ANGLE_RAD, write_run  # noqa: F401  (re-exported for the CLI tests)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -349,3 +350,31 @@ def test_too_little_free_space_stops_the_run_before_the_append_and_resume_gives_
     monkeypatch.undo()
     assert run_cli("run", config, "--out", out, "--no-progress", "--resume") == 0
     assert_undisturbed(out, reference)
+
+
+def test_an_atomic_replacement_fsyncs_file_and_folder_and_a_failed_one_keeps_the_old_file(tmp_path, monkeypatch):
+    """`jdem.atomic_files.write_bytes_atomically`, under every whole-file output (the filling cache, the
+    calibration's reports, the fault record): the new bytes land under the name only after the temporary is
+    fsynced, and the folder is fsynced after the rename; a write that fails half-way (ENOSPC) raises
+    `FileWriteError` naming the output, leaves the old file as it was and no temporary beside it."""
+    from jdem import atomic_files
+    from jdem.errors import FileWriteError
+
+    path = tmp_path / "report.json"
+    synced: list[Path] = []
+    fsync = atomic_files.fsync_path
+    monkeypatch.setattr(atomic_files, "fsync_path", lambda target: (synced.append(Path(target)), fsync(target))[1])
+    atomic_files.write_bytes_atomically(path, b"old", "the report")
+    assert path.read_bytes() == b"old" and synced == [atomic_files.temporary_path(path), tmp_path]
+    per_process = atomic_files.temporary_path(path, per_process=True)
+    assert per_process.parent == tmp_path and str(os.getpid()) in per_process.name != atomic_files.temporary_path(path).name
+
+    def half_written(target: Path, data) -> None:
+        Path(target).write_bytes(bytes(data)[: len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device", str(target))
+
+    monkeypatch.setattr(atomic_files, "write_image", half_written)
+    for per_process in (False, True):
+        with pytest.raises(FileWriteError, match=rf"writing the report {path} failed: {re.escape(ENOSPC_MESSAGE)}; free space"):
+            atomic_files.write_bytes_atomically(path, b"new content", "the report", "free space", per_process=per_process)
+        assert path.read_bytes() == b"old" and sorted(tmp_path.iterdir()) == [path]

@@ -14,7 +14,7 @@ Rules:
     no module in jdem imports calibration (calibration sits above jdem; a
     future `jdem calibrate` command may use it).
 (b) Layers. Each jdem module has the rank of its layer, `RANKS`:
-        loose modules errors, pytree, safe_math and the package jdem itself = 0,
+        loose modules atomic_files, errors, pytree, safe_math and the package jdem itself = 0,
         contact = 1, config = 1.5, simulate = 2, scenarios = 3, analysis = 4,
         forward = 5, runs = 6, plots = 7, cli = 8 (and __main__, its entry point, = 8).
     A module may import only jdem modules of rank <= its own (its own layer
@@ -51,7 +51,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("jdem", "calibration")
 
-LOOSE = frozenset({"errors", "pytree", "safe_math"})  # rank 0, as is the package jdem itself (jdem/__init__.py)
+LOOSE = frozenset({"atomic_files", "errors", "pytree", "safe_math"})  # rank 0, as is the package jdem itself (jdem/__init__.py)
 RANKS: dict[str, float] = {
     "contact": 1,
     "config": 1.5,

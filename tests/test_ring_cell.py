@@ -14,7 +14,7 @@ from jdem.config import from_mapping
 from jdem.simulate.engine import initialize, run_chunk
 from jdem.errors import ConfigError, FileWriteError
 from jdem.scenarios import ring_cell
-from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, wall_particles
+from jdem.scenarios.ring_geometry import RingGeometry, solid_fraction, wall_particles
 from jdem.scenarios.ring_cell import (
     RingRunConfig, _particles, _system, expected_filling_height_m, fill, filling_key, make_cell, particles_for_height,
 )

@@ -39,8 +39,9 @@ import numpy as np
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import SimulationState
 from jdem.errors import ConfigError
-from jdem.runs.file_safety import checked_writes, temporary_for
-from jdem.runs.run_file import CorruptFileError, check_schema, hdf5_image, open_h5, read_all, replace_atomically, write_image
+from jdem.atomic_files import replace_atomically, temporary_for, write_image
+from jdem.runs.file_safety import checked_writes
+from jdem.runs.run_file import CorruptFileError, check_schema, hdf5_image, open_h5, read_all
 from jdem.simulate.particles import Particles
 
 FORMAT = "jdem-checkpoint"

@@ -69,6 +69,7 @@ import tomli_w
 from tqdm import tqdm
 
 import jdem
+from jdem.atomic_files import fsync_path, temporary_path, write_bytes_atomically
 from jdem.runs.checkpoint import Checkpoint, RunProgress, checkpoint_path, load_checkpoint, save_checkpoint
 from jdem.runs.restart import state_template
 from jdem.config import to_mapping
@@ -85,7 +86,7 @@ from jdem.simulate.engine import (
     run_chunk,
 )
 from jdem.errors import ConfigError, FileWriteError, SimulationError, describe
-from jdem.runs.file_safety import checked_writes, temporary_for, writer_lock
+from jdem.runs.file_safety import checked_writes, writer_lock
 from jdem.runs.run_file import (
     LIBVER,
     Contacts,
@@ -93,9 +94,6 @@ from jdem.runs.run_file import (
     Snapshot,
     append_snapshot,
     create_run_file,
-    fsync_path,
-    replace_atomically,
-    temporary_path,
     truncate_run,
     write_xdmf,
     xdmf_path,
@@ -320,9 +318,7 @@ def write_fault(path: Path, error: SimulationError, state: SimulationState, chec
         "checkpoint": str(checkpoint),
         **details,
     }
-    with temporary_for(path) as temporary:
-        temporary.write_text(json.dumps(record, indent=2) + "\n")
-        replace_atomically(temporary, path)
+    write_bytes_atomically(path, (json.dumps(record, indent=2) + "\n").encode(), "the fault record")
 
 
 def _resume_advice(paths: OutputPaths, time_s: float) -> str:

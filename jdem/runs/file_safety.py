@@ -15,8 +15,7 @@ HDF5 file into one `FileWriteError` (exit code 3 from the command line) that
 names the file and the OS error, including the failures h5py cannot raise
 (HDF5 writes cached chunks when a dataset or file is closed, and h5py reports
 an error there only as an "Exception ignored" traceback on stderr).
-`temporary_for(path)` yields the temporary name under which `path` is
-written and removes that temporary if the write fails. `require_space`
+(The temporary, fsync and rename of a whole-file write are `jdem.atomic_files`'.) `require_space`
 stops a write before HDF5 meets a full disk; HDF5 cannot close a file whose
 writes failed (and may crash at exit), so after such a failure the command
 line ends its process without exit handlers (`hdf5_write_failed`).
@@ -218,15 +217,3 @@ def raise_collected(failures: _Failures, path: Path, what: str) -> None:
     """Raise `FileWriteError` if a write inside `checked_writes` has failed so far."""
     if failures.errors:
         raise FileWriteError(path, what, failures.errors[0])
-
-
-@contextlib.contextmanager
-def temporary_for(path: Path) -> Iterator[Path]:
-    """The temporary name of `path` (`path.tmp`); removed if the block fails."""
-    temporary = Path(path).with_name(Path(path).name + ".tmp")
-    try:
-        yield temporary
-    except BaseException:
-        with contextlib.suppress(OSError):
-            temporary.unlink()
-        raise

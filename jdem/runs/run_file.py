@@ -62,7 +62,8 @@ import h5py
 import numpy as np
 
 from jdem.errors import ConfigError
-from jdem.runs.file_safety import checked_writes, require_space, temporary_for
+from jdem.atomic_files import replace_atomically, temporary_for, write_image
+from jdem.runs.file_safety import checked_writes, require_space
 
 if TYPE_CHECKING:  # the reader needs h5py and numpy only, not JAX
     from jdem.simulate.engine import ContactNetwork
@@ -181,27 +182,6 @@ class RunHeader:
         }
 
 
-def fsync_path(path: Path) -> None:
-    """Flush a file's (or directory's) data to the disk."""
-    descriptor = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
-
-
-def temporary_path(path: Path) -> Path:
-    """The name under which `path` is written before `replace_atomically` (same directory)."""
-    return path.with_name(path.name + ".tmp")
-
-
-def replace_atomically(temporary: Path, path: Path) -> None:
-    """fsync `temporary`, rename it to `path` and fsync the directory: `path` is always old or new, never partial."""
-    fsync_path(temporary)
-    os.replace(temporary, path)
-    fsync_path(path.parent)
-
-
 def _create_series(
     group: h5py.Group, name: str, row_shape: tuple[int, ...], dtype: np.dtype, units: str, chunk_rows: int
 ) -> None:
@@ -263,12 +243,6 @@ def hdf5_image(fill: Callable[[h5py.File], None], **options: object) -> memoryvi
     with h5py.File(image, "w", **options) as handle:
         fill(handle)
     return image.getbuffer()
-
-
-def write_image(path: Path, data: memoryview) -> None:
-    """Write the bytes `data` to the file `path` (a new file); raises `OSError` on a failed write."""
-    with path.open("wb") as stream:
-        stream.write(data)
 
 
 def _checked_flush(handle: h5py.File, failures) -> Callable[[], bool]:  # noqa: ANN001

@@ -70,6 +70,7 @@ from jdem.analysis.locus import (
     fit_parabolic_locus,
     select_locus_points,
 )
+from jdem.atomic_files import fsync_path
 from jdem.config import to_mapping, with_overrides
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError
@@ -99,7 +100,7 @@ from jdem.runs.driver import (
 from jdem.runs.file_safety import writer_lock
 from jdem.runs.restart import Restart, state_template
 from jdem.runs.run_averaging import default_window_fields
-from jdem.runs.run_file import append_snapshot, create_run_file, fsync_path, open_run, truncate_run, write_xdmf
+from jdem.runs.run_file import append_snapshot, create_run_file, open_run, truncate_run, write_xdmf
 from jdem.scenarios import RunnableConfig, Scenario, build_scenario, parse_config
 from jdem.scenarios.run_config import RunSchedule, resolve_time_step
 from jdem.simulate.batch import (

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import math
 import os
 import sys
@@ -39,6 +40,7 @@ import numpy as np
 import tomli_w
 from tqdm import tqdm
 
+from jdem.atomic_files import write_bytes_atomically
 from jdem.config import ContactConfig, ParticlesConfig, param, to_mapping
 from jdem.simulate.engine import System, initialize, run_chunk
 from jdem.errors import ConfigError, FileWriteError, describe
@@ -303,7 +305,7 @@ def settled_positions(config: RingRunConfig, cell: Cell, show_progress: bool = T
 
 
 def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> np.ndarray:
-    """`fill`, report the packing and cache it atomically (written to a temporary, fsynced, renamed); raises
+    """`fill`, report the packing and cache it atomically (`jdem.atomic_files.write_bytes_atomically`); raises
     `FileWriteError` if the write fails, leaving no file behind."""
     path = filling_path(config)
     position, settling_time_s = fill(config, cell, show_progress)
@@ -315,17 +317,15 @@ def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> n
         f"{report['free_particles']} free + {report['fixed_particles']} fixed particles",
         file=sys.stderr,
     )
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")  # one per process: two fills of one cell do not share it
+    advice = "free space or fix the folder, then run again"  # the fill is redone next time
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(temporary, "wb") as stream:
-            np.savez(stream, position_m=position)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except OSError as error:  # a full disk, no permission: stop, leave no partial file (the fill is redone next time)
-        temporary.unlink(missing_ok=True)
-        raise FileWriteError(path, "the filling cache", describe(error), "free space or fix the folder, then run again") from error
+    except OSError as error:
+        raise FileWriteError(path, "the filling cache", describe(error), advice) from error
+    image = io.BytesIO()
+    np.savez(image, position_m=position)
+    # No writer's lock guards the cache: two fills of one cell each rename a whole file of their own.
+    write_bytes_atomically(path, image.getbuffer(), "the filling cache", advice, per_process=True)
     return position
 
 

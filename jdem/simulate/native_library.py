@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 from filelock import FileLock
 
+from jdem.atomic_files import replace_atomically
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, Space
 
 SOURCE_DIRECTORY = Path(__file__).with_name("native")
@@ -102,7 +103,7 @@ def build_library(key: str) -> Path:
             result = subprocess.run(command, capture_output=True, text=True)
             if result.returncode != 0:
                 raise NativeBuildError(f"{' '.join(command)} failed:\n{result.stderr[-4000:]}")
-            os.replace(partial, library)
+            replace_atomically(partial, library)  # a power cut leaves no truncated library
     return library
 
 

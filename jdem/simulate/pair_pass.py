@@ -57,7 +57,6 @@ from jdem.contact.pair import PairSlots, sphere_pair_response
 from jdem.contact.tangential import TangentialSpring
 from jdem.pytree import pytree_dataclass
 from jdem.simulate.native_library import (
-    CONTACT_IMPLEMENTATIONS,
     SPACE_KINDS,
     ContactImplementation,
     check_implementation,
