@@ -78,14 +78,31 @@ class PeriodicBox:
         return vectors
 
     def wrap(self, position: Array) -> tuple[Array, Array]:
+        """Positions mapped into [lower, upper) along the periodic axes (`periodic_remainder`)."""
         lower = jnp.asarray(self.lower, position.dtype)
         size = jnp.asarray(self._size, position.dtype)
-        wrapped = lower + jnp.mod(position - lower, size)
+        wrapped = lower + periodic_remainder(position - lower, size)
         return jnp.where(np.asarray(self.periodic), wrapped, position), _no_turns(position)
 
     @functools.lru_cache(maxsize=8)
     def cell_grid(self, cutoff_m: float) -> RegularGrid:
         return RegularGrid.covering(self.lower, self.upper, cutoff_m, self.periodic)
+
+
+def periodic_remainder(shift: Array, size: Array) -> Array:
+    """`jnp.mod(shift, size)` for size > 0, in [0, size), without XLA:CPU's call of libm's fmod per element.
+
+    shift − size ⌊shift / size⌋, then one size added where rounding made it negative or subtracted where it
+    reached size. For shift in [−size, 2 size), where every step's positions are (a particle moves less than
+    a box in a step), each operation is exact or the rounding of an exact result that `jnp.mod` rounds too,
+    so the result is `jnp.mod`'s to the bit wherever that lies in [0, size) (tests/test_periodic_box.py);
+    where `jnp.mod` gives −0, a negative subnormal or size itself (a shift just below 0, whose remainder
+    rounds to size: a position on the upper face, outside the box), this gives 0. Beyond that range it agrees
+    with `jnp.mod` to round-off. The derivative with respect to `shift` is 1, as `jnp.mod`'s.
+    """
+    remainder = shift - size * jnp.floor(shift / size)
+    remainder = jnp.where(remainder < 0, remainder + size, remainder)
+    return jnp.where(remainder >= size, remainder - size, remainder)
 
 
 def _rotated_about_z(vectors: Array, cosine: Array, sine: Array) -> Array:

@@ -34,19 +34,33 @@ inline void rotate(const T* v, int turns, T cosine, T sine, T* out) {
   out[2] = v[2];
 }
 
-// The image of j nearest to i (the space's `image`), and the turns applied to j to get it. `space` is the
-// kernels' space operand (8): box size x, y, z, periodic x, y, z (1 or 0), cos and sin of the sector angle.
+// A member's space, from the kernels' space operand (8): box size x, y, z, periodic x, y, z (1 or 0), cos
+// and sin of the sector angle; with the box's inverse sizes, so that the nearest image of a pair slot
+// multiplies instead of dividing (three divisions a slot were a sixth of the pair pass' gathers).
 template <typename T>
-inline int nearest_image(int64_t space_kind, const T* space, const T* xi, const T* xj, T* image) {
-  if (space_kind == kPeriodicBox) {
+struct SpaceImage {
+  int64_t kind;
+  T size[3], inverse_size[3], periodic[3];
+  T cosine, sine;
+
+  SpaceImage(int64_t space_kind, const T* space) : kind(space_kind), cosine(space[6]), sine(space[7]) {
+    for (int k = 0; k < 3; ++k) size[k] = space[k], inverse_size[k] = T(1) / space[k], periodic[k] = space[3 + k];
+  }
+};
+
+// The image of j nearest to i (the space's `image`), and the turns applied to j to get it. In a periodic
+// box, round((x_i - x_j) / L) is taken as round((x_i - x_j) * (1 / L)): the two differ only where the
+// quotient is within an ulp of a half-integer, i.e. at a separation of half the box, never for neighbours.
+template <typename T>
+inline int nearest_image(const SpaceImage<T>& s, const T* xi, const T* xj, T* image) {
+  if (s.kind == kPeriodicBox) {
     for (int k = 0; k < 3; ++k) {
-      const T size = space[k];
-      image[k] = xj[k] + space[3 + k] * size * std::nearbyint((xi[k] - xj[k]) / size);
+      image[k] = xj[k] + s.periodic[k] * s.size[k] * std::nearbyint((xi[k] - xj[k]) * s.inverse_size[k]);
     }
     return 0;
   }
-  if (space_kind == kPeriodicSector) {
-    const T cosine = space[6], sine = space[7];
+  if (s.kind == kPeriodicSector) {
+    const T cosine = s.cosine, sine = s.sine;
     T candidates[3][3];
     T distance2[3];
     for (int c = 0; c < 3; ++c) {

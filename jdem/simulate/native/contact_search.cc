@@ -76,7 +76,7 @@ template <typename T>
 void search_block(const SearchOperands<T>& o, int64_t member, const CellList& list, int64_t begin, int64_t end,
                   std::vector<int32_t>& partners, std::vector<int32_t>& counts) {
   const int64_t n = o.particles;
-  const T* space = o.space + member * kSpaceParameterCount;
+  const SpaceImage<T> space(o.space_kind, o.space + member * kSpaceParameterCount);
   const T* position = o.position + member * 3 * n;
   const T* radius = o.radius + member * n;
   const bool* fixed = o.fixed + member * n;
@@ -93,7 +93,7 @@ void search_block(const SearchOperands<T>& o, int64_t member, const CellList& li
         const int32_t j = list.order[slot];
         if (j <= i || (fixed[i] && fixed[j])) continue;
         T image[3];
-        nearest_image(o.space_kind, space, xi, position + 3 * j, image);
+        nearest_image(space, xi, position + 3 * j, image);
         const T separation[3] = {xi[0] - image[0], xi[1] - image[1], xi[2] - image[2]};
         const T distance = std::sqrt(separation[0] * separation[0] + separation[1] * separation[1] +
                                      separation[2] * separation[2]);

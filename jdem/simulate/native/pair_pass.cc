@@ -139,8 +139,8 @@ struct Tile {
 template <typename T>
 void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t count, Tile<T>& t) {
   const int64_t n = o.particles_per_member, base = member * n;
-  const T* space = o.space + member * kSpaceParameterCount;
-  const T cosine = space[6], sine = space[7];
+  const SpaceImage<T> space(o.space_kind, o.space + member * kSpaceParameterCount);
+  const T cosine = space.cosine, sine = space.sine;
   for (int64_t l = 0; l < kTileSlots; ++l) {
     const bool used = l < count;
     const int64_t slot = used ? begin + l : begin;
@@ -150,7 +150,7 @@ void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t coun
     const int64_t i = base + std::min(first, n - 1), j = base + std::min(second, n - 1);
     const T* xi = o.position + 3 * i;
     T image[3];
-    const int turns = nearest_image(o.space_kind, space, xi, o.position + 3 * j, image);
+    const int turns = nearest_image(space, xi, o.position + 3 * j, image);
     t.turns[l] = turns;
     T vj[3], wj[3];
     rotate(o.velocity + 3 * j, turns, cosine, sine, vj);
