@@ -423,7 +423,8 @@ T run_participant(const Operands<T>& o, int64_t member, int64_t participant, int
 // buffer allocated, zeroed and freed at every step cost a step's page faults whenever the allocator returned it
 // to the system: docs/performance.md). A call takes a buffer from the pool (or a new one) and gives it back at
 // its end, so there are as many buffers as calls ever ran at once (one per device running a step), each grown
-// to the largest need it met; the participants that use a buffer zero it.
+// to the largest need it met. A buffer in the pool is all zeros: a new one, or what grows it, is zeroed, and the
+// final sum of a call zeroes every element it reads (in the same pass, so no pass of its own zeroes them).
 template <typename T>
 class ScratchPool {
  public:
@@ -467,9 +468,9 @@ ScratchPool<T>& accumulator_pool() {
 
 constexpr int64_t kSumChunk = 16384;  // accumulator elements per work item of the final sum
 
-// Work items (member, participant); each zeroes the accumulator it adds into (participant 0 the results,
-// p > 0 its own scratch), then the accumulators are summed into the results in participant order, in
-// work items of kSumChunk elements.
+// Work items (member, participant); participant 0 adds into the results, which it zeroes first, p > 0 into
+// its own scratch, zero already (ScratchPool). Then the scratch accumulators are summed into the results in
+// participant order, in work items of kSumChunk elements, and left zero for the next call.
 template <typename T>
 void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   const int64_t n3 = 3 * o.particles_per_member;
@@ -486,8 +487,10 @@ void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   run_items(pool, o.members * participants, [participants, n3, &o, &accumulators, &largest](int64_t item) {
     const int64_t member = item / participants, participant = item % participants;
     auto [force, torque] = accumulators(member, participant);
-    std::fill(force, force + n3, T(0));
-    std::fill(torque, torque + n3, T(0));
+    if (participant == 0) {
+      std::fill(force, force + n3, T(0));
+      std::fill(torque, torque + n3, T(0));
+    }
     largest[item] = run_participant(o, member, participant, participants, force, torque);
   });
   for (int64_t member = 0; member < o.members; ++member) {
@@ -502,7 +505,10 @@ void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
     T* total_torque = o.torque + member * n3;
     for (int64_t participant = 1; participant < participants; ++participant) {
       auto [force, torque] = accumulators(member, participant);
-      for (int64_t k = begin; k < end; ++k) total_force[k] += force[k], total_torque[k] += torque[k];
+      for (int64_t k = begin; k < end; ++k) {
+        total_force[k] += force[k], total_torque[k] += torque[k];
+        force[k] = T(0), torque[k] = T(0);
+      }
     }
   });
 }
