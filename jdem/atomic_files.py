@@ -67,15 +67,23 @@ def write_image(path: Path, data: memoryview | bytes) -> None:
 
 
 def write_bytes_atomically(
-    path: Path, data: memoryview | bytes, what: str, advice: str = "", per_process: bool = False
+    path: Path,
+    data: memoryview | bytes,
+    what: str,
+    advice: str = "",
+    per_process: bool = False,
+    create_folder: bool = False,
 ) -> None:
-    """Replace the file `path` by `data` atomically (`temporary_for`, `write_image`, `replace_atomically`).
+    """Replace the file `path` by `data` atomically (`temporary_for`, `write_image`, `replace_atomically`),
+    creating its folder first with `create_folder`.
 
     Raises `FileWriteError` naming `what`, `path` and the OS error (and `advice`, what to do) if any step
     fails; the temporary is then removed and `path` is as it was.
     """
     path = Path(path)
     try:
+        if create_folder:
+            path.parent.mkdir(parents=True, exist_ok=True)
         with temporary_for(path, per_process) as temporary:
             write_image(temporary, data)
             replace_atomically(temporary, path)

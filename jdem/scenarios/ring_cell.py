@@ -43,7 +43,7 @@ from tqdm import tqdm
 from jdem.atomic_files import write_bytes_atomically
 from jdem.config import ContactConfig, ParticlesConfig, param, to_mapping
 from jdem.simulate.engine import System, initialize, run_chunk
-from jdem.errors import ConfigError, FileWriteError, describe
+from jdem.errors import ConfigError
 from jdem.simulate.particles import Particles, make_particles, sample_radii_m
 from jdem.scenarios.ring_geometry import RingGeometry, lattice_in_sector, solid_fraction, surface_height_m, wall_particles
 from jdem.scenarios.run_config import ContactListConfig, RunConfig, make_schedule, resolve_time_step
@@ -317,15 +317,11 @@ def _fill_and_cache(config: RingRunConfig, cell: Cell, show_progress: bool) -> n
         f"{report['free_particles']} free + {report['fixed_particles']} fixed particles",
         file=sys.stderr,
     )
-    advice = "free space or fix the folder, then run again"  # the fill is redone next time
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise FileWriteError(path, "the filling cache", describe(error), advice) from error
     image = io.BytesIO()
     np.savez(image, position_m=position)
+    advice = "free space or fix the folder, then run again"  # the fill is redone next time
     # No writer's lock guards the cache: two fills of one cell each rename a whole file of their own.
-    write_bytes_atomically(path, image.getbuffer(), "the filling cache", advice, per_process=True)
+    write_bytes_atomically(path, image.getbuffer(), "the filling cache", advice, per_process=True, create_folder=True)
     return position
 
 

@@ -35,8 +35,8 @@ inline void rotate(const T* v, int turns, T cosine, T sine, T* out) {
 }
 
 // A member's space, from the kernels' space operand (8): box size x, y, z, periodic x, y, z (1 or 0), cos
-// and sin of the sector angle; with the box's inverse sizes, so that the nearest image of a pair slot
-// multiplies instead of dividing (three divisions a slot were a sixth of the pair pass' gathers).
+// and sin of the sector angle; with the box's inverse sizes (taken once a member and pass), so that the
+// nearest image of a pair slot multiplies instead of dividing (docs/performance.md, seventh pass).
 template <typename T>
 struct SpaceImage {
   int64_t kind;

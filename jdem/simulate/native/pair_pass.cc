@@ -137,9 +137,9 @@ struct Tile {
 
 
 template <typename T>
-void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t count, Tile<T>& t) {
+void load_tile(const Operands<T>& o, const SpaceImage<T>& space, int64_t member, int64_t begin, int64_t count,
+               Tile<T>& t) {
   const int64_t n = o.particles_per_member, base = member * n;
-  const SpaceImage<T> space(o.space_kind, o.space + member * kSpaceParameterCount);
   const T cosine = space.cosine, sine = space.sine;
   for (int64_t l = 0; l < kTileSlots; ++l) {
     const bool used = l < count;
@@ -174,10 +174,10 @@ void load_tile(const Operands<T>& o, int64_t member, int64_t begin, int64_t coun
 // frame) in `force` and `torque`, (N, 3) accumulators of this member.
 // The slot record (overlap, f_n, f_t, branch) only if `record`; returns the tile's largest overlap.
 template <typename T>
-T store_tile(const Tile<T>& t, const Operands<T>& o, const T* space, int64_t begin, int64_t count, bool record,
-             T* force, T* torque) {
+T store_tile(const Tile<T>& t, const Operands<T>& o, const SpaceImage<T>& space, int64_t begin, int64_t count,
+             bool record, T* force, T* torque) {
   const int64_t n = o.particles_per_member;
-  const T cosine = space[6], sine = space[7];
+  const T cosine = space.cosine, sine = space.sine;
   T largest = T(-1);
   for (int64_t l = 0; l < count; ++l) {
     const int64_t slot = begin + l;
@@ -385,7 +385,7 @@ T run_participant_as(const Operands<T>& o, int64_t member, int64_t participant, 
   const int64_t per_member = o.slots_per_member;
   const int64_t blocks = (per_member + kBlockSlots - 1) / kBlockSlots;
   const T* parameters = o.parameters + member * kParameterCount;
-  const T* space = o.space + member * kSpaceParameterCount;
+  const SpaceImage<T> space(o.space_kind, o.space + member * kSpaceParameterCount);
   const bool record = o.record[member];
   T largest = T(-1);
   Tile<T> tile;
@@ -398,7 +398,7 @@ T run_participant_as(const Operands<T>& o, int64_t member, int64_t participant, 
         store_empty_tile(o, first, count, record);
         continue;
       }
-      load_tile(o, member, first, count, tile);
+      load_tile(o, space, member, first, count, tile);
       compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
       const T tile_largest = store_tile(tile, o, space, first, count, record, force, torque);
       largest = tile_largest > largest ? tile_largest : largest;
