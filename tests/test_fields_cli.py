@@ -24,7 +24,7 @@ from ring_helpers import BOX_TABLE, INNER_RADIUS_M, OUTER_RADIUS_M, RING_TABLE, 
 from jdem.cli import EXIT_CONFIG_ERROR, main
 from jdem.analysis.coarse_graining import CellBounds, Kernel, ToroidalGrid, coarse_grain, make_frame, stack_frames
 from jdem.runs.fields_file import FIELD_UNITS, read_fields
-from jdem.runs.run_file import open_run
+from jdem.runs.run_file import CorruptFileError, open_run
 from jdem.simulate.particles import spheres_from_masses
 from jdem.simulate.space import PeriodicSector
 
@@ -151,6 +151,47 @@ def test_default_grid_and_gaussian_kernel_match_the_library(ring_run: Path, tmp_
     assert "15 x 6 bins" in capsys.readouterr().out
 
 
+def test_blocks_are_the_fields_of_their_own_windows_and_leave_the_windows_fields_as_they_were(ring_run: Path, tmp_path: Path, capsys) -> None:
+    """--blocks 2 over the three snapshots: blocks of 2 and 1 (t = 0, 1 and t = 2), each block's p and |τ| the
+    bits of `jdem fields` over that block's window alone, the window's fields the bits of a run without blocks."""
+    common = ["--radial-bins", "3", "--height-bins", "2", "--no-progress"]
+    plain, blocked = tmp_path / "plain.h5", tmp_path / "blocked.h5"
+    assert main(["fields", str(ring_run), "--from", "0", "--out", str(plain), *common]) == 0
+    assert read_fields(plain).blocks is None
+    assert main(["fields", str(ring_run), "--from", "0", "--blocks", "2", "--out", str(blocked), *common]) == 0
+    assert "blocks: 2 consecutive blocks of 2 or 1 snapshots" in capsys.readouterr().out
+    stored = read_fields(blocked)
+    for name, values in read_fields(plain).arrays.items():
+        np.testing.assert_array_equal(stored.arrays[name], values, err_msg=name)
+    blocks = stored.blocks
+    assert blocks is not None and blocks.count == 2 and blocks.snapshot_count.tolist() == [2, 1]
+    for block, (start, end) in enumerate(((0.0, 1.0), (2.0, 2.0))):
+        alone = tmp_path / f"block{block}.h5"
+        # the same grid: z up to the highest top in the whole window (the same in every snapshot here)
+        assert main(["fields", str(ring_run), "--from", str(start), "--to", str(end), "--out", str(alone), *common]) == 0
+        fields = read_fields(alone).arrays
+        np.testing.assert_array_equal(blocks.pressure_Pa[block], fields["pressure_Pa"])
+        np.testing.assert_array_equal(blocks.shear_stress_Pa[block], fields["shear_stress_Pa"])
+    assert blocks.pressure_Pa[0].max() > 0.0 and not np.array_equal(blocks.pressure_Pa[0], blocks.pressure_Pa[1])
+    with h5py.File(blocked, "r") as handle:
+        assert handle["blocks/pressure_Pa"].attrs["units"] == "Pa" and handle["blocks/pressure_Pa"].fletcher32
+
+
+def test_blocks_that_do_not_fit_the_fields_are_a_corrupt_file(ring_run: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "fields.h5"
+    assert main(["fields", str(ring_run), "--from", "0", "--blocks", "3", "--bin-size", "8e-3", "--out", str(out), "--no-progress"]) == 0
+    with h5py.File(out, "r+") as handle:
+        del handle["blocks/shear_stress_Pa"]
+        handle.create_dataset("blocks/shear_stress_Pa", data=np.zeros((3, 5, 5)))
+    with pytest.raises(CorruptFileError, match=r"inconsistent blocks .*p \(3, 2, 1\), \|tau\| \(3, 5, 5\)"):
+        read_fields(out)
+    with h5py.File(out, "r+") as handle:
+        del handle["blocks/pressure_Pa"]
+        handle.create_dataset("blocks/pressure_Pa", data=np.zeros((3, 5, 5)))
+    with pytest.raises(CorruptFileError, match=r"blocks of shape \(5, 5\) for fields of \(2, 1\)"):
+        read_fields(out)
+
+
 def test_an_existing_output_is_kept_without_force_and_replaced_with_it(ring_run: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "fields.h5"
     out.write_bytes(b"keep me")
@@ -189,6 +230,8 @@ def test_a_window_without_contacts_has_no_contact_stress(tmp_path: Path) -> None
         (["--from", "0", "--bin-size=-1e-3"], "invalid --bin-size = -0.001"),
         (["--from", "0", "--kernel", "bin", "--width", "1e-3"], "invalid --width = 0.001: allowed no width with --kernel bin"),
         (["--from", "0", "--width", "0"], "invalid --width = 0.0"),
+        (["--from", "0", "--blocks", "1"], "invalid --blocks = 1: allowed a number of blocks >= 2"),
+        (["--from", "0.5", "--blocks", "3"], "invalid --blocks = 3: allowed 1 <= B <= 2 (the window's snapshots"),
     ],
 )
 def test_bad_options_exit_2_naming_the_option_and_write_nothing(ring_run: Path, tmp_path: Path, capsys, options, message) -> None:

@@ -13,6 +13,8 @@ from jdem.analysis.coarse_graining import Kernel, ToroidalGrid
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
+    block_standard_error,
+    blocking_check,
     fit_cohesive_locus,
     fit_parabolic_locus,
     limit_adhesion_ratio,
@@ -104,6 +106,37 @@ def test_parabolic_fit_uncertainties_cover_the_true_values_as_often_as_one_sigma
     coverage = within.mean(axis=0)
     assert np.all((coverage > 0.60) & (coverage < 0.76)), coverage  # 68 % for a correct covariance
     assert np.mean(rms) == pytest.approx(noise * math.sqrt(38 / 40), rel=0.05)
+
+
+def test_batch_means_errors_cover_the_mean_of_uncorrelated_blocks_and_the_blocking_check_passes_them() -> None:
+    """White-noise block values (B = 16 of 400 points, σ = 2): the standard error is σ/4 on average and the
+    true mean lies within one of it in 68 % of the points (a t-distribution with 15 degrees of freedom: 66.7 %)."""
+    values = np.random.default_rng(7).normal(10.0, 2.0, (16, 400))
+    error = block_standard_error(values)
+    np.testing.assert_allclose(error, values.std(axis=0, ddof=1) / 4.0, rtol=1e-12)
+    assert np.mean(error) == pytest.approx(0.5, rel=0.05)
+    assert 0.62 < np.mean(np.abs(values.mean(axis=0) - 10.0) <= error) < 0.72
+    check = blocking_check(values)
+    assert check.block_count == 16 and abs(check.growth) < check.white_noise_limit < 0.1 and not check.correlated
+    with pytest.raises(ValueError, match="at least 2 blocks"):
+        block_standard_error(values[:1])
+
+
+def test_the_blocking_check_finds_correlated_blocks_and_needs_four() -> None:
+    """AR(1) block values with a correlation of 0.8 from block to block (200 points): the error of 16 such blocks
+    understates that of their mean, and merging them in pairs raises it by more than 20 %, far above what white
+    noise gives; an odd B drops its last block."""
+    rng = np.random.default_rng(3)
+    values = np.zeros((17, 200))
+    values[0] = rng.normal(size=200)
+    for block in range(1, 17):
+        values[block] = 0.8 * values[block - 1] + 0.6 * rng.normal(size=200)
+    check = blocking_check(values)
+    assert check.block_count == 16 and check.growth > 0.2 and check.correlated
+    with pytest.raises(ValueError, match="at least 4 blocks"):
+        blocking_check(values[:3])
+    with pytest.raises(ValueError, match="whose blocks differ"):
+        blocking_check(np.ones((4, 3)))
 
 
 def test_eq5_depends_on_c2_and_pf_only_through_c2_over_pf_squared():

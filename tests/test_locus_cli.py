@@ -24,8 +24,8 @@ from jdem.cli import EXIT_CONFIG_ERROR, main
 from jdem.runs.csv_files import LOCUS_CSV_COLUMNS
 from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.runs.driver import canonical_config_toml
-from jdem.runs.fields_file import AveragingSetup, write_fields
-from jdem.analysis.locus import fit_cohesive_locus
+from jdem.runs.fields_file import AveragingSetup, BlockStresses, write_fields
+from jdem.analysis.locus import block_standard_error, fit_cohesive_locus, select_locus_points
 from jdem.scenarios import parse_config
 
 RADIAL_EDGES_M = np.linspace(0.010, 0.026, 5)
@@ -65,7 +65,7 @@ def synthetic_fields() -> ToroidalFields:
 
 
 def write_synthetic(path: Path, times_s: tuple[float, ...] = (1.0, 3.0), table: dict = ADHESIVE_TABLE,
-                    run_particles_and_last_step: tuple[int, int] | None = None) -> Path:
+                    run_particles_and_last_step: tuple[int, int] | None = None, blocks: BlockStresses | None = None) -> Path:
     setup = AveragingSetup(
         run_file="synthetic_run.h5", run_id="synthetic", scenario="ring_cell",
         config_toml=canonical_config_toml(parse_config(table)),
@@ -76,7 +76,7 @@ def write_synthetic(path: Path, times_s: tuple[float, ...] = (1.0, 3.0), table: 
         include_tangential=True, occupied_volume_fraction=0.01,
         **({} if run_particles_and_last_step is None else dict(zip(("run_particle_count", "run_last_step"), run_particles_and_last_step))),
     )
-    return write_fields(path, setup, synthetic_fields())
+    return write_fields(path, setup, synthetic_fields(), blocks)
 
 
 @pytest.fixture
@@ -94,12 +94,13 @@ def expected_rows(min_rate: float) -> np.ndarray:
     return np.stack([column[chosen] for column in columns], axis=-1)
 
 
-def read_rows(path: Path) -> np.ndarray:
+def read_rows(path: Path, errors: bool = False) -> np.ndarray:
+    """(P, 7) the point columns of a locus CSV (its header checked: with the two standard errors if `errors`)."""
     with path.open(newline="") as stream:
         reader = csv.reader(stream)
         assert next(reader) == ["pressure_Pa", "shear_stress_Pa", "strain_rate_per_s", "r_m", "z_m", "volume_fraction", "coordination",
-                                "run_particle_steps"]
-        return np.array([[float(value) for value in row[:-1]] for row in reader])
+                                *(["shear_stress_sd_Pa", "pressure_sd_Pa"] if errors else []), "run_particle_steps"]
+        return np.array([[float(value) for value in row[:7]] for row in reader])
 
 
 def test_the_locus_csv_fits_and_plot(fields_file: Path, tmp_path: Path, capsys) -> None:
@@ -134,6 +135,61 @@ def test_the_locus_csv_says_what_its_run_took_where_the_fields_file_records_it(t
         target = read_target(out)
         assert target.run_particle_steps == (int(cell) if cell else None)
         np.testing.assert_allclose(target.pressure_Pa, expected_rows(0.08)[:, 0], rtol=1e-8)
+
+
+BLOCK_OFFSETS = np.array([-1.5, -0.5, 0.5, 1.5])  # four blocks about the window's value: s_B = sqrt(5/3) x the scale
+
+
+def synthetic_blocks(shear_scale_Pa: np.ndarray) -> BlockStresses:
+    """Four blocks whose p scatter by 1 % and |τ| by `shear_scale_Pa` (Nr, Nz) about the synthetic fields."""
+    fields = synthetic_fields()
+    return BlockStresses(
+        snapshot_count=np.array([3, 3, 2, 2]),
+        pressure_Pa=fields.pressure_Pa[None] + 0.01 * fields.pressure_Pa[None] * BLOCK_OFFSETS[:, None, None],
+        shear_stress_Pa=fields.shear_stress_Pa[None] + shear_scale_Pa[None] * BLOCK_OFFSETS[:, None, None],
+    )
+
+
+def test_blocks_give_every_point_its_standard_errors_in_the_csv_a_target_reads_and_in_the_plot(tmp_path: Path, capsys) -> None:
+    shear_scale = 0.5 + 0.1 * np.arange(20.0).reshape(SHAPE)
+    fields_path = write_synthetic(tmp_path / "fields.h5", blocks=synthetic_blocks(shear_scale))
+    out, plot = tmp_path / "locus.csv", tmp_path / "locus.png"
+    assert main(["locus", str(fields_path), "--out", str(out), "--plot", str(plot)]) == 0
+    printed = capsys.readouterr().out
+    fields = synthetic_fields()
+    chosen = fields.strain_rate_valid & fields.occupied & (fields.strain_rate_per_s >= 0.08)
+    standard_error = math.sqrt(5.0 / 3.0) / 2.0  # s_B / sqrt(B) of the offsets, B = 4
+    with out.open(newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    assert list(rows[0]) == [name for name, _ in LOCUS_CSV_COLUMNS] + ["shear_stress_sd_Pa", "pressure_sd_Pa", "run_particle_steps"]
+    np.testing.assert_allclose([float(row["shear_stress_sd_Pa"]) for row in rows], standard_error * shear_scale[chosen], rtol=1e-8)
+    np.testing.assert_allclose([float(row["pressure_sd_Pa"]) for row in rows], standard_error * 0.01 * fields.pressure_Pa[chosen], rtol=1e-8)
+    np.testing.assert_allclose(read_rows(out, errors=True), expected_rows(0.08), rtol=1e-8)  # the points themselves unchanged
+    target = read_target(out)
+    assert target.sd_column is not None and target.sd_column.name == "shear_stress_sd_Pa"
+    np.testing.assert_allclose(target.shear_stress_sd_Pa, standard_error * shear_scale[chosen], rtol=1e-8)
+    median = np.median(standard_error * shear_scale[chosen])
+    assert f"standard errors by batch means over 4 blocks: median {median:.3g} Pa in |tau|" in printed
+    # the offsets are a trend (perfectly correlated blocks): merged in pairs (−1, +1) their error grows to 1 from sqrt(5/3)/2
+    assert f"changes the median standard error of |tau| by {(1.0 / standard_error - 1.0) * 100:+.0f} %" in printed
+    assert "the blocks are correlated and the errors too small" in printed
+    assert plot.read_bytes().startswith(PNG_SIGNATURE)
+    blocks = synthetic_blocks(shear_scale)
+    with pytest.raises(ValueError, match="both block stresses"):
+        select_locus_points(fields, 0.08, None, blocks.pressure_Pa, None)
+    with pytest.raises(ValueError, match="at least 2 blocks"):
+        block_standard_error(blocks.shear_stress_Pa[:1])
+
+
+def test_a_zero_standard_error_leaves_the_errors_out_of_the_csv_so_that_it_stays_a_target(tmp_path: Path, capsys) -> None:
+    shear_scale = np.ones(SHAPE)
+    shear_scale[2, 3] = 0.0  # identical blocks in one bin on the locus
+    fields_path = write_synthetic(tmp_path / "fields.h5", blocks=synthetic_blocks(shear_scale))
+    out = tmp_path / "locus.csv"
+    assert main(["locus", str(fields_path), "--out", str(out)]) == 0
+    assert "1 points with a zero standard error" in capsys.readouterr().out
+    np.testing.assert_allclose(read_rows(out), expected_rows(0.08), rtol=1e-8)
+    assert read_target(out).shear_stress_sd_Pa is None
 
 
 def test_the_threshold_from_the_shear_strain_and_a_free_pressure_scale(fields_file: Path, tmp_path: Path, capsys) -> None:

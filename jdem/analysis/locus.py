@@ -23,6 +23,14 @@ differentiable counterparts for the forward map (`jdem.forward`) keep fixed shap
 weights every bin (1 on the locus, 0 off it, the selection held fixed: no gradient through it) and
 `fit_parabolic_locus_weighted` solves Eq. 5 at fixed p_f in closed form, equal to
 `fit_parabolic_locus` on the points of weight 1.
+
+Uncertainty of the points: where the window's snapshots were also averaged in B consecutive blocks
+(`jdem fields --blocks B`), `block_standard_error` gives each bin's standard error of p and |τ| by
+batch means, s_B / √B with s_B the blocks' sample standard deviation; `select_locus_points` carries
+the points' block values and so their errors (`LocusPoints.pressure_sd_Pa`, `shear_stress_sd_Pa`).
+They hold where a block is longer than the correlation time of the bin's stress fluctuations;
+`blocking_check` tests that by merging the blocks in pairs (docs/averaging.md). The fits stay
+unweighted.
 """
 
 from __future__ import annotations
@@ -55,6 +63,9 @@ class LocusPoints:
         min_strain_rate_per_s: the threshold γ̇_c used.
         candidate_count: bins with a valid strain rate (the points are those with γ̇ ≥ γ̇_c).
         surface_excluded_count: bins with γ̇ ≥ γ̇_c left out for lying within the surface margin.
+        block_pressure_Pa, block_shear_stress_Pa: (B, P) p and |τ| of the points in each of the B
+            blocks of the window, or None where the fields have no blocks; from them the standard
+            errors `pressure_sd_Pa`, `shear_stress_sd_Pa` (P,) by batch means (`block_standard_error`).
     """
 
     pressure_Pa: np.ndarray
@@ -67,10 +78,39 @@ class LocusPoints:
     min_strain_rate_per_s: float
     candidate_count: int
     surface_excluded_count: int = 0
+    block_pressure_Pa: np.ndarray | None = None
+    block_shear_stress_Pa: np.ndarray | None = None
 
     @property
     def count(self) -> int:
         return int(self.pressure_Pa.shape[0])
+
+    @property
+    def block_count(self) -> int:
+        """B, the blocks of the window (0 without)."""
+        return 0 if self.block_pressure_Pa is None else int(self.block_pressure_Pa.shape[0])
+
+    @property
+    def pressure_sd_Pa(self) -> np.ndarray | None:
+        """(P,) the standard error of each p (Pa), or None without blocks."""
+        return None if self.block_pressure_Pa is None else block_standard_error(self.block_pressure_Pa)
+
+    @property
+    def shear_stress_sd_Pa(self) -> np.ndarray | None:
+        """(P,) the standard error of each |τ| (Pa), or None without blocks."""
+        return None if self.block_shear_stress_Pa is None else block_standard_error(self.block_shear_stress_Pa)
+
+
+def block_standard_error(block_values: np.ndarray) -> np.ndarray:
+    """The batch-means standard error s_B / √B of the mean of B block values (B, ...) -> (...).
+
+    s_B is the blocks' sample standard deviation (ddof 1); needs B >= 2. Blocks of unequal length
+    (by at most one snapshot, `jdem.runs.run_averaging.snapshot_blocks`) are weighted alike.
+    """
+    values = np.asarray(block_values, dtype=np.float64)
+    if values.shape[0] < 2:
+        raise ValueError(f"a standard error from blocks needs at least 2 blocks, got {values.shape[0]}")
+    return values.std(axis=0, ddof=1) / math.sqrt(values.shape[0])
 
 
 def min_strain_rate_for_shear_per_s(averaging_time_s: float, shear_strain: float) -> float:
@@ -141,13 +181,72 @@ def below_surface_bins(fields: ToroidalFields, surface_margin_m: float) -> np.nd
         return np.asarray(fields.height_m)[None, :] <= free_surface_height_m(fields)[:, None] - surface_margin_m
 
 
-def select_locus_points(fields: ToroidalFields, min_strain_rate_per_s: float, surface_margin_m: float | None = None) -> LocusPoints:
+@dataclasses.dataclass(frozen=True)
+class BlockingCheck:
+    """Whether B blocks are long enough for batch means (Flyvbjerg & Petersen's blocking, one level).
+
+    Merging the blocks in pairs doubles their length: for uncorrelated blocks the standard error
+    stays put, for correlated ones it grows. `growth` is the median over the points of
+    SE(B/2 merged blocks) / SE(B blocks) − 1; `white_noise_limit` the 99th percentile of that
+    median for independent normal block values of the same B and number of points (seeded Monte
+    Carlo), so that `correlated` (growth above it) is a 1 % false alarm for white noise.
+
+    Attributes:
+        block_count: the even number of blocks compared (the last of an odd B left out).
+        growth: the median relative growth of the standard error on merging pairs.
+        white_noise_limit: its 99th percentile for uncorrelated blocks.
+    """
+
+    block_count: int
+    growth: float
+    white_noise_limit: float
+
+    @property
+    def correlated(self) -> bool:
+        return self.growth > self.white_noise_limit
+
+
+BLOCKING_DRAWS = 2000
+
+
+def _median_growth(values: np.ndarray) -> np.ndarray:
+    """(..., B, P) block values, B even -> (...) the median over P of SE(pairs merged) / SE(B) − 1 (NaN SEs ignored)."""
+    merged = 0.5 * (values[..., 0::2, :] + values[..., 1::2, :])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = (merged.std(axis=-2, ddof=1) / math.sqrt(merged.shape[-2])) / (values.std(axis=-2, ddof=1) / math.sqrt(values.shape[-2]))
+    finite = np.isfinite(ratio)
+    if not finite.any():
+        return np.full(ratio.shape[:-1], np.nan)
+    return np.nanmedian(np.where(finite, ratio, np.nan), axis=-1) - 1.0
+
+
+def blocking_check(block_values: np.ndarray, seed: int = 0) -> BlockingCheck:
+    """The `BlockingCheck` of block values (B, P) of P points; needs B >= 4 and a point whose blocks differ."""
+    values = np.asarray(block_values, dtype=np.float64)
+    blocks = 2 * (values.shape[0] // 2)
+    if blocks < 4 or values.ndim != 2 or values.shape[1] < 1:
+        raise ValueError(f"a blocking check needs at least 4 blocks of at least one point, got shape {values.shape}")
+    growth = float(_median_growth(values[:blocks]))
+    if not math.isfinite(growth):
+        raise ValueError("a blocking check needs a point whose blocks differ")
+    noise = np.random.default_rng(seed).standard_normal((BLOCKING_DRAWS, blocks, values.shape[1]))
+    return BlockingCheck(blocks, growth, float(np.quantile(_median_growth(noise), 0.99)))
+
+
+def select_locus_points(
+    fields: ToroidalFields, min_strain_rate_per_s: float, surface_margin_m: float | None = None,
+    block_pressure_Pa: np.ndarray | None = None, block_shear_stress_Pa: np.ndarray | None = None,
+) -> LocusPoints:
     """The occupied bins with a valid strain rate γ̇ ≥ `min_strain_rate_per_s` (1/s), in grid order.
 
     With `surface_margin_m`, only bins whose centre lies at least that far (m) below the column's free
     surface (`below_surface_bins`): near the surface the kernel averages material and air, which
-    scales p and |τ| alike but the cohesion only by the filled share (docs/averaging.md).
+    scales p and |τ| alike but the cohesion only by the filled share (docs/averaging.md). With the
+    block stresses `block_pressure_Pa` and `block_shear_stress_Pa` (B, Nr, Nz) of the same window
+    (both or neither), the points carry their standard errors (`block_standard_error`).
     """
+    if (block_pressure_Pa is None) != (block_shear_stress_Pa is None):
+        raise ValueError("give both block stresses (p and |tau|) or neither")
     valid = np.asarray(fields.strain_rate_valid) & np.asarray(fields.occupied)
     rate = np.asarray(fields.strain_rate_per_s)
     chosen = sheared_bins(fields, min_strain_rate_per_s)
@@ -165,6 +264,8 @@ def select_locus_points(fields: ToroidalFields, min_strain_rate_per_s: float, su
         surface_excluded_count=int(np.sum(chosen & ~below_surface)),
         min_strain_rate_per_s=float(min_strain_rate_per_s),
         candidate_count=int(np.sum(valid)),
+        block_pressure_Pa=None if block_pressure_Pa is None else np.asarray(block_pressure_Pa)[:, kept],
+        block_shear_stress_Pa=None if block_shear_stress_Pa is None else np.asarray(block_shear_stress_Pa)[:, kept],
     )
 
 

@@ -19,6 +19,11 @@ plain bin average). The wall correction uses the analytic walls r = Ri, r = Ro
 and z = 0; the free surface is not corrected. Sector angle and cell dimensions
 come from the config recorded in the run file.
 
+With `--blocks B` (B >= 2) the same pass also averages B consecutive blocks of the window's
+snapshots (sizes differing by at most one) and keeps each block's p and |τ| in the file, from
+which `jdem locus` gives every point's standard error by batch means (docs/averaging.md,
+"Standard errors"); the window's fields are the same bits with or without blocks.
+
 Output: fields.h5 (`jdem.runs.fields_file`, schema in docs/averaging.md). Errors (a
 missing or corrupt file, a run that is not a ring-cell run, a window with no
 snapshots, bad grid or kernel options, an existing output without `--force`)
@@ -44,6 +49,7 @@ from jdem.runs.run_averaging import (
     INCLUDE_TANGENTIAL,
     OCCUPIED_VOLUME_FRACTION,
     material_top_m,
+    snapshot_blocks,
     window_fields,
     window_indices,
 )
@@ -68,6 +74,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--bin-size", type=float, metavar="B", help="bin size in r and z (m); default the mean radius a0")
     parser.add_argument("--radial-bins", type=int, metavar="N", help="number of bins in r (with --height-bins, instead of --bin-size)")
     parser.add_argument("--height-bins", type=int, metavar="M", help="number of bins in z (with --radial-bins)")
+    parser.add_argument(
+        "--blocks", type=int, metavar="B",
+        help="also average B >= 2 consecutive blocks of the snapshots, for the standard errors of jdem locus (batch means)",
+    )
     parser.add_argument("--out", type=Path, required=True, metavar="H5", help="the fields file to write (.h5)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing fields file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -139,9 +149,13 @@ def _handle(args: argparse.Namespace) -> int:
     check_output_path("--out", args.out, args.force, ".h5")
     if args.out.exists() and args.run.exists() and args.out.samefile(args.run):
         raise ConfigError("--out", str(args.out), "a file other than the run file")
+    if args.blocks is not None and args.blocks < 2:
+        raise ConfigError("--blocks", args.blocks, "a number of blocks >= 2 (leave it out for none)")
     with open_run(args.run) as run:
         cell = ring_run(run)
         indices = window_indices(run, args.start_s, args.end_s)
+        block_count = 1 if args.blocks is None else args.blocks
+        snapshot_blocks(indices, block_count)  # checked before anything is averaged
         kernel = averaging_kernel(args, cell)
         top = material_top_m(run, indices)
         grid = averaging_grid(args, cell, top)
@@ -161,12 +175,15 @@ def _handle(args: argparse.Namespace) -> int:
             f"{r_hi * MILLIMETRES_PER_M:.4g} mm, z = {z_lo * MILLIMETRES_PER_M:.4g} to {z_hi * MILLIMETRES_PER_M:.4g} mm; "
             f"kernel {kernel.shape}{width}"
         )
-        fields = window_fields(run, geometry, indices, grid, kernel, not args.no_progress)
+        fields, blocks = window_fields(run, geometry, indices, grid, kernel, not args.no_progress, block_count)
         run_id = run.run_id
         config_toml = run.config_toml
     bounds = cell_bounds(geometry)
     for line in _summary(fields):
         print(line)
+    if blocks is not None:
+        sizes = " or ".join(map(str, sorted(set(blocks.snapshot_count.tolist()), reverse=True)))
+        print(f"blocks: {blocks.count} consecutive blocks of {sizes} snapshots, for the standard errors of jdem locus")
     setup = AveragingSetup(
         run_file=str(args.run),
         run_id=run_id,
@@ -189,5 +206,5 @@ def _handle(args: argparse.Namespace) -> int:
         run_particle_count=particle_count,
         run_last_step=last_step,
     )
-    print(f"wrote {write_fields(args.out, setup, fields)}")
+    print(f"wrote {write_fields(args.out, setup, fields, blocks)}")
     return 0

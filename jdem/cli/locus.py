@@ -25,8 +25,15 @@ residual):
   on p ≥ p_f (`jdem.analysis.locus.fit_at_fixed_friction`).
 A fit with too few points is reported as such and left out.
 
+Where the fields file has blocks (`jdem fields --blocks B`), every point carries the standard
+errors of its p and |τ| by batch means (`jdem.analysis.locus.block_standard_error`): printed as
+their medians, drawn as error bars, and written as the columns `shear_stress_sd_Pa` (what a
+calibration target reads as the uncertainty of each |τ|) and `pressure_sd_Pa`. The fits stay
+unweighted.
+
 Output: the counts and fits on stdout; `--out` CSV, one row per bin on the
-locus, columns `jdem.runs.csv_files.LOCUS_CSV_COLUMNS` (SI) and `run_particle_steps` (what the
+locus, columns `jdem.runs.csv_files.LOCUS_CSV_COLUMNS` (SI), the standard errors where there are
+blocks, and `run_particle_steps` (what the
 run took, where the fields file records it: a calibration's unit of cost); `--plot` PNG in the style of Fig. 5
 (`jdem.plots.locus`), with `--paper-curves` the paper's fitted curves beside
 them. Errors (a missing or corrupt file, bad options, no bin on the locus, an
@@ -41,12 +48,16 @@ import contextlib
 import math
 from pathlib import Path
 
+import numpy as np
+
 from jdem.analysis.coarse_graining import ToroidalFields
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
     CohesiveLocusFit,
+    LocusPoints,
     ParabolicLocusFit,
+    blocking_check,
     fit_at_fixed_friction,
     fit_cohesive_locus,
     fit_parabolic_locus,
@@ -177,6 +188,26 @@ def _cohesive_line(fit: CohesiveLocusFit) -> str:
     )
 
 
+def _blocking_line(points: LocusPoints) -> str:
+    """The blocking check of the points' |τ| (`jdem.analysis.locus.blocking_check`), as one line."""
+    if points.block_count < 4 or points.block_shear_stress_Pa is None:
+        return f"  blocking check: needs --blocks >= 4 in jdem fields (these fields have {points.block_count})"
+    try:
+        check = blocking_check(points.block_shear_stress_Pa)
+    except ValueError as error:
+        return f"  blocking check: not possible ({error})"
+    line = (
+        f"  blocking check: merging the {check.block_count} blocks in pairs changes the median standard error of |tau| by "
+        f"{check.growth * 100:+.0f} % (uncorrelated blocks: up to {check.white_noise_limit * 100:+.0f} % in 99 % of cases)"
+    )
+    if check.correlated:
+        return line + (
+            "; the blocks are correlated and the errors too small: use fewer, longer blocks or a longer window "
+            "(docs/averaging.md, Standard errors)"
+        )
+    return line + "; consistent with uncorrelated blocks"
+
+
 def _outputs(args: argparse.Namespace) -> list[tuple[str, Path, str]]:
     return [(flag, path, suffix) for flag, path, suffix in (("--out", args.out, ".csv"), ("--plot", args.plot, ".png")) if path is not None]
 
@@ -209,7 +240,11 @@ def _handle(args: argparse.Namespace) -> int:
     chi = limit_adhesion_ratio(plastic, adhesive)
     setup = stored.setup
     surface_margin_m = None if args.surface_margin is None else args.surface_margin * setup.kernel_height_scale_m
-    points = select_locus_points(ToroidalFields(**stored.arrays), min_rate, surface_margin_m)
+    blocks = stored.blocks
+    points = select_locus_points(
+        ToroidalFields(**stored.arrays), min_rate, surface_margin_m,
+        None if blocks is None else blocks.pressure_Pa, None if blocks is None else blocks.shear_stress_Pa,
+    )
     times = setup.snapshot_times_s
     print(
         f"fields {args.fields} of {setup.run_file}: {times.size} snapshots, t = {times[0]:.4g} to {times[-1]:.4g} s "
@@ -234,6 +269,17 @@ def _handle(args: argparse.Namespace) -> int:
         f"pressure {points.pressure_Pa.min():.4g} to {points.pressure_Pa.max():.4g} Pa, |tau| "
         f"{points.shear_stress_Pa.min():.4g} to {points.shear_stress_Pa.max():.4g} Pa on the locus"
     )
+    errors_written = points.shear_stress_sd_Pa is not None
+    if points.shear_stress_sd_Pa is not None and points.pressure_sd_Pa is not None:
+        print(
+            f"standard errors by batch means over {points.block_count} blocks: median {np.median(points.shear_stress_sd_Pa):.3g} Pa "
+            f"in |tau|, {np.median(points.pressure_sd_Pa):.3g} Pa in p"
+        )
+        print(_blocking_line(points))
+        if not np.all(points.shear_stress_sd_Pa > 0.0):
+            errors_written = False
+            print(f"  {int(np.sum(points.shear_stress_sd_Pa <= 0.0))} points with a zero standard error (identical blocks): "
+                  "the CSV leaves the standard errors out, so that it stays a valid calibration target")
     form = "mu* p + c2 min(p/p_f, 1)^2, p_f fitted" if pressure_scale is None else "mu* p + c2 (p/p_f)^2"
     print(f"Eq. 5, |tau| = {form}:")
     try:
@@ -265,7 +311,7 @@ def _handle(args: argparse.Namespace) -> int:
         except ValueError as error:
             print(f"  no fit: {error}")
     if args.out is not None:
-        write_locus_csv(args.out, points, stored.setup.run_particle_steps)
+        write_locus_csv(args.out, points, stored.setup.run_particle_steps, with_errors=errors_written)
         print(f"wrote {args.out} ({points.count} rows)")
     if args.plot is not None:
         # matplotlib is imported only when a plot is asked for: it costs every other run its start-up time

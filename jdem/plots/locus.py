@@ -1,7 +1,8 @@
 """The termination locus |τ| against p, in the style of the paper's Fig. 5; the loci of a sweep's members.
 
 Each bin on the locus is a point coloured by its strain rate γ̇ (a colour bar,
-logarithmic when every γ̇ > 0 and they differ), with the fitted Eq. 5 curve and the
+logarithmic when every γ̇ > 0 and they differ; with its standard errors in p and |τ| as
+error bars where the fields have blocks), with the fitted Eq. 5 curve and the
 high-pressure line μ* p + χ_f c_f drawn over the pressures they were fitted
 to, and optionally the paper's fitted curves: μ* = 0.15, p_f = 200 N/m² and
 c2 = 4, 15, 68 N/m² for kc/k2 = 0, 1/10, 1/5 (Sect. 3.3). Stresses in N/m²
@@ -48,6 +49,12 @@ def draw_locus(
     scatter = axes.scatter(
         points.pressure_Pa, points.shear_stress_Pa, c=rate, norm=norm, cmap="viridis", s=14, edgecolors="none", zorder=3
     )
+    if points.shear_stress_sd_Pa is not None and points.pressure_sd_Pa is not None:
+        axes.errorbar(
+            points.pressure_Pa, points.shear_stress_Pa, xerr=points.pressure_sd_Pa, yerr=points.shear_stress_sd_Pa,
+            fmt="none", ecolor="0.6", elinewidth=0.6, zorder=2,
+            label=f"standard errors ({points.block_count} blocks)",
+        )
     colour_bar = axes.figure.colorbar(scatter, ax=axes)
     colour_bar.set_label(r"strain rate $\dot\gamma$ (1/s)")
     highest = float(np.max(points.pressure_Pa))

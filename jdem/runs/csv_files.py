@@ -12,7 +12,8 @@ Each format is a column tuple and a writer; the header row is the column names.
   `nan` where a bin is empty or a fit failed; the fit columns repeat on every
   row of a height). Described in docs/ring_cell.md.
 - `LOCUS_CSV_COLUMNS`, `write_locus_csv` (`jdem locus --out`): one row per bin
-  on the locus (`LocusPoints`), SI, and a last column `run_particle_steps`: what the
+  on the locus (`LocusPoints`), SI, their standard errors `LOCUS_SD_CSV_COLUMNS` where
+  the fields have blocks, and a last column `run_particle_steps`: what the
   run the locus comes from took (the same on every row; empty where the fields file
   does not record it). Described in docs/averaging.md.
 - `SweepRow` (`jdem sweep`, `summary.csv`): one row per member; `SweepLocusRow`
@@ -131,14 +132,26 @@ def write_profile_csv(path: Path, profiles: SliceProfiles, fits: list[ErrorFunct
 RUN_PARTICLE_STEPS_COLUMN = "run_particle_steps"
 
 
-def write_locus_csv(path: Path, points: LocusPoints, run_particle_steps: int | None) -> None:
-    """The locus points, one row per bin, columns `LOCUS_CSV_COLUMNS` and `RUN_PARTICLE_STEPS_COLUMN`
-    (`run_particle_steps` on every row; an empty cell where it is None)."""
-    columns = [getattr(points, attribute) for _, attribute in LOCUS_CSV_COLUMNS]
+# the locus CSV's standard errors (batch means over the blocks of `jdem fields --blocks`), written after
+# `LOCUS_CSV_COLUMNS` where the points have them; `shear_stress_sd_Pa` is a calibration target's column
+LOCUS_SD_CSV_COLUMNS = (
+    ("shear_stress_sd_Pa", "shear_stress_sd_Pa"),
+    ("pressure_sd_Pa", "pressure_sd_Pa"),
+)
+
+
+def write_locus_csv(path: Path, points: LocusPoints, run_particle_steps: int | None, with_errors: bool = True) -> None:
+    """The locus points, one row per bin, columns `LOCUS_CSV_COLUMNS`, then `LOCUS_SD_CSV_COLUMNS` where the
+    points have standard errors and `with_errors`, then `RUN_PARTICLE_STEPS_COLUMN` (`run_particle_steps` on
+    every row; an empty cell where it is None)."""
+    named = list(LOCUS_CSV_COLUMNS)
+    if with_errors and points.shear_stress_sd_Pa is not None:
+        named += LOCUS_SD_CSV_COLUMNS
+    columns = [getattr(points, attribute) for _, attribute in named]
     run = "" if run_particle_steps is None else str(int(run_particle_steps))
     with path.open("w", newline="") as stream:
         writer = csv.writer(stream)
-        writer.writerow([name for name, _ in LOCUS_CSV_COLUMNS] + [RUN_PARTICLE_STEPS_COLUMN])
+        writer.writerow([name for name, _ in named] + [RUN_PARTICLE_STEPS_COLUMN])
         writer.writerows([f"{value:.9g}" for value in row] + [run] for row in zip(*columns))
 
 

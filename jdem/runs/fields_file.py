@@ -20,6 +20,11 @@ Schema (version 1; the table with units and meanings is in docs/averaging.md,
     /fields/<name>        every field of `jdem.analysis.coarse_graining.ToroidalFields`, under its own
                           name, shapes (Nr,), (Nz,), (), (Nr, Nz), (Nr, Nz, 3) or (Nr, Nz, 3, 3)
                           in (r, φ, z), with its `units` attribute (`FIELD_UNITS`)
+    /blocks/              only with `jdem fields --blocks B` (B >= 2; files without it have none):
+                          the window's snapshots in B consecutive blocks (`BlockStresses`)
+    /blocks/snapshot_count   (B,)           1    snapshots in each block
+    /blocks/pressure_Pa      (B, Nr, Nz)    Pa   p of each block's fields
+    /blocks/shear_stress_Pa  (B, Nr, Nz)    Pa   |τ| of each block's fields
 
 Every dataset has the Fletcher-32 checksum filter. The file is written under a
 temporary name and renamed into place. This module imports h5py and numpy
@@ -162,13 +167,50 @@ _SETUP_DATASETS = (
 
 
 @dataclasses.dataclass(frozen=True)
+class BlockStresses:
+    """p and |τ| of the fields of B consecutive blocks of a window's snapshots (batch means).
+
+    Their scatter gives the standard error of the window's p and |τ| in each bin
+    (`jdem.analysis.locus.block_standard_error`), valid where a block is longer than the
+    fluctuations' correlation time.
+
+    Attributes:
+        snapshot_count: (B,) snapshots in each block (consecutive, sizes differing by at most one).
+        pressure_Pa: (B, Nr, Nz) p of each block (Pa).
+        shear_stress_Pa: (B, Nr, Nz) |τ| of each block (Pa).
+    """
+
+    snapshot_count: np.ndarray
+    pressure_Pa: np.ndarray
+    shear_stress_Pa: np.ndarray
+
+    def __post_init__(self) -> None:
+        blocks = self.snapshot_count.shape[0]
+        if blocks < 2 or self.pressure_Pa.shape != self.shear_stress_Pa.shape or self.pressure_Pa.shape[0] != blocks:
+            raise ValueError(
+                f"blocks: need B >= 2 blocks of equal shapes, got counts {self.snapshot_count.shape}, "
+                f"p {self.pressure_Pa.shape}, |tau| {self.shear_stress_Pa.shape}"
+            )
+
+    @property
+    def count(self) -> int:
+        """B."""
+        return int(self.snapshot_count.shape[0])
+
+
+_BLOCK_DATASETS = (("snapshot_count", "1"), ("pressure_Pa", "Pa"), ("shear_stress_Pa", "Pa"))
+
+
+@dataclasses.dataclass(frozen=True)
 class StoredFields:
-    """A fields file read back: its setup and every field as a numpy array, by `ToroidalFields` name."""
+    """A fields file read back: its setup, every field as a numpy array by `ToroidalFields` name, and the
+    block stresses where the file has them (else None)."""
 
     path: Path
     jdem_version: str
     setup: AveragingSetup
     arrays: dict[str, np.ndarray]
+    blocks: BlockStresses | None = None
 
     @property
     def bin_count(self) -> int:
@@ -180,8 +222,9 @@ def _create(handle: h5py.File, name: str, values: np.ndarray, units: str) -> Non
     handle.create_dataset(name, data=values, fletcher32=values.ndim > 0).attrs["units"] = units
 
 
-def write_fields(path: str | Path, setup: AveragingSetup, fields: ToroidalFields) -> Path:
-    """Write `fields` and `setup` to the HDF5 file `path` (atomically: a temporary file renamed into place)."""
+def write_fields(path: str | Path, setup: AveragingSetup, fields: ToroidalFields, blocks: BlockStresses | None = None) -> Path:
+    """Write `fields`, `setup` and the `blocks` (if any) to the HDF5 file `path` (atomically: a temporary file
+    renamed into place)."""
     path = Path(path)
     names = [field.name for field in dataclasses.fields(fields)]
     missing_units = sorted(set(names) - set(FIELD_UNITS))
@@ -197,6 +240,9 @@ def write_fields(path: str | Path, setup: AveragingSetup, fields: ToroidalFields
         _create(handle, "grid/volume_m3", setup.volume_m3, "m^3")
         for name in names:
             _create(handle, f"fields/{name}", np.asarray(getattr(fields, name)), FIELD_UNITS[name])
+        if blocks is not None:
+            for name, units in _BLOCK_DATASETS:
+                _create(handle, f"blocks/{name}", np.asarray(getattr(blocks, name)), units)
 
     write_hdf5_atomically(path, "the fields file", fill)
     return path
@@ -222,9 +268,14 @@ def read_fields(path: str | Path) -> StoredFields:
             scalars |= {name: int(handle.attrs[name]) for name in _OPTIONAL_ATTRIBUTES if name in handle.attrs}
             arrays = {attribute: handle[name][()] for name, attribute, _ in _SETUP_DATASETS}
             fields = {name: handle[f"fields/{name}"][()] for name in FIELD_UNITS}
+            blocks = BlockStresses(**{name: handle[f"blocks/{name}"][()] for name, _ in _BLOCK_DATASETS}) if "blocks" in handle else None
             version = str(_attribute(handle.attrs["jdem_version"]))
         except KeyError as error:
             raise CorruptFileError(path, f"lacks what its schema requires ({error})") from None
         except OSError as error:
             raise CorruptFileError(path, f"unreadable data ({error})") from None
-    return StoredFields(path=path, jdem_version=version, setup=AveragingSetup(**scalars, **arrays), arrays=fields)
+        except ValueError as error:
+            raise CorruptFileError(path, f"inconsistent blocks ({error})") from None
+    if blocks is not None and blocks.pressure_Pa.shape[1:] != fields["pressure_Pa"].shape:
+        raise CorruptFileError(path, f"blocks of shape {blocks.pressure_Pa.shape[1:]} for fields of {fields['pressure_Pa'].shape}")
+    return StoredFields(path=path, jdem_version=version, setup=AveragingSetup(**scalars, **arrays), arrays=fields, blocks=blocks)

@@ -8,7 +8,10 @@ turns each into a frame (`jdem.analysis.coarse_graining.make_frame`, contacts
 padded to the window's largest count) and adds up their `frame_sums` with
 `combine`, so memory does not grow with the window; the particles are the file's
 radii, masses and fixed mask (`jdem.simulate.particles.spheres_from_masses`).
-`fields_from_sums` turns the result into fields. `jdem.analysis.coarse_graining.square_bins_grid` is the default grid of
+`fields_from_sums` turns the result into fields. With `block_count` B ≥ 2 the same pass also adds
+up the sums of B consecutive blocks of the snapshots (`snapshot_blocks`), whose fields give the
+batch-means standard errors of `jdem locus` (`block_stresses`); the window's own sums are added in
+the same order either way, so its fields do not depend on B. `jdem.analysis.coarse_graining.square_bins_grid` is the default grid of
 `jdem fields` (bins of about one mean radius a0), and `default_window_fields` the fields that
 `jdem fields RUN --from T0 --to T1` computes with its defaults (that grid, a Gaussian kernel of
 width a0), for a whole window in one call (`jdem sweep --locus-from`). Importing this module
@@ -17,7 +20,6 @@ imports JAX (the coarse graining).
 
 from __future__ import annotations
 
-import functools
 import math
 import sys
 
@@ -37,6 +39,7 @@ from jdem.analysis.coarse_graining import (
     make_frame,
 )
 from jdem.errors import ConfigError
+from jdem.runs.fields_file import BlockStresses
 from jdem.runs.ring_run import TIME_TOLERANCE_S, ring_run, run_time_range
 from jdem.scenarios.ring_geometry import RingGeometry
 from jdem.runs.run_file import RunFile
@@ -72,10 +75,22 @@ def material_top_m(run: RunFile, indices: np.ndarray) -> float:
     return max(float(np.max(positions[index, :, 2][free] + run.radius_m[free])) for index in indices)
 
 
+def snapshot_blocks(indices: np.ndarray, block_count: int) -> list[np.ndarray]:
+    """`indices` split into `block_count` consecutive blocks whose sizes differ by at most one (earlier blocks
+    the larger); raises `ConfigError` naming --blocks unless 1 <= block_count <= the number of snapshots."""
+    if not 1 <= block_count <= indices.size:
+        raise ConfigError("--blocks", block_count, f"1 <= B <= {indices.size} (the window's snapshots: each block needs one)")
+    return np.array_split(indices, block_count)
+
+
 def window_sums(
-    run: RunFile, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, space: Space, show_progress: bool
-) -> BinSums:
-    """`BinSums` of the snapshots `indices`, read and added one at a time (contacts padded to the window's most)."""
+    run: RunFile, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, space: Space, show_progress: bool,
+    block_count: int = 1,
+) -> tuple[BinSums, list[BinSums]]:
+    """`BinSums` of the snapshots `indices`, read and added one at a time (contacts padded to the window's most),
+    and those of its `block_count` blocks (`snapshot_blocks`; an empty list for one block)."""
+    blocks = snapshot_blocks(indices, block_count)
+    block_of = np.repeat(np.arange(block_count), [block.size for block in blocks])
     particles = spheres_from_masses(run.radius_m, run.mass_kg, run.fixed)
     capacity = max(1, int(np.max(np.diff(run.offsets)[indices])))  # at least one (empty) slot: `frame_sums` needs C > 0
 
@@ -89,7 +104,18 @@ def window_sums(
         return frame_sums(frame, particles, grid, kernel, space)
 
     progress = tqdm(indices, desc="averaging", unit="snapshot", disable=not show_progress, file=sys.stderr)
-    return functools.reduce(combine, map(snapshot_sums, progress))
+    total: BinSums | None = None
+    block_sums: list[BinSums] = []
+    for position, index in enumerate(progress):
+        sums = snapshot_sums(index)
+        total = sums if total is None else combine(total, sums)
+        if block_count > 1:
+            if block_of[position] == len(block_sums):
+                block_sums.append(sums)
+            else:
+                block_sums[-1] = combine(block_sums[-1], sums)
+    assert total is not None  # `snapshot_blocks` refuses an empty window
+    return total, block_sums
 
 
 INCLUDE_TANGENTIAL = True  # the library's default: stress_Pa includes the (small) tangential contact stress
@@ -97,13 +123,27 @@ OCCUPIED_VOLUME_FRACTION = 0.01  # a bin with a lower volume fraction counts as 
 
 
 def window_fields(
-    run: RunFile, geometry: RingGeometry, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, show_progress: bool
-) -> ToroidalFields:
+    run: RunFile, geometry: RingGeometry, indices: np.ndarray, grid: ToroidalGrid, kernel: Kernel, show_progress: bool,
+    block_count: int = 1,
+) -> tuple[ToroidalFields, BlockStresses | None]:
     """The (r, z) fields of the snapshots `indices` of a ring-cell run of `geometry` (`window_sums`, then
-    `fields_from_sums` within `cell_bounds`)."""
+    `fields_from_sums` within `cell_bounds`), and with `block_count` >= 2 the stresses of its blocks (else None)."""
     space = geometry.space(float(np.max(run.radius_m)), grid.height_range_m[1])
-    sums = window_sums(run, indices, grid, kernel, space, show_progress)
-    return fields_from_sums(sums, grid, kernel, cell_bounds(geometry), INCLUDE_TANGENTIAL, OCCUPIED_VOLUME_FRACTION)
+    sums, block_sums = window_sums(run, indices, grid, kernel, space, show_progress, block_count)
+
+    def fields_of(sums: BinSums) -> ToroidalFields:
+        return fields_from_sums(sums, grid, kernel, cell_bounds(geometry), INCLUDE_TANGENTIAL, OCCUPIED_VOLUME_FRACTION)
+
+    return fields_of(sums), block_stresses([fields_of(block) for block in block_sums]) if block_sums else None
+
+
+def block_stresses(block_fields: list[ToroidalFields]) -> BlockStresses:
+    """The snapshot counts, p and |τ| of each block's fields, stacked on a first axis of B."""
+    return BlockStresses(
+        snapshot_count=np.array([int(fields.snapshot_count) for fields in block_fields]),
+        pressure_Pa=np.stack([np.asarray(fields.pressure_Pa) for fields in block_fields]),
+        shear_stress_Pa=np.stack([np.asarray(fields.shear_stress_Pa) for fields in block_fields]),
+    )
 
 
 def default_window_fields(run: RunFile, start_s: float, end_s: float | None = None) -> ToroidalFields:
@@ -114,4 +154,4 @@ def default_window_fields(run: RunFile, start_s: float, end_s: float | None = No
     indices = window_indices(run, start_s, end_s)
     mean_radius = cell.config.particles.mean_radius_m
     grid = square_bins_grid(cell.geometry, material_top_m(run, indices), mean_radius)
-    return window_fields(run, cell.geometry, indices, grid, Kernel.gaussian(mean_radius), show_progress=False)
+    return window_fields(run, cell.geometry, indices, grid, Kernel.gaussian(mean_radius), show_progress=False)[0]
