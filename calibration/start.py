@@ -36,10 +36,10 @@ import numpy as np
 from jdem.analysis.locus import locus_bins, scaled_min_strain_rate_per_s
 from jdem.errors import ConfigError, SimulationError
 from jdem.runs.driver import OutputPaths, Outcome, canonical_config_toml, resume, start, toml_differences
-from jdem.runs.restart import Restart, load_restart
+from jdem.runs.restart import Restart, load_restart_and_digest
 from jdem.runs.run_averaging import default_window_fields
 from jdem.runs.run_file import open_run
-from jdem.runs.sweep import SweepPaths, member_start, recorded_plan
+from jdem.runs.sweep import SweepPaths, member_start, read_recorded_sweep
 from jdem.scenarios import RunnableConfig
 
 from calibration.objective import locus_misfit
@@ -101,9 +101,9 @@ class CalibrationStart:
 
 def checkpoint_start(checkpoint: Path) -> CalibrationStart:
     """The start from a run's checkpoint (the cached pre-shear or `--start-checkpoint`); its cost is its steps."""
-    restart = load_restart(checkpoint)
+    restart, sha256 = load_restart_and_digest(checkpoint)  # the state and its file's digest from one read
     steps = round(float(restart.state.time_s) / float(restart.system.time_step_s))
-    return CalibrationStart(restart, str(checkpoint), file_sha256(checkpoint), steps * restart.particles.count)
+    return CalibrationStart(restart, str(checkpoint), sha256, steps * restart.particles.count)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +133,8 @@ def sweep_start(
     Raises `ConfigError` for a folder that is not a sweep of a ring cell, a sweep of another cell, a window
     without snapshots, or a sweep none of whose members has a bin inside the target's pressure range.
     """
-    plan = recorded_plan(folder)
+    sweep = read_recorded_sweep(folder)  # one read: the plan, the members' states and the digest from the same bytes
+    plan = sweep.plan
     config = plan.config
     if config.scenario != "ring_cell":
         raise ConfigError("--start-sweep scenario", config.scenario, '"ring_cell" (a calibration needs a locus)')
@@ -168,6 +169,6 @@ def sweep_start(
     for candidate in ranking:
         log(f"  {candidate.label}: kc/k2 = {candidate.kc_over_k2:g}, mu = {candidate.mu:g}, misfit {candidate.misfit:.4g} over {candidate.bins} bins")
     best = next(member for member in plan.members if member.label == ranking[0].label)
-    chosen = member_start(folder, plan, best)
+    chosen = member_start(sweep, best)
     source = f"{paths.checkpoint} member {best.label} (t = {float(chosen.restart.state.time_s):.4g} s)"
-    return CalibrationStart(chosen.restart, source, file_sha256(paths.checkpoint), chosen.sweep_particle_steps, tuple(ranking))
+    return CalibrationStart(chosen.restart, source, sweep.checkpoint_sha256, chosen.sweep_particle_steps, tuple(ranking))

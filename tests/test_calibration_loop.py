@@ -10,6 +10,7 @@ its errors (exit code 2, nothing overwritten).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import shutil
@@ -434,12 +435,14 @@ def test_a_start_sweep_gives_its_member_nearest_the_target_at_that_members_param
     assert document["start_particle_steps"] == int(member_steps.sum()) * document["cell"]["particles"] > 0
     from calibration.start import sweep_start  # the state continued is the member's at the sweep's end, bit for bit
     from jdem.runs.run_file import open_run
-    from jdem.runs.sweep import member_start, recorded_plan
+    from jdem.runs.sweep import member_start, read_recorded_sweep
     start = sweep_start(sweep, parse_config(load_toml(cell["config"])), with_relative_uncertainty(read_target(target, drop_tensile=True)), 0.0, print)
-    plan = recorded_plan(sweep)  # a sweep that has not reached its end (here: one asked to run twice as long) is refused
+    assert start.sha256 == hashlib.sha256((sweep / "sweep.checkpoint.h5").read_bytes()).hexdigest()
+    recorded = read_recorded_sweep(sweep)  # a sweep that has not reached its end (here: one asked to run twice as long) is refused
+    plan = recorded.plan
     longer = dataclasses.replace(plan, config=dataclasses.replace(plan.config, run=dataclasses.replace(plan.config.run, duration_s=2 * plan.config.run.duration_s)))
     with pytest.raises(ConfigError, match="member_001_mu0.5 is at step 600 of 1200"):
-        member_start(sweep, longer, longer.members[1])
+        member_start(dataclasses.replace(recorded, plan=longer), longer.members[1])
     with open_run(member) as run:
         last = run.snapshot(run.snapshot_count - 1)
     assert last.step == int(start.restart.state.step) == int(member_steps[1])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import shutil
 from pathlib import Path
 
@@ -25,8 +26,9 @@ from jdem.errors import ConfigError
 from jdem.forward import WindowSpec, jitted_window_map, make_window_map, run_window
 from jdem.pytree import replace
 from jdem.runs.fields_file import read_fields
-from jdem.runs.restart import Restart, load_restart
-from jdem.runs.run_file import open_run
+from jdem.runs.checkpoint import read_checkpoint_file, read_checkpoint_image
+from jdem.runs.restart import Restart, load_restart, load_restart_and_digest
+from jdem.runs.run_file import CorruptFileError, open_run
 
 from small_ring import STEPS_PER_CHUNK, TIME_STEP_S, sheared_small_ring
 
@@ -254,3 +256,20 @@ def test_the_default_segment_is_near_a_quarter_of_the_square_root_of_the_window(
 def test_load_restart_refuses_a_missing_checkpoint(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="checkpoint"):
         load_restart(tmp_path / "nothing.checkpoint.h5")
+
+
+def test_a_restart_and_its_files_digest_come_from_one_read_and_are_the_checkpoints(pipeline: Pipeline, tmp_path: Path) -> None:
+    start = pipeline.run.parent / "start.checkpoint.h5"
+    restart, digest = load_restart_and_digest(start)
+    assert digest == hashlib.sha256(start.read_bytes()).hexdigest()
+    arrays, metadata = read_checkpoint_file(start)
+    image_arrays, image_metadata, _ = read_checkpoint_image(start)
+    assert image_metadata == metadata and image_arrays.keys() == arrays.keys()
+    for name, values in arrays.items():
+        np.testing.assert_array_equal(image_arrays[name], values, err_msg=name)
+    for got, want in zip(jax.tree.leaves(restart.state), jax.tree.leaves(pipeline.restart.state)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    truncated = tmp_path / "truncated.checkpoint.h5"
+    truncated.write_bytes(start.read_bytes()[:4096])
+    with pytest.raises(CorruptFileError, match="truncated or corrupt"):
+        load_restart_and_digest(truncated)

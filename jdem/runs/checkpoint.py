@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 from pathlib import Path
 from typing import Any, TypeVar
@@ -173,6 +174,28 @@ def _python(value: Any) -> Any:
 def read_checkpoint_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The arrays and attributes of a checkpoint, with its checksum verified. Raises `CorruptFileError`."""
     handle, _ = open_h5(path)
+    return _verified_contents(path, handle)
+
+
+def read_checkpoint_image(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
+    """`read_checkpoint_file` from one read of the file's bytes, and the SHA-256 of those bytes (hex).
+
+    The state and the digest then come from the same bytes, even if a writer replaces the file meanwhile.
+    Raises `ConfigError` for a missing file, `CorruptFileError` for an unreadable or corrupt one.
+    """
+    if not path.is_file():
+        raise ConfigError("file", str(path), "an existing file", f"{path}: no such file")
+    try:
+        image = path.read_bytes()
+        handle = h5py.File(io.BytesIO(image), "r")
+    except OSError as error:
+        raise CorruptFileError(path, f"not a readable HDF5 file (truncated or corrupt?): {error}") from None
+    arrays, metadata = _verified_contents(path, handle)
+    return arrays, metadata, hashlib.sha256(image).hexdigest()
+
+
+def _verified_contents(path: Path, handle: h5py.File) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays and attributes of the open checkpoint `handle` (closed here), its checksum verified."""
     with handle:
         check_schema(path, handle.attrs, FORMAT, SCHEMA_VERSION)
         try:
@@ -191,6 +214,14 @@ def read_checkpoint_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, A
 def load_checkpoint(path: Path, state_template: SimulationState, particles_template: Particles) -> Checkpoint:
     """Load and verify a checkpoint; the templates (arrays or `jax.eval_shape` structs) give the pytree structure."""
     arrays, metadata = read_checkpoint_file(path)
+    return checkpoint_from_contents(path, arrays, metadata, state_template, particles_template)
+
+
+def checkpoint_from_contents(
+    path: Path, arrays: dict[str, np.ndarray], metadata: dict[str, Any], state_template: SimulationState,
+    particles_template: Particles,
+) -> Checkpoint:
+    """The `Checkpoint` of contents read by `read_checkpoint_file` or `read_checkpoint_image` from `path` (named in errors)."""
 
     def group(prefix: str) -> dict[str, np.ndarray]:
         return {name[len(prefix) :]: value for name, value in arrays.items() if name.startswith(prefix)}

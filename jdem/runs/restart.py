@@ -5,6 +5,7 @@ engine needs to continue from it without the driver: the config it records, the 
 checkpoint's contact-list sizes, the contact law of the config, the particles and the state. The
 scenario is rebuilt from the recorded config (a ring cell loads its filling from the cache, as
 `jdem run --resume` does); the state and the particles are the checkpoint's, bit for bit.
+`load_restart_and_digest` also gives the SHA-256 of the file, from the same one read.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError
-from jdem.runs.checkpoint import load_checkpoint, read_checkpoint_file
+from jdem.runs.checkpoint import checkpoint_from_contents, read_checkpoint_image
 from jdem.runs.ring_run import recorded_config
 from jdem.scenarios import RunnableConfig, Scenario, build_scenario
 from jdem.simulate.engine import SimulationState, System, initialize
@@ -53,12 +54,18 @@ def state_template(scenario: Scenario) -> SimulationState:
 
 def load_restart(checkpoint_file: str | Path) -> Restart:
     """The checkpoint at `checkpoint_file` as a `Restart`; raises `ConfigError` for a missing or corrupt file."""
+    return load_restart_and_digest(checkpoint_file)[0]
+
+
+def load_restart_and_digest(checkpoint_file: str | Path) -> tuple[Restart, str]:
+    """`load_restart` and the SHA-256 of the checkpoint file's bytes (hex), both from one read of the file."""
     path = Path(checkpoint_file)
     if not path.is_file():
         raise ConfigError("checkpoint", str(path), "an existing checkpoint file (run.checkpoint.h5 beside a run)")
-    _, metadata = read_checkpoint_file(path)
+    arrays, metadata, sha256 = read_checkpoint_image(path)
     config = recorded_config(path, metadata["config_toml"])
     scenario = build_scenario(config)
-    checkpoint = load_checkpoint(path, state_template(scenario), scenario.particles)
+    checkpoint = checkpoint_from_contents(path, arrays, metadata, state_template(scenario), scenario.particles)
     system = dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
-    return Restart(config=config, system=system, law=scenario.law, particles=checkpoint.particles, state=checkpoint.state)
+    restart = Restart(config=config, system=system, law=scenario.law, particles=checkpoint.particles, state=checkpoint.state)
+    return restart, sha256

@@ -74,7 +74,14 @@ from jdem.atomic_files import fsync_path
 from jdem.config import to_mapping, with_overrides
 from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError
-from jdem.runs.checkpoint import Checkpoint, RunProgress, load_checkpoint, read_checkpoint_file, save_checkpoint
+from jdem.runs.checkpoint import (
+    Checkpoint,
+    RunProgress,
+    checkpoint_from_contents,
+    read_checkpoint_file,
+    read_checkpoint_image,
+    save_checkpoint,
+)
 from jdem.runs.csv_files import SweepLocusRow, SweepRow, write_rows_csv
 from jdem.runs.driver import (
     FaultLimits,
@@ -507,11 +514,14 @@ def batched_template(template: Any, size: int) -> Any:
     return jax.tree_util.tree_map(lambda leaf: jax.ShapeDtypeStruct((size, *leaf.shape), leaf.dtype), template)
 
 
-def _load_batch(plan: SweepPlan, paths: SweepPaths, show_progress: bool) -> tuple[Scenario, Checkpoint, System]:
-    """The scenario of `plan`, the sweep's checkpoint (every member's state) and the system with its contact-list sizes."""
+def _load_batch(
+    plan: SweepPlan, path: Path, contents: tuple[dict[str, np.ndarray], dict[str, Any]], show_progress: bool
+) -> tuple[Scenario, Checkpoint, System]:
+    """The scenario of `plan`, the sweep's checkpoint (every member's state) from the `contents` of its file
+    `path`, and the system with its contact-list sizes."""
     scenario = build_scenario(plan.config, show_progress)
     template = batched_template(state_template(scenario), len(plan.members))
-    checkpoint = load_checkpoint(paths.checkpoint, template, scenario.particles)
+    checkpoint = checkpoint_from_contents(path, *contents, template, scenario.particles)
     return scenario, checkpoint, dataclasses.replace(scenario.system, contact_list=checkpoint.contact_list)
 
 
@@ -525,7 +535,7 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
         message = f"--resume: no checkpoint {paths.checkpoint} to resume from (start the sweep without --resume)"
         raise ConfigError("--resume", str(paths.checkpoint), "an existing checkpoint", message)
     with writer_lock(paths.checkpoint):
-        scenario, checkpoint, system = _load_batch(plan, paths, show_progress)
+        scenario, checkpoint, system = _load_batch(plan, paths.checkpoint, read_checkpoint_file(paths.checkpoint), show_progress)
         differences = toml_differences(checkpoint.config_toml, plan.toml())
         if differences:
             raise ConfigError(
@@ -553,17 +563,40 @@ def resume_sweep(plan: SweepPlan, folder: Path, devices: int, show_progress: boo
         return _advance(sweep, system, checkpoint.state, checkpoint.progress, active, show_progress, log)
 
 
-def recorded_plan(folder: Path) -> SweepPlan:
-    """The plan of the sweep in `folder` as its checkpoint records it (`SweepPlan.toml`: the axes and the base
-    config, `--set` included). Raises `ConfigError` without a checkpoint, `CorruptFileError` for a corrupt one."""
+@dataclasses.dataclass(frozen=True)
+class RecordedSweep:
+    """The checkpoint of the sweep in a folder, read once (`read_recorded_sweep`).
+
+    Attributes:
+        folder: the sweep's folder.
+        plan: its plan as the checkpoint records it (`SweepPlan.toml`: the axes and the base config, `--set` included).
+        arrays, metadata: the checkpoint's contents, its checksum verified.
+        checkpoint_sha256: the SHA-256 of the file's bytes those contents were read from (hex).
+    """
+
+    folder: Path
+    plan: SweepPlan
+    arrays: dict[str, np.ndarray]
+    metadata: dict[str, Any]
+    checkpoint_sha256: str
+
+
+def read_recorded_sweep(folder: Path) -> RecordedSweep:
+    """The sweep in `folder` from one read of its checkpoint. Raises `ConfigError` without a checkpoint,
+    `CorruptFileError` for a corrupt one."""
     paths = SweepPaths(folder)
     if not paths.checkpoint.is_file():
         allowed = "a folder of jdem sweep (with its sweep.checkpoint.h5)"
         raise ConfigError("sweep", str(folder), allowed, f"invalid sweep folder {folder}: no {paths.checkpoint}; allowed {allowed}")
-    _, metadata = read_checkpoint_file(paths.checkpoint)
+    arrays, metadata, sha256 = read_checkpoint_image(paths.checkpoint)
     recorded = tomllib.loads(metadata["config_toml"])
     axes = [SweepAxis(key, tuple(recorded["sweep"]["values"][key])) for key in recorded["sweep"]["keys"]]
-    return plan_sweep(axes, member_configure(recorded["config"], []))
+    return RecordedSweep(folder, plan_sweep(axes, member_configure(recorded["config"], [])), arrays, metadata, sha256)
+
+
+def recorded_plan(folder: Path) -> SweepPlan:
+    """The plan of the sweep in `folder` as its checkpoint records it (`read_recorded_sweep`)."""
+    return read_recorded_sweep(folder).plan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -582,11 +615,13 @@ class MemberStart:
     sweep_particle_steps: int
 
 
-def member_start(folder: Path, plan: SweepPlan, member: Member) -> MemberStart:
-    """The state of `member` of the sweep `plan` in `folder` at the sweep's end, bit for bit, as a start for the
-    forward map or a calibration. Raises `ConfigError` if the member has not reached the end (an interrupted sweep:
-    `jdem sweep --resume` finishes it)."""
-    scenario, checkpoint, system = _load_batch(plan, SweepPaths(folder), show_progress=False)
+def member_start(sweep: RecordedSweep, member: Member) -> MemberStart:
+    """The state of `member` of the `sweep` at its end, bit for bit, as a start for the forward map or a
+    calibration. Raises `ConfigError` if the member has not reached the end of the sweep's plan (an interrupted
+    sweep: `jdem sweep --resume` finishes it)."""
+    folder, plan = sweep.folder, sweep.plan
+    path = SweepPaths(folder).checkpoint
+    scenario, checkpoint, system = _load_batch(plan, path, (sweep.arrays, sweep.metadata), show_progress=False)
     step, end = int(np.asarray(checkpoint.state.step)[member.index]), scenario.schedule.total_steps
     if step != end:
         message = (
