@@ -1,7 +1,10 @@
 """The calibration objective: parameter transforms and the misfit of a window's locus to a target.
 
-Pure jax.numpy, jittable, vmappable and differentiable; no files, no host round trip (the
-target is a constant of the trace).
+Pure jax.numpy, jittable, vmappable and differentiable; no files, no host round trip. The
+target enters as a `TargetCurve` (its points sorted by pressure, a pytree of arrays), which may
+be an argument of a compiled program: one program then serves every target of as many points
+(`calibration.optimizer` compiles its differentiated window so). A `Target` is accepted too
+and sorted on the host.
 
 **Parameters.** The optimiser works on z = (log kc/k2, logit μ) ∈ R², so that every step gives
 kc/k2 > 0 and μ ∈ (0, 1) (`to_unconstrained`, `from_unconstrained`). kc/k2 = 0 (no adhesion)
@@ -54,6 +57,7 @@ from jax import Array
 
 from jdem.analysis.locus import LocusBins
 from jdem.errors import ConfigError
+from jdem.pytree import pytree_dataclass
 from jdem.safe_math import safe_divide
 
 from calibration.targets import Target
@@ -75,12 +79,39 @@ def from_unconstrained(z: Array) -> tuple[Array, Array]:
     return jnp.exp(z[..., 0]), jax.nn.sigmoid(z[..., 1])
 
 
-def _sorted_target(target: Target) -> tuple[Array, Array, Array | None]:
+@pytree_dataclass
+class TargetCurve:
+    """A target's points sorted by pressure (stable), as the objective interpolates them; arrays (P,).
+
+    Attributes:
+        pressure_Pa: p of the points, non-decreasing (Pa).
+        shear_stress_Pa: their |τ| (Pa).
+        sd_Pa: their standard deviations (Pa), or None where the target has none.
+    """
+
+    pressure_Pa: Array
+    shear_stress_Pa: Array
+    sd_Pa: Array | None
+
+    @property
+    def count(self) -> int:
+        """P."""
+        return int(self.pressure_Pa.shape[0])
+
+
+def target_curve(target: Target) -> TargetCurve:
+    """The `TargetCurve` of `target` (sorted on the host)."""
     order = np.argsort(target.pressure_Pa, kind="stable")
-    pressure = jnp.asarray(target.pressure_Pa[order])
-    shear = jnp.asarray(np.abs(target.shear_stress_Pa[order]))
-    sd = None if target.shear_stress_sd_Pa is None else jnp.asarray(target.shear_stress_sd_Pa[order])
-    return pressure, shear, sd
+    return TargetCurve(
+        pressure_Pa=jnp.asarray(target.pressure_Pa[order]),
+        shear_stress_Pa=jnp.asarray(np.abs(target.shear_stress_Pa[order])),
+        sd_Pa=None if target.shear_stress_sd_Pa is None else jnp.asarray(target.shear_stress_sd_Pa[order]),
+    )
+
+
+def _sorted_target(target: Target | TargetCurve) -> tuple[Array, Array, Array | None]:
+    curve = target if isinstance(target, TargetCurve) else target_curve(target)
+    return curve.pressure_Pa, curve.shear_stress_Pa, curve.sd_Pa
 
 
 def _safe_pressure(target_pressure: Array, pressure_Pa: Array) -> tuple[Array, Array]:
@@ -89,7 +120,7 @@ def _safe_pressure(target_pressure: Array, pressure_Pa: Array) -> tuple[Array, A
     return jnp.where(finite, pressure_Pa, target_pressure[0]), finite
 
 
-def target_shear_at(target: Target, pressure_Pa: Array) -> tuple[Array, Array]:
+def target_shear_at(target: Target | TargetCurve, pressure_Pa: Array) -> tuple[Array, Array]:
     """The target's |τ| interpolated linearly at `pressure_Pa` (Pa), and where that is inside its range.
 
     Returns:
@@ -102,16 +133,17 @@ def target_shear_at(target: Target, pressure_Pa: Array) -> tuple[Array, Array]:
     return jnp.interp(pressure, xp, fp), jax.lax.stop_gradient(inside.astype(pressure.dtype))
 
 
-def _check_scale(target: Target, scale_Pa: Array | float | None) -> None:
+def _check_scale(target: Target | TargetCurve, scale_Pa: Array | float | None) -> None:
     if target.count < 1:
         raise ConfigError("target", "no points", "a target with at least one point")
-    if scale_Pa is None and target.shear_stress_sd_Pa is None:
+    has_sd = target.sd_Pa is not None if isinstance(target, TargetCurve) else target.shear_stress_sd_Pa is not None
+    if scale_Pa is None and not has_sd:
         raise ConfigError("scale_Pa", None, "a stress scale > 0 (Pa) for a target without shear_stress_sd")
     if isinstance(scale_Pa, (int, float)) and not (np.isfinite(scale_Pa) and scale_Pa > 0.0):
         raise ConfigError("scale_Pa", scale_Pa, "a finite stress scale > 0 (Pa)")
 
 
-def _weights_and_standardised(bins: LocusBins, target: Target, scale_Pa: Array | float | None) -> tuple[Array, Array]:
+def _weights_and_standardised(bins: LocusBins, target: Target | TargetCurve, scale_Pa: Array | float | None) -> tuple[Array, Array]:
     """(w_b, r_b) of every bin, both finite everywhere; r_b is 0 where w_b is 0."""
     _check_scale(target, scale_Pa)
     xp, fp, sd = _sorted_target(target)
@@ -129,7 +161,7 @@ def _weights_and_standardised(bins: LocusBins, target: Target, scale_Pa: Array |
     return weight, standardised
 
 
-def residuals(bins: LocusBins, target: Target, scale_Pa: Array | float | None = None) -> Array:
+def residuals(bins: LocusBins, target: Target | TargetCurve, scale_Pa: Array | float | None = None) -> Array:
     """(B,) √w_b r_b: the weighted standardised residual of every bin, 0 off the locus or outside the target.
 
     Σ residuals² is the χ² of the window (with the target's sd) and `locus_misfit` is
@@ -142,17 +174,17 @@ def residuals(bins: LocusBins, target: Target, scale_Pa: Array | float | None = 
     return root * standardised
 
 
-def bin_weights(bins: LocusBins, target: Target, scale_Pa: Array | float | None = None) -> Array:
+def bin_weights(bins: LocusBins, target: Target | TargetCurve, scale_Pa: Array | float | None = None) -> Array:
     """(B,) w_b: the bin's locus weight where its p lies inside the target's range, else 0 (no gradient)."""
     return _weights_and_standardised(bins, target, scale_Pa)[0]
 
 
-def locus_misfit(bins: LocusBins, target: Target, scale_Pa: Array | float | None = None) -> tuple[Array, Array]:
+def locus_misfit(bins: LocusBins, target: Target | TargetCurve, scale_Pa: Array | float | None = None) -> tuple[Array, Array]:
     """(misfit, count): the weighted mean of r_b² over the usable bins, and Σ w_b (see the module docstring).
 
     Args:
         bins: the window's `LocusBins` (B,).
-        target: the target in the model's units (Pa; `calibration.units.scaled`).
+        target: the target in the model's units (Pa; `calibration.units.scaled`), or its `TargetCurve`.
         scale_Pa: σ_b where the target has no standard deviation (Pa), e.g. `default_scale_Pa(target)`;
             ignored where it has one.
 

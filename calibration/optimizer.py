@@ -103,7 +103,7 @@ from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_f
 from jdem.simulate.engine import SimulationState, System
 from jdem.simulate.particles import Particles
 
-from calibration.objective import bin_weights, from_unconstrained, residuals, to_unconstrained
+from calibration.objective import TargetCurve, bin_weights, from_unconstrained, residuals, target_curve, to_unconstrained
 from calibration.settings import PARAMETERS, CalibrationSettings
 from calibration.targets import Target
 
@@ -214,20 +214,27 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
     def forward(state: SimulationState, z: Array, particles: Particles) -> WindowResult:
         return window(state, problem.law_at(z), particles)
 
-    def measured(state: SimulationState, z: Array, particles: Particles) -> Measured:
+    def measured(state: SimulationState, z: Array, particles: Particles, target: TargetCurve) -> Measured:
         def residual_of(z_free: Array):
             result = window(state, problem.law_at(z.at[free].set(z_free)), particles)
             candidates = locus_bins(result.fields, 0.0)  # every occupied bin with a valid γ̇: selected on the host
-            return residuals(candidates, problem.target, problem.scale_Pa), (candidates, result)
+            return residuals(candidates, target, problem.scale_Pa), (candidates, result)
 
         jacobian, (candidates, result) = jax.jacfwd(residual_of, has_aux=True)(z[free])
-        return Measured(jacobian, bin_weights(candidates, problem.target, problem.scale_Pa), result)
+        return Measured(jacobian, bin_weights(candidates, target, problem.scale_Pa), result)
 
     started = time.perf_counter()
     arguments = (state, jnp.asarray(z), problem.particles)
+    # the target is an argument, not a constant: the program (and the persistent cache's copy of it) serves
+    # every target of as many points on this cell, so a calibration against a new target compiles nothing new
+    curve = target_curve(problem.target)
     compiled_forward = jax.jit(forward).lower(*arguments).compile()
-    compiled_measured = jax.jit(measured).lower(*arguments).compile()
-    return CompiledWindows(compiled_forward, compiled_measured, time.perf_counter() - started)
+    compiled_measured = jax.jit(measured).lower(*arguments, curve).compile()
+
+    def measured_against_target(state: SimulationState, z: Array, particles: Particles) -> Measured:
+        return compiled_measured(state, z, particles, curve)
+
+    return CompiledWindows(compiled_forward, measured_against_target, time.perf_counter() - started)
 
 
 # --------------------------------------------------------------------------- one iteration
@@ -504,7 +511,9 @@ def _compile_key(problem: Problem, system: System) -> tuple:
 class Windows:
     """The compiled windows of a calibration, recompiled when the capacities grow (`compile_s`: this
     calibration's compile time, s). Compilations are shared, within a process, by calibrations of the
-    same problem (a resume, a test), the `_COMPILED_SIZE` most recent."""
+    same problem (a resume, a test), the `_COMPILED_SIZE` most recent; across processes the persistent
+    compilation cache holds them, and since the target is an argument of the differentiated window
+    (`compile_windows`), one cell's programs serve every target of as many points."""
 
     def __init__(self, problem: Problem) -> None:
         self.problem = problem

@@ -32,7 +32,7 @@ from jdem.forward import ring_window_spec
 from jdem.runs.restart import load_restart
 from jdem.runs.run_file import differing_datasets
 
-from calibration.objective import default_scale_Pa, residuals, with_relative_uncertainty
+from calibration.objective import residuals, with_relative_uncertainty
 from calibration.optimizer import (
     IterationRecord,
     Measured,
@@ -295,8 +295,10 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
     restart = load_restart(cell["checkpoint"])
     settings = CalibrationSettings(window_steps=100, steps_per_frame=50)
     spec, kernel = ring_window_spec(restart.config, restart.state, restart.particles, 100, 50)  # as `jdem calibrate`'s
-    target = read_target(cell["target"])
-    problem = Problem(spec, kernel, target, default_scale_Pa(target), restart.law, restart.particles, settings, measured_sd=False)
+    # the target as `jdem calibrate` weighs it (relative uncertainties): the compiled windows are then the ones the
+    # end-to-end tests below use, from the compilation cache
+    target = with_relative_uncertainty(read_target(cell["target"]))
+    problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, measured_sd=False)
     z = jnp.asarray(to_z(0.2, 0.01))
     windows = Windows(problem).for_system(restart.system, restart.state, z)  # compiled once for the tests of this module
     measured = windows.measured(restart.state, z, restart.particles)

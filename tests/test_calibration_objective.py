@@ -18,6 +18,7 @@ from calibration.objective import (
     from_unconstrained,
     locus_misfit,
     residuals,
+    target_curve,
     target_shear_at,
     to_unconstrained,
 )
@@ -158,3 +159,28 @@ def test_the_misfit_jits_and_vmaps_over_a_batch_of_windows():
     shear = np.stack([interpolated(BIN_PRESSURE), interpolated(BIN_PRESSURE) + 1.0])
     batched = jax.jit(jax.vmap(lambda s: locus_misfit(bins_of(BIN_PRESSURE, s, BIN_WEIGHT), TARGET, 10.0)[0]))
     np.testing.assert_allclose(np.asarray(batched(jnp.asarray(shear))), [0.0, 0.01], atol=1e-20, rtol=1e-12)
+
+
+def test_one_compiled_objective_serves_every_target_of_as_many_points():
+    """The target as an argument (`TargetCurve`): one trace serves two targets of 5 points (a target with standard
+    deviations is another structure), and each target's misfit and residuals are those of the target as a constant."""
+    traces = []
+
+    def misfit_and_residuals(bins, curve):
+        traces.append(curve.sd_Pa is None)
+        return locus_misfit(bins, curve, 10.0), residuals(bins, curve, 10.0)
+
+    compiled = jax.jit(misfit_and_residuals)
+    bins = bins_of(BIN_PRESSURE, locus_Pa(BIN_PRESSURE) + 3.0, BIN_WEIGHT)
+    other = Target(pressure_Pa=TARGET_PRESSURE[::-1] * 1.2, shear_stress_Pa=0.5 * locus_Pa(TARGET_PRESSURE[::-1]))
+    with_sd = Target(TARGET_PRESSURE, locus_Pa(TARGET_PRESSURE), shear_stress_sd_Pa=np.full(5, 4.0))
+    for target in (TARGET, other, with_sd):
+        curve = target_curve(target)
+        assert np.all(np.diff(np.asarray(curve.pressure_Pa)) >= 0.0)
+        (misfit, count), vector = compiled(bins, curve)
+        expected_misfit, expected_count = locus_misfit(bins, target, 10.0)
+        # to round-off: the compiled program fuses the sums differently from the eager calls
+        assert float(misfit) == pytest.approx(float(expected_misfit), rel=1e-13) and float(count) == float(expected_count)
+        np.testing.assert_allclose(np.asarray(vector), np.asarray(residuals(bins, target, 10.0)), rtol=1e-13, atol=1e-15)
+    assert traces == [True, False]  # `other` reused the first trace; the sd is another structure
+    assert float(compiled(bins, target_curve(other))[0][0]) != float(compiled(bins, target_curve(TARGET))[0][0])
