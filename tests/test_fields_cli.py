@@ -230,8 +230,8 @@ def test_a_window_without_contacts_has_no_contact_stress(tmp_path: Path) -> None
         (["--from", "0", "--bin-size=-1e-3"], "invalid --bin-size = -0.001"),
         (["--from", "0", "--kernel", "bin", "--width", "1e-3"], "invalid --width = 0.001: allowed no width with --kernel bin"),
         (["--from", "0", "--width", "0"], "invalid --width = 0.0"),
-        (["--from", "0", "--blocks", "1"], "invalid --blocks = 1: allowed a number of blocks >= 2"),
-        (["--from", "0.5", "--blocks", "3"], "invalid --blocks = 3: allowed 1 <= B <= 2 (the window's snapshots"),
+        (["--from", "0", "--blocks", "1"], "invalid --blocks = 1: allowed 2 <= B <= 3 (the window's snapshots"),
+        (["--from", "0.5", "--blocks", "3"], "invalid --blocks = 3: allowed 2 <= B <= 2 (the window's snapshots"),
     ],
 )
 def test_bad_options_exit_2_naming_the_option_and_write_nothing(ring_run: Path, tmp_path: Path, capsys, options, message) -> None:

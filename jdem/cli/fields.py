@@ -49,7 +49,6 @@ from jdem.runs.run_averaging import (
     INCLUDE_TANGENTIAL,
     OCCUPIED_VOLUME_FRACTION,
     material_top_m,
-    snapshot_blocks,
     window_fields,
     window_indices,
 )
@@ -149,13 +148,12 @@ def _handle(args: argparse.Namespace) -> int:
     check_output_path("--out", args.out, args.force, ".h5")
     if args.out.exists() and args.run.exists() and args.out.samefile(args.run):
         raise ConfigError("--out", str(args.out), "a file other than the run file")
-    if args.blocks is not None and args.blocks < 2:
-        raise ConfigError("--blocks", args.blocks, "a number of blocks >= 2 (leave it out for none)")
     with open_run(args.run) as run:
         cell = ring_run(run)
         indices = window_indices(run, args.start_s, args.end_s)
+        if args.blocks is not None and not 2 <= args.blocks <= indices.size:
+            raise ConfigError("--blocks", args.blocks, f"2 <= B <= {indices.size} (the window's snapshots: each block needs one)")
         block_count = 1 if args.blocks is None else args.blocks
-        snapshot_blocks(indices, block_count)  # checked before anything is averaged
         kernel = averaging_kernel(args, cell)
         top = material_top_m(run, indices)
         grid = averaging_grid(args, cell, top)
