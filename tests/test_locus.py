@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,6 +14,8 @@ from jdem.analysis.coarse_graining import Kernel, ToroidalGrid
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
     PAPER_PRESSURE_SCALE_PA,
+    LocusPoints,
+    block_fit_standard_errors,
     block_standard_error,
     blocking_check,
     fit_cohesive_locus,
@@ -137,6 +140,29 @@ def test_the_blocking_check_finds_correlated_blocks_and_needs_four() -> None:
         blocking_check(values[:3])
     with pytest.raises(ValueError, match="whose blocks differ"):
         blocking_check(np.ones((4, 3)))
+
+
+def test_batch_means_errors_of_a_fit_are_the_scatter_of_the_blocks_fits() -> None:
+    """Blocks whose |τ| are the window's shifted by c·o_b (o = −1.5, −0.5, 0.5, 1.5): the linear Eq. 5 fit of
+    block b is the window's plus o_b c (XᵀX)⁻¹Xᵀ1, so the errors are |c (XᵀX)⁻¹Xᵀ1| s(o)/2 (numpy lstsq here)."""
+    pressure, shear = synthetic_points(15.0, 0.0, seed=4, count=30)
+    offsets, shift = np.array([-1.5, -0.5, 0.5, 1.5]), 2.0
+    points = LocusPoints(
+        pressure_Pa=pressure, shear_stress_Pa=shear, strain_rate_per_s=np.ones(30), radius_m=np.zeros(30),
+        height_m=np.zeros(30), volume_fraction=np.ones(30), coordination_number=np.ones(30), min_strain_rate_per_s=0.0,
+        candidate_count=30, block_pressure_Pa=np.tile(pressure, (4, 1)), block_shear_stress_Pa=shear[None] + shift * offsets[:, None],
+    )
+
+    def eq5(p, t):
+        fit = fit_parabolic_locus(p, t, PAPER_PRESSURE_SCALE_PA)
+        return fit.friction, fit.cohesion_Pa
+
+    design = np.stack([pressure, (pressure / PAPER_PRESSURE_SCALE_PA) ** 2], axis=1)
+    response = np.linalg.lstsq(design, np.ones(30), rcond=None)[0]  # the fit's change per Pa of shift
+    expected = np.abs(shift * response) * offsets.std(ddof=1) / 2.0
+    np.testing.assert_allclose(block_fit_standard_errors(points, eq5), expected, rtol=1e-9)
+    with pytest.raises(ValueError, match="no blocks"):
+        block_fit_standard_errors(dataclasses.replace(points, block_pressure_Pa=None, block_shear_stress_Pa=None), eq5)
 
 
 def test_eq5_depends_on_c2_and_pf_only_through_c2_over_pf_squared():

@@ -173,6 +173,7 @@ def test_blocks_give_every_point_its_standard_errors_in_the_csv_a_target_reads_a
     # the offsets are a trend (perfectly correlated blocks): merged in pairs (−1, +1) their error grows to 1 from sqrt(5/3)/2
     assert f"changes the median standard error of |tau| by {(1.0 / standard_error - 1.0) * 100:+.0f} %" in printed
     assert "the blocks are correlated and the errors too small" in printed
+    assert printed.count("by batch means over 4 blocks (each block fitted): mu* ± ") == 2  # Eq. 5 and the high-pressure form
     assert plot.read_bytes().startswith(PNG_SIGNATURE)
     blocks = synthetic_blocks(shear_scale)
     with pytest.raises(ValueError, match="both block stresses"):

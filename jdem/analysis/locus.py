@@ -30,13 +30,15 @@ batch means, s_B / √B with s_B the blocks' sample standard deviation; `select_
 the points' block values and so their errors (`LocusPoints.pressure_sd_Pa`, `shear_stress_sd_Pa`).
 They hold where a block is longer than the correlation time of the bin's stress fluctuations;
 `blocking_check` tests that by merging the blocks in pairs (docs/averaging.md). The fits stay
-unweighted.
+unweighted; `block_fit_standard_errors` gives their parameters' errors by batch means as well (each
+block's points fitted on their own).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -231,6 +233,26 @@ def blocking_check(block_values: np.ndarray, seed: int = 0) -> BlockingCheck:
         raise ValueError("a blocking check needs a point whose blocks differ")
     noise = np.random.default_rng(seed).standard_normal((BLOCKING_DRAWS, blocks, values.shape[1]))
     return BlockingCheck(blocks, growth, float(np.quantile(_median_growth(noise), 0.99)))
+
+
+def block_fit_standard_errors(points: LocusPoints, fit: Callable[[np.ndarray, np.ndarray], Sequence[float]]) -> np.ndarray:
+    """Batch-means standard errors of a fit's parameters: `fit(p, |τ|)` of each block's points, then s_B / √B.
+
+    Unlike the fit's own errors (the residuals' scatter, the bins taken as independent), these carry the
+    fluctuations the bins share (docs/averaging.md, "Standard errors"); they hold where the blocks do.
+
+    Args:
+        points: locus points with block values (`select_locus_points` with block stresses).
+        fit: maps the points' p and |τ| (P,) to the K parameters, e.g. μ* and c2 of `fit_parabolic_locus`.
+
+    Returns:
+        (K,) the standard errors. Raises ValueError without blocks or where a block cannot be fitted.
+    """
+    if points.block_pressure_Pa is None or points.block_shear_stress_Pa is None:
+        raise ValueError("the points have no blocks (jdem fields --blocks)")
+    values = np.array([np.asarray(fit(pressure, shear), dtype=np.float64)
+                       for pressure, shear in zip(points.block_pressure_Pa, points.block_shear_stress_Pa)])
+    return block_standard_error(values)
 
 
 def select_locus_points(

@@ -29,7 +29,9 @@ Where the fields file has blocks (`jdem fields --blocks B`), every point carries
 errors of its p and |τ| by batch means (`jdem.analysis.locus.block_standard_error`): printed as
 their medians, drawn as error bars, and written as the columns `shear_stress_sd_Pa` (what a
 calibration target reads as the uncertainty of each |τ|) and `pressure_sd_Pa`. The fits stay
-unweighted.
+unweighted; each fit also prints its parameters' errors by batch means (every block's points fitted
+on their own, `jdem.analysis.locus.block_fit_standard_errors`), which, unlike the fit's own, carry
+the fluctuations the bins share.
 
 Output: the counts and fits on stdout; `--out` CSV, one row per bin on the
 locus, columns `jdem.runs.csv_files.LOCUS_CSV_COLUMNS` (SI), the standard errors where there are
@@ -47,6 +49,7 @@ import argparse
 import contextlib
 import math
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -57,6 +60,7 @@ from jdem.analysis.locus import (
     CohesiveLocusFit,
     LocusPoints,
     ParabolicLocusFit,
+    block_fit_standard_errors,
     blocking_check,
     fit_at_fixed_friction,
     fit_cohesive_locus,
@@ -188,6 +192,11 @@ def _cohesive_line(fit: CohesiveLocusFit) -> str:
     )
 
 
+def _coefficients(fit: ParabolicLocusFit | CohesiveLocusFit) -> tuple[float, float]:
+    """(μ*, the cohesion term) of a fit."""
+    return fit.friction, fit.cohesion_Pa
+
+
 def _blocking_line(points: LocusPoints) -> str:
     """The blocking check of the points' |τ| (`jdem.analysis.locus.blocking_check`), as one line."""
     if points.block_count < 4 or points.block_shear_stress_Pa is None:
@@ -206,6 +215,20 @@ def _blocking_line(points: LocusPoints) -> str:
             "(docs/averaging.md, Standard errors)"
         )
     return line + "; consistent with uncorrelated blocks"
+
+
+def _block_fit_line(points: LocusPoints, fit: Callable[[np.ndarray, np.ndarray], tuple[float, float]], names: tuple[str, str]) -> str | None:
+    """The batch-means errors of a fit's two parameters (`block_fit_standard_errors`) as one line; None without blocks."""
+    if points.block_count < 2:
+        return None
+    try:
+        errors = block_fit_standard_errors(points, fit)
+    except ValueError as error:
+        return f"    by batch means: not possible ({error})"
+    return (
+        f"    by batch means over {points.block_count} blocks (each block fitted): {names[0]} ± {errors[0]:.2g}, "
+        f"{names[1]} ± {errors[1]:.2g} Pa"
+    )
 
 
 def _outputs(args: argparse.Namespace) -> list[tuple[str, Path, str]]:
@@ -285,6 +308,11 @@ def _handle(args: argparse.Namespace) -> int:
     try:
         parabolic: ParabolicLocusFit | None = fit_parabolic_locus(points.pressure_Pa, points.shear_stress_Pa, pressure_scale)
         print(_parabolic_line(parabolic))
+        line = _block_fit_line(
+            points, lambda p, t: _coefficients(fit_parabolic_locus(p, t, pressure_scale)), ("mu*", "c2"),
+        )
+        if line is not None:
+            print(line)
     except ValueError as error:
         parabolic = None
         print(f"  no fit: {error}")
@@ -295,6 +323,11 @@ def _handle(args: argparse.Namespace) -> int:
     try:
         cohesive: CohesiveLocusFit | None = fit_cohesive_locus(points.pressure_Pa, points.shear_stress_Pa, chi, high_pressure_min)
         print(_cohesive_line(cohesive))
+        line = _block_fit_line(
+            points, lambda p, t: _coefficients(fit_cohesive_locus(p, t, chi, high_pressure_min)), ("mu*", "chi_f c_f"),
+        )
+        if line is not None:
+            print(line)
     except ValueError as error:
         cohesive = None
         print(f"  no fit: {error} (points with p >= {high_pressure_min:g} Pa; lower --high-pressure-min)")
