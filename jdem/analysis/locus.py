@@ -209,6 +209,7 @@ class BlockingCheck:
 
 
 BLOCKING_DRAWS = 2000
+BLOCKING_CHUNK_VALUES = 4_000_000  # normal draws held at once (32 MB)
 
 
 def _median_growth(values: np.ndarray) -> np.ndarray:
@@ -231,8 +232,13 @@ def blocking_check(block_values: np.ndarray, seed: int = 0) -> BlockingCheck:
     growth = float(_median_growth(values[:blocks]))
     if not math.isfinite(growth):
         raise ValueError("a blocking check needs a point whose blocks differ")
-    noise = np.random.default_rng(seed).standard_normal((BLOCKING_DRAWS, blocks, values.shape[1]))
-    return BlockingCheck(blocks, growth, float(np.quantile(_median_growth(noise), 0.99)))
+    generator = np.random.default_rng(seed)
+    per_chunk = max(1, BLOCKING_CHUNK_VALUES // (blocks * values.shape[1]))  # the draws in bounded memory
+    null = np.concatenate([
+        _median_growth(generator.standard_normal((min(per_chunk, BLOCKING_DRAWS - start), blocks, values.shape[1])))
+        for start in range(0, BLOCKING_DRAWS, per_chunk)
+    ])
+    return BlockingCheck(blocks, growth, float(np.quantile(null, 0.99)))
 
 
 def block_fit_standard_errors(points: LocusPoints, fit: Callable[[np.ndarray, np.ndarray], Sequence[float]]) -> np.ndarray:
