@@ -10,6 +10,7 @@ import pytest
 from helpers import PAPER_ADHESION_RATIOS, PAPER_LIMIT_ADHESION
 from test_coarse_graining import QUARTER, all_free, at_polar, band_angular_velocity, band_fields, motion_frame, one_snapshot
 
+import jdem.analysis.locus as locus_module
 from jdem.analysis.coarse_graining import Kernel, ToroidalGrid
 from jdem.analysis.locus import (
     PAPER_MIN_STRAIN_RATE_PER_S,
@@ -111,7 +112,7 @@ def test_parabolic_fit_uncertainties_cover_the_true_values_as_often_as_one_sigma
     assert np.mean(rms) == pytest.approx(noise * math.sqrt(38 / 40), rel=0.05)
 
 
-def test_batch_means_errors_cover_the_mean_of_uncorrelated_blocks_and_the_blocking_check_passes_them() -> None:
+def test_batch_means_errors_cover_the_mean_of_uncorrelated_blocks_and_the_blocking_check_passes_them(monkeypatch) -> None:
     """White-noise block values (B = 16 of 400 points, σ = 2): the standard error is σ/4 on average and the
     true mean lies within one of it in 68 % of the points (a t-distribution with 15 degrees of freedom: 66.7 %)."""
     values = np.random.default_rng(7).normal(10.0, 2.0, (16, 400))
@@ -121,6 +122,8 @@ def test_batch_means_errors_cover_the_mean_of_uncorrelated_blocks_and_the_blocki
     assert 0.62 < np.mean(np.abs(values.mean(axis=0) - 10.0) <= error) < 0.72
     check = blocking_check(values)
     assert check.block_count == 16 and abs(check.growth) < check.white_noise_limit < 0.1 and not check.correlated
+    monkeypatch.setattr(locus_module, "BLOCKING_CHUNK_VALUES", 3 * 16 * 400)  # the reference drawn 3 draws at a time
+    assert blocking_check(values) == check
     with pytest.raises(ValueError, match="at least 2 blocks"):
         block_standard_error(values[:1])
 
