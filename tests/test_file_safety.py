@@ -378,3 +378,26 @@ def test_an_atomic_replacement_fsyncs_file_and_folder_and_a_failed_one_keeps_the
         with pytest.raises(FileWriteError, match=rf"writing the report {path} failed: {re.escape(ENOSPC_MESSAGE)}; free space"):
             atomic_files.write_bytes_atomically(path, b"new content", "the report", "free space", per_process=per_process)
         assert path.read_bytes() == b"old" and sorted(tmp_path.iterdir()) == [path]
+
+
+def test_a_locus_csv_whose_write_fails_keeps_the_old_file_and_exits_3(tmp_path, monkeypatch, capsys):
+    """The CSV writers (`jdem.runs.csv_files`) replace their file atomically: `jdem locus --out --force` over an
+    existing CSV on a full disk exits 3 naming the CSV, and the old CSV is still there, whole."""
+    from test_locus_cli import write_synthetic
+
+    from jdem import atomic_files
+    from jdem.cli import main
+
+    fields, out = write_synthetic(tmp_path / "fields.h5"), tmp_path / "locus.csv"
+    assert main(["locus", str(fields), "--out", str(out)]) == 0
+    before = out.read_bytes()
+
+    def full_disk(target: Path, data) -> None:
+        Path(target).write_bytes(bytes(data)[:10])
+        raise OSError(errno.ENOSPC, "No space left on device", str(target))
+
+    monkeypatch.setattr(atomic_files, "write_image", full_disk)
+    capsys.readouterr()
+    assert main(["locus", str(fields), "--out", str(out), "--force"]) == 3
+    assert f"writing the locus CSV {out} failed" in capsys.readouterr().err
+    assert out.read_bytes() == before and sorted(path.name for path in tmp_path.iterdir()) == ["fields.h5", "locus.csv"]

@@ -1,6 +1,8 @@
 """The CSV files the commands write: a pair collision's record, shear-band profiles, termination-locus points.
 
-Each format is a column tuple and a writer; the header row is the column names.
+Each format is a column tuple and a writer; the header row is the column names. Every file is
+built in memory and replaces its path atomically (`jdem.atomic_files.write_bytes_atomically`): a
+failed write is a `FileWriteError` naming the file, and what was there before stays.
 
 - `COLLISION_CSV_COLUMNS`, `write_collision_csv` (`jdem collide --out`): one
   row per time step of a `CollisionRecord`, from the first step up to and
@@ -29,15 +31,28 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
+
+from jdem.atomic_files import write_bytes_atomically
 
 if TYPE_CHECKING:
     from jdem.analysis.band_profile import ErrorFunctionFit, SliceProfiles
     from jdem.analysis.locus import LocusPoints
     from jdem.scenarios.collision import CollisionRecord
+
+def _write_csv(path: Path, what: str, header: Sequence[str], rows: Iterable[Sequence[str]]) -> None:
+    """The header and rows as CSV, replacing `path` atomically (`write_bytes_atomically`: a failed write raises
+    `FileWriteError` naming `what` and leaves the file as it was)."""
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(header)
+    writer.writerows(rows)
+    write_bytes_atomically(path, text.getvalue().encode(), what)
+
 
 COLLISION_CSV_COLUMNS = ("time_s", "overlap_m", "normal_force_N", "tangential_force_N", "branch")
 PROFILE_CSV_COLUMNS = (
@@ -85,11 +100,8 @@ def write_collision_csv(path: Path, record: CollisionRecord) -> int:
     rows = collision_rows_to_write(overlap)
     columns = [np.asarray(getattr(record, name))[:rows] for name in COLLISION_CSV_COLUMNS[:-1]]
     branches = branch_names(np.asarray(record.branch)[:rows])
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(COLLISION_CSV_COLUMNS)
-        for values, branch in zip(zip(*columns), branches):
-            writer.writerow([f"{value:.12e}" for value in values] + [branch])
+    _write_csv(path, "the collision CSV", COLLISION_CSV_COLUMNS,
+               ([f"{value:.12e}" for value in values] + [branch] for values, branch in zip(zip(*columns), branches)))
     return rows
 
 
@@ -122,10 +134,7 @@ def profile_csv_rows(profiles: SliceProfiles, fits: list[ErrorFunctionFit | None
 
 def write_profile_csv(path: Path, profiles: SliceProfiles, fits: list[ErrorFunctionFit | None]) -> None:
     """Write the profiles and their fits as CSV (columns `PROFILE_CSV_COLUMNS`)."""
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(PROFILE_CSV_COLUMNS)
-        writer.writerows(profile_csv_rows(profiles, fits))
+    _write_csv(path, "the profile CSV", PROFILE_CSV_COLUMNS, profile_csv_rows(profiles, fits))
 
 
 # the locus CSV's last column: N × the steps of the run the locus comes from (the unit of a calibration's cost)
@@ -149,10 +158,8 @@ def write_locus_csv(path: Path, points: LocusPoints, run_particle_steps: int | N
         named += LOCUS_SD_CSV_COLUMNS
     columns = [getattr(points, attribute) for _, attribute in named]
     run = "" if run_particle_steps is None else str(int(run_particle_steps))
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow([name for name, _ in named] + [RUN_PARTICLE_STEPS_COLUMN])
-        writer.writerows([f"{value:.9g}" for value in row] + [run] for row in zip(*columns))
+    _write_csv(path, "the locus CSV", [name for name, _ in named] + [RUN_PARTICLE_STEPS_COLUMN],
+               ([f"{value:.9g}" for value in row] + [run] for row in zip(*columns)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,7 +226,4 @@ def write_rows_csv(path: Path, rows: list[SweepRow] | list[SweepLocusRow]) -> No
     def shown(value: object) -> str:
         return f"{value:.9g}" if isinstance(value, float) else str(value)
 
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(columns)
-        writer.writerows([shown(getattr(row, name)) for name in columns] for row in rows)
+    _write_csv(path, "the sweep's CSV", columns, ([shown(getattr(row, name)) for name in columns] for row in rows))
