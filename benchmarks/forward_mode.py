@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     row = {
         "particles": int(restart.particles.radius_m.shape[0]), "steps": args.steps, "compile_s": compile_s,
         "forward_s": forward_s, "jacobian_s": measured_s, "jacobian_over_forward": measured_s / forward_s,
-        "forward_MiB": memory_MiB(windows.forward), "jacobian_MiB": memory_MiB(windows.measured),
+        "forward_MiB": memory_MiB(windows.forward), "jacobian_MiB": memory_MiB(windows.measured_with_target),
         "peak_rss_MiB": peak_rss_MiB(), "load_average_start": load_start, "load_average_end": load_average(),
     }
     print(

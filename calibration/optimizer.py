@@ -199,11 +199,26 @@ class Measured:
 
 @dataclasses.dataclass(frozen=True)
 class CompiledWindows:
-    """The two window functions for one system, compiled ahead of time (`compile_s`: their compile time, s)."""
+    """The two window functions for one system, compiled ahead of time (`compile_s`: their compile time, s).
+
+    The differentiated window takes the target as an argument (`measured_with_target`); `measured` passes
+    it `target`, and `for_target` gives the same programs against another target of as many points.
+    """
 
     forward: Callable[[SimulationState, Array, Particles], WindowResult]
-    measured: Callable[[SimulationState, Array, Particles], Measured]
+    measured_with_target: Callable[[SimulationState, Array, Particles, TargetCurve], Measured]
+    target: TargetCurve
     compile_s: float
+
+    def measured(self, state: SimulationState, z: Array, particles: Particles) -> Measured:
+        """The differentiated window (module doc) against `target`."""
+        return self.measured_with_target(state, z, particles, self.target)
+
+    def for_target(self, target: TargetCurve) -> CompiledWindows:
+        """The same programs against `target` (as many points, standard deviations or not alike)."""
+        if (target.count, target.sd_Pa is None) != (self.target.count, self.target.sd_Pa is None):
+            raise ValueError(f"a target of {target.count} points for windows compiled for {self.target.count}")
+        return dataclasses.replace(self, target=target)
 
 
 def compile_windows(problem: Problem, system: System, state: SimulationState, z: Array) -> CompiledWindows:
@@ -230,11 +245,7 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
     curve = target_curve(problem.target)
     compiled_forward = jax.jit(forward).lower(*arguments).compile()
     compiled_measured = jax.jit(measured).lower(*arguments, curve).compile()
-
-    def measured_against_target(state: SimulationState, z: Array, particles: Particles) -> Measured:
-        return compiled_measured(state, z, particles, curve)
-
-    return CompiledWindows(compiled_forward, measured_against_target, time.perf_counter() - started)
+    return CompiledWindows(compiled_forward, compiled_measured, curve, time.perf_counter() - started)
 
 
 # --------------------------------------------------------------------------- one iteration
@@ -498,12 +509,12 @@ _COMPILED_SIZE = 8
 
 
 def _compile_key(problem: Problem, system: System) -> tuple:
-    """What the compiled windows depend on: the system, the window, the kernel, the target, the law's constants."""
+    """What the compiled windows depend on: the system, the window, the kernel, the target's number of points
+    and whether it has standard deviations (not its values: an argument), the scale, the law's constants."""
     target = problem.target
-    sd = b"" if target.shear_stress_sd_Pa is None else target.shear_stress_sd_Pa.tobytes()
     kernel = (problem.kernel.shape, float(problem.kernel.radial_width_m), float(problem.kernel.height_width_m))
     return (
-        system, problem.spec, kernel, target.pressure_Pa.tobytes(), target.shear_stress_Pa.tobytes(), sd,
+        system, problem.spec, kernel, target.count, target.shear_stress_sd_Pa is None,
         problem.scale_Pa, repr(problem.law), problem.settings.free_index,
     )
 
@@ -511,9 +522,9 @@ def _compile_key(problem: Problem, system: System) -> tuple:
 class Windows:
     """The compiled windows of a calibration, recompiled when the capacities grow (`compile_s`: this
     calibration's compile time, s). Compilations are shared, within a process, by calibrations of the
-    same problem (a resume, a test), the `_COMPILED_SIZE` most recent; across processes the persistent
-    compilation cache holds them, and since the target is an argument of the differentiated window
-    (`compile_windows`), one cell's programs serve every target of as many points."""
+    same problem but for the target's values (a resume, a test, a second target of as many points: the
+    target is an argument of the differentiated window, `compile_windows`), the `_COMPILED_SIZE` most
+    recent; across processes the persistent compilation cache holds them."""
 
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
@@ -531,6 +542,7 @@ class Windows:
             )
 
         self.pooled_locus = jax.jit(pooled_locus)
+        self.target = target_curve(problem.target)
 
     def for_system(self, system: System, state: SimulationState, z: Array) -> CompiledWindows:
         key = _compile_key(self.problem, system)
@@ -539,7 +551,7 @@ class Windows:
                 del _COMPILED[next(iter(_COMPILED))]
             _COMPILED[key] = compile_windows(self.problem, system, state, z)
             self.compile_s += _COMPILED[key].compile_s
-        return _COMPILED[key]
+        return _COMPILED[key].for_target(self.target)
 
 
 def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: optax.GradientTransformationExtraArgs) -> Progress:

@@ -32,7 +32,7 @@ from jdem.forward import ring_window_spec
 from jdem.runs.restart import load_restart
 from jdem.runs.run_file import differing_datasets
 
-from calibration.objective import residuals, with_relative_uncertainty
+from calibration.objective import residuals, target_curve, with_relative_uncertainty
 from calibration.optimizer import (
     IterationRecord,
     Measured,
@@ -301,23 +301,31 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
     problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, measured_sd=False)
     z = jnp.asarray(to_z(0.2, 0.01))
     windows = Windows(problem).for_system(restart.system, restart.state, z)  # compiled once for the tests of this module
+    # another target of as many points gets the same compiled programs (the target is an argument) and its own Jacobian
+    shifted = dataclasses.replace(target, shear_stress_Pa=1.5 * target.shear_stress_Pa, shear_stress_sd_Pa=1.5 * target.shear_stress_sd_Pa)
+    other = Windows(dataclasses.replace(problem, target=shifted)).for_system(restart.system, restart.state, z)
+    assert other.measured_with_target is windows.measured_with_target and other.forward is windows.forward
+    with pytest.raises(ValueError, match="a target of 3 points"):
+        windows.for_target(target_curve(Target(np.array([1.0, 2.0, 3.0]), np.ones(3), shear_stress_sd_Pa=np.ones(3))))
     measured = windows.measured(restart.state, z, restart.particles)
-    jacobian = np.asarray(measured.jacobian)
+    jacobians = {id(target): np.asarray(measured.jacobian), id(shifted): np.asarray(other.measured(restart.state, z, restart.particles).jacobian)}
+    assert not np.allclose(jacobians[id(target)], jacobians[id(shifted)])
     used = np.asarray(residuals(locus_bins(measured.result.fields, 0.0), target, problem.scale_Pa)) != 0.0
-    assert used.sum() >= 5 and np.all(np.isfinite(jacobian))
+    assert used.sum() >= 5 and all(np.all(np.isfinite(jacobian)) for jacobian in jacobians.values())
     h = 1e-6
     for i in range(2):
         shift = jnp.zeros(2).at[i].set(h)
         plus, minus = (windows.forward(restart.state, z + sign * shift, restart.particles) for sign in (1.0, -1.0))
-        plus_r, minus_r = (np.asarray(residuals(locus_bins(result.fields, 0.0), target, problem.scale_Pa)) for result in (plus, minus))
-        both = used & (plus_r != 0.0) & (minus_r != 0.0)  # bins on the locus in all three windows
-        expected = (plus_r - minus_r) / (2 * h)
-        column = jacobian[both, i]
-        scale = np.max(np.abs(expected[both]))
-        assert scale > 0.0
-        np.testing.assert_allclose(column, expected[both], atol=0.05 * scale, rtol=0.0)
-        correlation = np.corrcoef(column, expected[both])[0, 1]
-        assert correlation > 0.999, f"parameter {i}: AD and FD columns correlate only {correlation}"
+        for each in (target, shifted):
+            plus_r, minus_r = (np.asarray(residuals(locus_bins(result.fields, 0.0), each, problem.scale_Pa)) for result in (plus, minus))
+            both = used & (plus_r != 0.0) & (minus_r != 0.0)  # bins on the locus in all three windows
+            expected = (plus_r - minus_r) / (2 * h)
+            column = jacobians[id(each)][both, i]
+            scale = np.max(np.abs(expected[both]))
+            assert scale > 0.0
+            np.testing.assert_allclose(column, expected[both], atol=0.05 * scale, rtol=0.0)
+            correlation = np.corrcoef(column, expected[both])[0, 1]
+            assert correlation > 0.999, f"parameter {i}: AD and FD columns correlate only {correlation}"
 
     # the locus is selected on the flow of the selection sums; the residuals are those of the average's stresses
     pooled_locus = Windows(problem).pooled_locus
