@@ -109,9 +109,9 @@ def target_curve(target: Target) -> TargetCurve:
     )
 
 
-def _sorted_target(target: Target | TargetCurve) -> tuple[Array, Array, Array | None]:
-    curve = target if isinstance(target, TargetCurve) else target_curve(target)
-    return curve.pressure_Pa, curve.shear_stress_Pa, curve.sd_Pa
+def _as_curve(target: Target | TargetCurve) -> TargetCurve:
+    """`target` as a `TargetCurve` (a `Target` sorted on the host)."""
+    return target if isinstance(target, TargetCurve) else target_curve(target)
 
 
 def _safe_pressure(target_pressure: Array, pressure_Pa: Array) -> tuple[Array, Array]:
@@ -127,17 +127,17 @@ def target_shear_at(target: Target | TargetCurve, pressure_Pa: Array) -> tuple[A
         shear (B,): |τ_target|(p) (Pa), clamped to the end values outside the range.
         inside (B,): float 1.0 where min p_target <= p <= max p_target (and p finite), else 0.0.
     """
-    xp, fp, _ = _sorted_target(target)
+    curve = _as_curve(target)
+    xp, fp = curve.pressure_Pa, curve.shear_stress_Pa
     pressure, finite = _safe_pressure(xp, jnp.asarray(pressure_Pa))
     inside = finite & (pressure >= xp[0]) & (pressure <= xp[-1])
     return jnp.interp(pressure, xp, fp), jax.lax.stop_gradient(inside.astype(pressure.dtype))
 
 
-def _check_scale(target: Target | TargetCurve, scale_Pa: Array | float | None) -> None:
-    if target.count < 1:
+def _check_scale(curve: TargetCurve, scale_Pa: Array | float | None) -> None:
+    if curve.count < 1:
         raise ConfigError("target", "no points", "a target with at least one point")
-    has_sd = target.sd_Pa is not None if isinstance(target, TargetCurve) else target.shear_stress_sd_Pa is not None
-    if scale_Pa is None and not has_sd:
+    if scale_Pa is None and curve.sd_Pa is None:
         raise ConfigError("scale_Pa", None, "a stress scale > 0 (Pa) for a target without shear_stress_sd")
     if isinstance(scale_Pa, (int, float)) and not (np.isfinite(scale_Pa) and scale_Pa > 0.0):
         raise ConfigError("scale_Pa", scale_Pa, "a finite stress scale > 0 (Pa)")
@@ -145,8 +145,9 @@ def _check_scale(target: Target | TargetCurve, scale_Pa: Array | float | None) -
 
 def _weights_and_standardised(bins: LocusBins, target: Target | TargetCurve, scale_Pa: Array | float | None) -> tuple[Array, Array]:
     """(w_b, r_b) of every bin, both finite everywhere; r_b is 0 where w_b is 0."""
-    _check_scale(target, scale_Pa)
-    xp, fp, sd = _sorted_target(target)
+    curve = _as_curve(target)
+    _check_scale(curve, scale_Pa)
+    xp, fp, sd = curve.pressure_Pa, curve.shear_stress_Pa, curve.sd_Pa
     pressure, finite_p = _safe_pressure(xp, bins.pressure_Pa)
     shear_raw = bins.shear_stress_Pa
     finite = finite_p & jnp.isfinite(shear_raw) & jnp.isfinite(bins.weight)
