@@ -37,6 +37,7 @@ block's points fitted on their own).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, Sequence
 
@@ -92,12 +93,12 @@ class LocusPoints:
         """B, the blocks of the window (0 without)."""
         return 0 if self.block_pressure_Pa is None else int(self.block_pressure_Pa.shape[0])
 
-    @property
+    @functools.cached_property
     def pressure_sd_Pa(self) -> np.ndarray | None:
         """(P,) the standard error of each p (Pa), or None without blocks."""
         return None if self.block_pressure_Pa is None else block_standard_error(self.block_pressure_Pa)
 
-    @property
+    @functools.cached_property
     def shear_stress_sd_Pa(self) -> np.ndarray | None:
         """(P,) the standard error of each |τ| (Pa), or None without blocks."""
         return None if self.block_shear_stress_Pa is None else block_standard_error(self.block_shear_stress_Pa)

@@ -217,10 +217,8 @@ def _blocking_line(points: LocusPoints) -> str:
     return line + "; consistent with uncorrelated blocks"
 
 
-def _block_fit_line(points: LocusPoints, fit: Callable[[np.ndarray, np.ndarray], tuple[float, float]], names: tuple[str, str]) -> str | None:
-    """The batch-means errors of a fit's two parameters (`block_fit_standard_errors`) as one line; None without blocks."""
-    if points.block_count < 2:
-        return None
+def _block_fit_line(points: LocusPoints, fit: Callable[[np.ndarray, np.ndarray], tuple[float, float]], names: tuple[str, str]) -> str:
+    """The batch-means errors of a fit's two parameters (`block_fit_standard_errors`) as one line (points with blocks)."""
     try:
         errors = block_fit_standard_errors(points, fit)
     except ValueError as error:
@@ -308,11 +306,10 @@ def _handle(args: argparse.Namespace) -> int:
     try:
         parabolic: ParabolicLocusFit | None = fit_parabolic_locus(points.pressure_Pa, points.shear_stress_Pa, pressure_scale)
         print(_parabolic_line(parabolic))
-        line = _block_fit_line(
-            points, lambda p, t: _coefficients(fit_parabolic_locus(p, t, pressure_scale)), ("mu*", "c2"),
-        )
-        if line is not None:
-            print(line)
+        if points.block_count:
+            print(_block_fit_line(
+                points, lambda p, t: _coefficients(fit_parabolic_locus(p, t, pressure_scale)), ("mu*", "c2"),
+            ))
     except ValueError as error:
         parabolic = None
         print(f"  no fit: {error}")
@@ -323,11 +320,10 @@ def _handle(args: argparse.Namespace) -> int:
     try:
         cohesive: CohesiveLocusFit | None = fit_cohesive_locus(points.pressure_Pa, points.shear_stress_Pa, chi, high_pressure_min)
         print(_cohesive_line(cohesive))
-        line = _block_fit_line(
-            points, lambda p, t: _coefficients(fit_cohesive_locus(p, t, chi, high_pressure_min)), ("mu*", "chi_f c_f"),
-        )
-        if line is not None:
-            print(line)
+        if points.block_count:
+            print(_block_fit_line(
+                points, lambda p, t: _coefficients(fit_cohesive_locus(p, t, chi, high_pressure_min)), ("mu*", "chi_f c_f"),
+            ))
     except ValueError as error:
         cohesive = None
         print(f"  no fit: {error} (points with p >= {high_pressure_min:g} Pa; lower --high-pressure-min)")
