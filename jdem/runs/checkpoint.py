@@ -42,7 +42,7 @@ from jdem.simulate.engine import SimulationState
 from jdem.errors import ConfigError
 from jdem.atomic_files import replace_atomically, temporary_for, write_image
 from jdem.runs.file_safety import checked_writes
-from jdem.runs.run_file import CorruptFileError, check_schema, hdf5_image, open_h5, read_all
+from jdem.runs.run_file import CorruptFileError, check_schema, hdf5_image, open_h5, read_all, require_file
 from jdem.simulate.particles import Particles
 
 FORMAT = "jdem-checkpoint"
@@ -183,8 +183,7 @@ def read_checkpoint_image(path: Path) -> tuple[dict[str, np.ndarray], dict[str, 
     The state and the digest then come from the same bytes, even if a writer replaces the file meanwhile.
     Raises `ConfigError` for a missing file, `CorruptFileError` for an unreadable or corrupt one.
     """
-    if not path.is_file():
-        raise ConfigError("file", str(path), "an existing file", f"{path}: no such file")
+    require_file(path)
     try:
         image = path.read_bytes()
         handle = h5py.File(io.BytesIO(image), "r")

@@ -319,10 +319,15 @@ def _open_for_swmr_append(path: Path) -> h5py.File:
     return h5py.File(h5py.h5f.open(os.fsencode(path), h5py.h5f.ACC_RDWR | h5py.h5f.ACC_SWMR_WRITE, access))
 
 
-def open_h5(path: Path) -> tuple[h5py.File, bool]:
-    """Open an HDF5 file read-only; returns (handle, closed_cleanly). Raises `CorruptFileError`."""
+def require_file(path: Path) -> None:
+    """Raise `ConfigError` ("no such file") unless `path` is an existing file."""
     if not path.is_file():
         raise ConfigError("file", str(path), "an existing file", f"{path}: no such file")
+
+
+def open_h5(path: Path) -> tuple[h5py.File, bool]:
+    """Open an HDF5 file read-only; returns (handle, closed_cleanly). Raises `CorruptFileError`."""
+    require_file(path)
     try:
         return h5py.File(path, "r"), True
     except OSError as error:
