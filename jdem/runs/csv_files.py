@@ -44,6 +44,7 @@ if TYPE_CHECKING:
     from jdem.analysis.locus import LocusPoints
     from jdem.scenarios.collision import CollisionRecord
 
+
 def _write_csv(path: Path, what: str, header: Sequence[str], rows: Iterable[Sequence[str]]) -> None:
     """The header and rows as CSV, replacing `path` atomically (`write_bytes_atomically`: a failed write raises
     `FileWriteError` naming `what` and leaves the file as it was)."""
