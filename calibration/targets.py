@@ -339,8 +339,12 @@ def binned(target: Target, bin_count: int) -> Target:
 
     A target of many scattered points (the CSV of `jdem locus`, one row per coarse-graining bin)
     gives a jagged interpolant whose slope is noise; its bin means are a smooth locus. Each bin's
-    pressure and |τ| are the means of its points; a standard deviation, where the target has them,
-    becomes that of the bin's mean (√Σ sd² / n). The step is recorded in `Target.scalings`.
+    pressure and |τ| are the means of its points. A standard deviation, where the target has them,
+    becomes the mean of its points' (Σ sd / n): the bound on the standard deviation of their mean
+    whatever their correlation, reached when they move together. The neighbouring bins of a
+    coarse-grained locus fluctuate together (docs/averaging.md, "Standard errors"), and √Σ sd² / n,
+    right for independent points, would understate it by up to √n. The step is recorded in
+    `Target.scalings`.
     """
     if not (isinstance(bin_count, int) and 1 <= bin_count <= target.count):
         raise ConfigError("target bins", bin_count, f"an integer from 1 to the target's {target.count} points")
@@ -350,6 +354,7 @@ def binned(target: Target, bin_count: int) -> Target:
     shear = np.array([np.abs(target.shear_stress_Pa[group]).mean() for group in groups])
     sd = None
     if target.shear_stress_sd_Pa is not None:
-        sd = np.array([np.sqrt(np.sum(target.shear_stress_sd_Pa[group] ** 2)) / group.size for group in groups])
-    step = f"averaged {target.count} points into {bin_count} pressure bins of equal counts (means of p and |τ|)"
+        sd = np.array([target.shear_stress_sd_Pa[group].mean() for group in groups])
+    of_sd = "" if sd is None else ", standard deviations their points' mean (correlated points)"
+    step = f"averaged {target.count} points into {bin_count} pressure bins of equal counts (means of p and |τ|{of_sd})"
     return dataclasses.replace(target, pressure_Pa=pressure, shear_stress_Pa=shear, shear_stress_sd_Pa=sd, scalings=(*target.scalings, step))

@@ -252,12 +252,13 @@ def test_bad_settings_name_the_setting(options: dict, name: str) -> None:
 
 def test_binning_a_target_averages_equal_counts_in_pressure_order() -> None:
     pressure = np.array([5.0, 1.0, 3.0, 2.0, 6.0, 4.0])
-    target = Target(pressure, -2.0 * pressure, shear_stress_sd_Pa=np.full(6, 0.3))
+    target = Target(pressure, -2.0 * pressure, shear_stress_sd_Pa=0.1 * pressure)
     averaged = binned(target, 3)
     np.testing.assert_allclose(averaged.pressure_Pa, [1.5, 3.5, 5.5])
     np.testing.assert_allclose(averaged.shear_stress_Pa, [3.0, 7.0, 11.0])
-    np.testing.assert_allclose(averaged.shear_stress_sd_Pa, [0.3 / math.sqrt(2.0)] * 3)
-    assert "averaged 6 points into 3 pressure bins" in averaged.scalings[-1]
+    np.testing.assert_allclose(averaged.shear_stress_sd_Pa, [0.15, 0.35, 0.55])  # the mean sd: the bound for correlated points
+    assert "averaged 6 points into 3 pressure bins" in averaged.scalings[-1] and "correlated" in averaged.scalings[-1]
+    assert "standard deviations" not in binned(dataclasses.replace(target, shear_stress_sd_Pa=None), 3).scalings[-1]
     with pytest.raises(ConfigError, match="target bins"):
         binned(target, 7)
 
