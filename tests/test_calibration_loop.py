@@ -58,6 +58,7 @@ from calibration.targets import Target, binned, read_target
 from small_ring import sheared_small_ring
 
 START_STEPS = 600
+WINDOW_STEPS = 500  # notebooks/03_calibration.ipynb's: it finds these tests' compiled windows (tests/small_ring.py)
 
 
 # --------------------------------------------------------------------------- the step and the estimate
@@ -294,8 +295,8 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 @pytest.mark.xdist_group("calibration")
 def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_differences(cell: dict[str, Path]) -> None:
     restart = load_restart(cell["checkpoint"])
-    settings = CalibrationSettings(window_steps=100, steps_per_frame=50)
-    spec, kernel = ring_window_spec(restart.config, restart.state, restart.particles, 100, 50)  # as `jdem calibrate`'s
+    settings = CalibrationSettings(window_steps=WINDOW_STEPS, steps_per_frame=50)
+    spec, kernel = ring_window_spec(restart.config, restart.state, restart.particles, WINDOW_STEPS, 50)  # as `jdem calibrate`'s
     # the target as `jdem calibrate` weighs it (relative uncertainties): the compiled windows are then the ones the
     # end-to-end tests below use, from the compilation cache
     target = with_relative_uncertainty(read_target(cell["target"]))
@@ -344,7 +345,7 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
 def _calibrate(cell: dict[str, Path], out: Path, *extra: str) -> int:
     return main([
         "calibrate", "--target", str(cell["target"]), "--config", str(cell["config"]), "--out", str(out),
-        "--start-checkpoint", str(cell["checkpoint"]), "--window-steps", "100", "--steps-per-frame", "50",
+        "--start-checkpoint", str(cell["checkpoint"]), "--window-steps", str(WINDOW_STEPS), "--steps-per-frame", "50",
         "--relaxation-windows", "1", "--measured-windows", "1", "--start", "kc_over_k2=0.3,mu=0.1", "--no-progress", *extra,
     ])
 
@@ -359,7 +360,7 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
         assert set(document[key]) >= {"value", "standard_error"}
         assert math.isfinite(document[key]["value"]) and document[key]["standard_error"] >= 0.0
     assert document["iterations"] == 2
-    assert document["particle_steps"] == 2 * (1 + 1) * 100 * document["cell"]["particles"]
+    assert document["particle_steps"] == 2 * (1 + 1) * WINDOW_STEPS * document["cell"]["particles"]
     assert document["forward_run"]["source"] == "config" and "loss" in document  # an Eq. 5 target states no run
     preshear = document["start_particle_steps"]
     assert preshear == document["cell"]["particles"] * round(document["start"]["time_s"] / document["cell"]["time_step_s"]) > 0
@@ -430,7 +431,7 @@ def test_a_start_sweep_gives_its_member_nearest_the_target_at_that_members_param
     out = tmp_path / "calib"
     arguments = [
         "calibrate", "--target", str(target), "--config", str(cell["config"]), "--out", str(out), "--drop-tensile",
-        "--target-bins", "0", "--window-steps", "100", "--steps-per-frame", "50", "--relaxation-windows", "1",
+        "--target-bins", "0", "--window-steps", str(WINDOW_STEPS), "--steps-per-frame", "50", "--relaxation-windows", "1",
         "--measured-windows", "1", "--iterations", "1", "--no-progress",
     ]
     capsys.readouterr()

@@ -9,6 +9,9 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+# the calibration notebook calibrates the cell of tests/test_calibration_loop.py with its windows: on their worker,
+# after them, it finds their compiled programs in the suite's compilation cache (tests/small_ring.py)
+SHARES_PROGRAMS_WITH = {"03_calibration.ipynb": "calibration"}
 
 
 def test_the_contact_law_notebook_is_present() -> None:
@@ -16,7 +19,11 @@ def test_the_contact_law_notebook_is_present() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[path.name for path in NOTEBOOKS])
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(path, id=path.name, marks=[pytest.mark.xdist_group(SHARES_PROGRAMS_WITH[path.name])] if path.name in SHARES_PROGRAMS_WITH else [])
+     for path in NOTEBOOKS],
+)
 def test_notebook_executes(path: Path) -> None:
     notebook = nbformat.read(path, as_version=4)
     client = NotebookClient(notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(path.parent)}})
