@@ -36,6 +36,7 @@ from jdem.simulate.native_library import CONTACT_IMPLEMENTATIONS
 
 from benchmarks.peers import WORK
 from benchmarks.same_work import TOLERANCE, flagged
+from benchmarks.settled_bed import ORDERS
 
 # model -> (peer module, its parallelism option)
 PEERS = {"linear": ("liggghts", "--processes"), "luding": ("yade", "--threads")}
@@ -62,13 +63,14 @@ def run_case(
     steps: int,
     repetitions: int,
     export: Path | None,
+    order: str,
 ) -> dict:
     """One jdem case in its own process; `cores`: pinned to the first `cores` CPUs (`taskset`), None: not pinned."""
     pinning = [] if cores is None else ["taskset", "-c", f"0-{cores - 1}"]
     command = [
         *pinning, sys.executable, "-m", "benchmarks.settled_bed",
         "--model", model, "--count", str(count), "--precision", precision, "--contact-implementation", implementation,
-        "--steps", str(steps), "--repetitions", str(repetitions),
+        "--steps", str(steps), "--repetitions", str(repetitions), "--order", order,
     ]
     if export is not None:
         command += ["--export", str(export)]
@@ -175,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         "--jdem-cores", nargs="+", type=int, default=[0],
         help="also time jdem pinned to this many cores with taskset (0: not pinned, the default), e.g. 0 1",
     )
+    parser.add_argument(
+        "--order", choices=ORDERS, default="tiled",
+        help="jdem's numbering of the bed's particles (benchmarks.settled_bed): tiled (default), morton (by space, as the peers sort) or random",
+    )
     parser.add_argument("--install-peers", action="store_true", help="apt-get install the peers that are missing")
     parser.add_argument(
         "--peer-parallel", nargs="+", type=int, default=[1, 2],
@@ -195,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                 # the peers run once per bed, from the first case's export (float64, native by default)
                 bed = WORK / f"bed_{model}_{count}.npz" if model in peer_of and key not in peers else None
                 pinned = cores or None
-                result = run_case(model, count, precision, implementation, pinned, args.steps, args.repetitions, bed)
+                result = run_case(model, count, precision, implementation, pinned, args.steps, args.repetitions, bed, args.order)
                 results.append(result)
                 if bed is not None and "error" not in result:
                     peer, option = PEERS[model]

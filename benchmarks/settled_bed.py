@@ -12,6 +12,12 @@ every case re-settles it briefly with its own law. Larger beds tile it
 2×2, 4×4, ... in x–y (the box is periodic there, so the tiles join
 seamlessly) and settle briefly again. The timed run starts from that state.
 
+Order (``--order``): ``tiled`` numbers the particles tile by tile, each tile in the base bed's
+order (its lattice's rows); ``morton`` numbers them in the Z-order of the contact list's cells
+(`jdem.simulate.particle_order`) before the re-settling, as LIGGGHTS' default ``atom_modify sort``
+keeps its atoms sorted by space; ``random`` in a seeded random order, the worst case: neighbours
+in space as far apart in memory as they can be (a long shear run's mixing tends towards it).
+
 One case runs in its own process (`python -m benchmarks.settled_bed ...`), so
 that its peak resident memory is its own. With ``--export BED.npz`` the case
 writes the bed its timed run starts from (radii, positions; velocities are
@@ -44,6 +50,7 @@ from jdem.simulate.native_library import CONTACT_IMPLEMENTATIONS, ContactImpleme
 from jdem.simulate.contact_list import ContactListSpec
 from jdem.simulate.engine import System, compiled_chunk, initialize, run_chunk, wall_forces
 from jdem.scenarios.packing import loose_lattice
+from jdem.simulate.particle_order import morton_order
 from jdem.simulate.particles import make_particles, sample_radii_m
 from jdem.simulate.space import PeriodicBox
 from jdem.simulate.walls import PlaneWall
@@ -56,6 +63,7 @@ MEAN_RADIUS_M = 1.1e-3
 DENSITY_KG_PER_M3 = 2000.0
 TIME_STEP_S = 3.6e-6
 SKIN_M = 0.3e-3
+ORDERS = ("tiled", "morton", "random")
 CACHE = Path(__file__).parent / ".cache"
 
 
@@ -133,6 +141,7 @@ class BedResult:
     count: int
     precision: str
     contact_implementation: str
+    order: str
     steps: int
     compile_s: float
     seconds: list[float]
@@ -173,9 +182,16 @@ def run_case(
     repetitions: int,
     export: Path | None = None,
     contact_implementation: ContactImplementation = "native",
+    order: str = "tiled",
 ) -> BedResult:
     dtype = jnp.float32 if precision == "float32" else jnp.float64
     radius, position, side = tiled_bed(count)
+    if order != "tiled":
+        numbering = (
+            morton_order(position, 2.0 * float(radius.max()) + SKIN_M) if order == "morton"  # the contact list's cell
+            else np.random.default_rng(2026).permutation(count)
+        )
+        radius, position = radius[numbering], position[numbering]
     height = float(position[:, 2].max()) + 0.01
     law = contact_law(model)
     particles = make_particles(radius, DENSITY_KG_PER_M3, dtype=dtype)
@@ -202,6 +218,7 @@ def run_case(
         count=count,
         precision=precision,
         contact_implementation=contact_implementation,
+        order=order,
         steps=steps,
         compile_s=compile_s,
         seconds=seconds,
@@ -226,9 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--export", type=Path, default=None, help="write the start bed here (.npz) for the peers")
     parser.add_argument("--contact-implementation", choices=CONTACT_IMPLEMENTATIONS, default="native",
                         help="how the timed steps evaluate pairs (jdem.simulate.pair_pass; the bed settles with the default)")
+    parser.add_argument("--order", choices=ORDERS, default="tiled", help="the particles' numbering (module doc)")
     args = parser.parse_args(argv)
     result = run_case(
-        args.model, args.count, args.precision, args.steps, args.repetitions, args.export, args.contact_implementation
+        args.model, args.count, args.precision, args.steps, args.repetitions, args.export, args.contact_implementation, args.order
     )
     print(json.dumps(dataclasses.asdict(result)))
     return 0
