@@ -32,7 +32,7 @@ from tqdm import tqdm
 from jdem.atomic_files import write_bytes_atomically
 from jdem.errors import ConfigError
 from jdem.forward import ring_window_spec
-from jdem.runs.driver import canonical_config_toml
+from jdem.runs.driver import canonical_config_toml, log_growth
 from jdem.runs.file_safety import writer_lock
 from jdem.scenarios import RunnableConfig
 
@@ -240,7 +240,9 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     with tqdm(total=settings.max_iterations, initial=progress.iteration, desc="calibrating", unit="iteration",
               disable=not show_progress, file=sys.stderr) as bar:
         while not finished(settings, progress):
+            before, started_s = progress.system.contact_list, float(progress.state.time_s)
             progress = iterate(problem, windows, progress, optimizer)
+            log_growth(log, progress.system.contact_list.growth_since(before), started_s, "window that overflowed in the iteration")
             save_calibration(checkpoint_file, identity, progress, compile_before + windows.compile_s)
             write_bytes_atomically(job.out / HISTORY_FILE, history_csv(progress.history), "the calibration history")
             record = progress.history[-1]

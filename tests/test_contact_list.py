@@ -288,6 +288,10 @@ def test_grow_until_fits_grows_to_the_largest_need_of_a_batch_until_the_rebuild_
     # without needs, the rebuild is tried at the given capacities first (and kept if it fits)
     fits = needs(False, 5, 1)
     assert grow_until_fits(system, lambda s: fits) == (system, fits)
+    # what the logs say about a growth (jdem.runs.driver.log_growth)
+    assert grown.contact_list.growth_since(spec) == "20 -> 75 pair slots"
+    assert dataclasses.replace(spec, pair_capacity=2000, cell_capacity=6).growth_since(spec) == "20 -> 2,000 pair slots, 4 -> 6 particles per cell"
+    assert spec.growth_since(spec) == ""
     with pytest.raises(ValueError, match="nothing to grow"):
         grow_until_fits(system, rebuild, needs=fits)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 import signal
@@ -56,12 +58,13 @@ def finished_run(tmp_path_factory):
     directory = tmp_path_factory.mktemp("run")
     config = write_config(directory, BASE)
     out = directory / "run.h5"
-    code = run_cli("run", config, "--out", out)
-    return code, config, out
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        code = run_cli("run", config, "--out", out)
+    return code, config, out, printed.getvalue()
 
 
 def test_a_run_writes_trajectory_checkpoint_and_sidecar(finished_run):
-    code, config, out = finished_run
+    code, config, out, printed = finished_run
     assert code == 0
     with open_run(out) as run:
         assert run.snapshot_count == 9
@@ -80,7 +83,10 @@ def test_a_run_writes_trajectory_checkpoint_and_sidecar(finished_run):
         assert np.all(last.contacts.max_overlap_m > 0.0)
     arrays, metadata = read_checkpoint_file(out.with_suffix(".checkpoint.h5"))
     assert metadata["chunks_done"] == 8 and metadata["snapshot_count"] == 9 and int(arrays["state/step"]) == 8000
-    assert metadata["pair_capacity"] > 32  # grown, and recorded
+    assert metadata["pair_capacity"] > 32  # grown, recorded, and said
+    grew = [line for line in printed.splitlines() if line.startswith("the contact list grew")]
+    assert grew and grew[0].startswith("the contact list grew (32 -> ") and "was redone with them" in grew[0]
+    assert f"-> {metadata['pair_capacity']:,} pair slots" in grew[-1]
     assert out.with_suffix(".xdmf").read_text().count("<Time ") == 9
 
 
@@ -94,7 +100,7 @@ def test_the_start_message_states_time_step_collision_time_and_cost(tmp_path, ca
 
 
 def test_existing_output_is_not_overwritten_without_force(finished_run, tmp_path, capsys):
-    _, config, out = finished_run
+    _, config, out, _ = finished_run
     before = out.read_bytes()
     assert run_cli("run", config, "--out", out) == 2
     assert "use --force to overwrite or --resume to continue" in capsys.readouterr().err
@@ -113,7 +119,7 @@ def test_force_replaces_a_run(tmp_path):
 
 
 def test_resume_of_a_complete_run_does_nothing(finished_run, capsys):
-    _, config, out = finished_run
+    _, config, out, _ = finished_run
     before = out.read_bytes()
     assert run_cli("run", config, "--out", out, "--resume") == 0
     assert "already complete" in capsys.readouterr().out
@@ -121,7 +127,7 @@ def test_resume_of_a_complete_run_does_nothing(finished_run, capsys):
 
 
 def test_resume_with_another_config_refuses_and_shows_the_difference(finished_run, tmp_path, capsys):
-    _, _, out = finished_run
+    _, _, out, _ = finished_run
     before = out.read_bytes()
     changed = write_config(tmp_path, with_changes(BASE, {"run": {"seed": 4}, "contact": {"friction_coefficient": 0.5}}))
     assert run_cli("run", changed, "--out", out, "--resume") == 2
@@ -133,7 +139,7 @@ def test_resume_with_another_config_refuses_and_shows_the_difference(finished_ru
 
 
 def test_resume_without_a_checkpoint_or_with_a_corrupt_one_is_refused(finished_run, tmp_path, capsys):
-    _, config, finished = finished_run
+    _, config, finished, _ = finished_run
     out = tmp_path / "run.h5"
     shutil.copy(finished, out)
     assert run_cli("run", config, "--out", out, "--resume") == 2
@@ -228,7 +234,7 @@ def test_float32_precision_reaches_the_state_and_the_particles():
 
 
 def test_export_writes_the_sidecar_and_protects_an_existing_one(finished_run, tmp_path, capsys):
-    _, _, out = finished_run
+    _, _, out, _ = finished_run
     assert run_cli("export", out) == 2
     assert "use --force to overwrite" in capsys.readouterr().err
     elsewhere = tmp_path / "view.xdmf"
@@ -242,7 +248,7 @@ def test_export_writes_the_sidecar_and_protects_an_existing_one(finished_run, tm
 def test_sigint_checkpoints_and_resume_continue_bitwise_after_a_contact_list_growth(
     finished_run, tmp_path, monkeypatch, capsys
 ):
-    _, config, reference = finished_run
+    _, config, reference, _ = finished_run
     append = driver.append_snapshot
     appended = []
 

@@ -385,6 +385,14 @@ def progress_bar(total_steps: int, start_step: int, show: bool) -> tqdm:
     )
 
 
+def log_growth(log: Log, growth: str, time_s: float, redone: str = "chunk") -> None:
+    """Says that the contact list grew (`growth`: `ContactListSpec.growth_since`; nothing if it is empty):
+    the `redone` that started at `time_s` (s) ran again from its start with the larger capacities, for
+    which its programs were compiled anew. No contact is lost either way; this says where the time went."""
+    if growth:
+        log(f"the contact list grew ({growth}): the {redone} from t = {time_s:.6g} s was redone with them (compiled anew)")
+
+
 def show_time(bar: tqdm, steps: int, time_s: float, duration_s: float) -> None:
     """Advance `bar` by the `steps` of a chunk that ended at `time_s` of `duration_s` (s)."""
     bar.update(steps)
@@ -412,8 +420,10 @@ def _advance(
         while progress.chunks_done < schedule.chunk_count:
             steps = chunk_end_step(schedule, progress.chunks_done) - int(state.step)  # less after an extension
             try:
+                before = system.contact_list
                 system, new_state, network, diagnostics = run_chunk(system, state, law, particles, steps)
                 check_faults(limits, new_state, network, diagnostics, float(state.time_s))
+                log_growth(log, system.contact_list.growth_since(before), float(state.time_s))
             except SimulationError as error:
                 try:
                     write_fault(run.paths.fault, error, state, run.paths.checkpoint)

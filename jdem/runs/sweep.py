@@ -95,6 +95,7 @@ from jdem.runs.driver import (
     first_snapshot,
     interrupt_requests,
     jitted_initialize,
+    log_growth,
     progress_bar,
     run_header,
     show_time,
@@ -392,8 +393,9 @@ def _advance(
         while progress.chunks_done < schedule.chunk_count and active.any():
             steps = chunk_end_step(schedule, progress.chunks_done) - progress.chunks_done * schedule.steps_per_chunk
             result = advance_batch(system, state, sweep.laws, particles, steps, active, sweep.sharding)
-            system = result.system
             host_start, host_end = jax.device_get(result.start_state), jax.device_get(result.state)
+            log_growth(log, result.system.contact_list.growth_since(system.contact_list), float(np.max(host_start.time_s)), "batch's chunk")
+            system = result.system
             for member in [member for member in sweep.plan.members if active[member.index]]:
                 start, end = _member_of(host_start, member.index), _member_of(host_end, member.index)
                 fault = _member_fault(member, limits, start, end, result)

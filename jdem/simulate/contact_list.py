@@ -77,6 +77,15 @@ class ContactListSpec:
         cells = self.cell_capacity if needed_per_cell <= self.cell_capacity else int(math.ceil(needed_per_cell * factor))
         return dataclasses.replace(self, pair_capacity=pairs, cell_capacity=cells)
 
+    def growth_since(self, before: "ContactListSpec") -> str:
+        """What grew from `before` to these capacities, for a log line ("" if nothing did)."""
+        grown = []
+        if self.pair_capacity != before.pair_capacity:
+            grown.append(f"{before.pair_capacity:,} -> {self.pair_capacity:,} pair slots")
+        if self.cell_capacity != before.cell_capacity:
+            grown.append(f"{before.cell_capacity} -> {self.cell_capacity} particles per cell")
+        return ", ".join(grown)
+
 
 @pytree_dataclass
 class ContactList:
