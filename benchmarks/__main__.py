@@ -160,7 +160,8 @@ def format_table(results: list[dict], peers: dict[tuple[str, int], list[dict]]) 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description="jdem benchmarks, with peers")
     parser.add_argument("--models", nargs="+", default=["linear", "luding"], choices=("linear", "luding"))
-    parser.add_argument("--counts", nargs="+", type=int, default=[2000, 8000, 32000])
+    parser.add_argument("--counts", nargs="+", type=int, default=[2000, 8000, 32000],
+                        help="bed sizes: 2000 times a square number (the base bed tiled), or below 2000 (a bed poured on its own)")
     parser.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=("float64", "float32"))
     parser.add_argument("--steps", type=int, default=10_000, help="timed steps per repetition (>= 10^4 for the table)")
     parser.add_argument("--repetitions", type=int, default=3)

@@ -10,7 +10,10 @@ Preparation: a bed of `BASE_COUNT` particles is poured from a loose lattice
 and settled once with the linear law (cached under `benchmarks/.cache/`);
 every case re-settles it briefly with its own law. Larger beds tile it
 2×2, 4×4, ... in x–y (the box is periodic there, so the tiles join
-seamlessly) and settle briefly again. The timed run starts from that state.
+seamlessly) and settle briefly again. A smaller bed (`--count` below
+`BASE_COUNT`, e.g. 1,000) is poured and settled on its own, in a box whose
+area is the base box's scaled by the count, so that it is as deep. The timed
+run starts from that state.
 
 Order (``--order``): ``tiled`` numbers the particles tile by tile, each tile in the base bed's
 order (its lattice's rows); ``morton`` numbers them in the Z-order of the contact list's cells
@@ -64,6 +67,7 @@ DENSITY_KG_PER_M3 = 2000.0
 TIME_STEP_S = 3.6e-6
 SKIN_M = 0.3e-3
 ORDERS = ("tiled", "morton", "random")
+POUR_MAX_STEPS = 200_000  # the most steps a pour settles for
 CACHE = Path(__file__).parent / ".cache"
 
 
@@ -73,12 +77,12 @@ def contact_law(model: str) -> ContactLaw:
     return luding_law(adhesive_over_elastic=0.2)
 
 
-def base_box_side_m(volume_fraction: float = 0.6) -> float:
-    """Side of the periodic box so that `BASE_COUNT` particles make a bed ~20 diameters deep."""
+def base_box_side_m(volume_fraction: float = 0.6, count: int = BASE_COUNT) -> float:
+    """Side of the periodic box so that `count` particles make a bed ~20 diameters deep."""
     a_max = 2.0 * MEAN_RADIUS_M / 1.5
     a_min = 0.5 * a_max
     mean_cube = (a_max**4 - a_min**4) / (4.0 * (a_max - a_min))
-    solid_volume = BASE_COUNT * 4.0 / 3.0 * math.pi * mean_cube
+    solid_volume = count * 4.0 / 3.0 * math.pi * mean_cube
     return math.sqrt(solid_volume / volume_fraction / (DEPTH_DIAMETERS * 2.0 * MEAN_RADIUS_M))
 
 
@@ -92,7 +96,7 @@ def bed_system(side_m: float, height_m: float, max_radius_m: float, count: int) 
     )
 
 
-def settle(system, law, particles, position, velocity=None, max_steps=200_000, steps_per_chunk=2000, rest_speed_m_per_s=1e-3):
+def settle(system, law, particles, position, velocity=None, max_steps=POUR_MAX_STEPS, steps_per_chunk=2000, rest_speed_m_per_s=1e-3):
     """Run until the rms speed is below `rest_speed_m_per_s`; returns (system, state, steps)."""
     state = initialize(system, law, particles, position, velocity)
     mass = float(jnp.sum(particles.mass_kg))
@@ -106,30 +110,35 @@ def settle(system, law, particles, position, velocity=None, max_steps=200_000, s
     return system, state, steps
 
 
-def base_bed() -> tuple[np.ndarray, np.ndarray, float]:
-    """(radii (N,), settled positions (N, 3), box side) of the base bed, cached on disk."""
+def base_bed(count: int = BASE_COUNT) -> tuple[np.ndarray, np.ndarray, float]:
+    """(radii (N,), settled positions (N, 3), box side) of a bed of `count` particles poured on its own
+    (the base bed, or a smaller one), cached on disk."""
     CACHE.mkdir(exist_ok=True)
-    path = CACHE / f"bed_linear_{BASE_COUNT}.npz"
+    path = CACHE / f"bed_linear_{count}.npz"
     if path.exists():
         data = np.load(path)
         return data["radius_m"], data["position_m"], float(data["side_m"])
-    side = base_box_side_m()
-    radius = sample_radii_m(BASE_COUNT, MEAN_RADIUS_M, 0.5, seed=2026)
-    lattice_height = 4.0 * DEPTH_DIAMETERS * 2.0 * MEAN_RADIUS_M
+    side = base_box_side_m(count=count)
+    radius = sample_radii_m(count, MEAN_RADIUS_M, 0.5, seed=2026)
+    lattice_height = 4.0 * DEPTH_DIAMETERS * 2.0 * MEAN_RADIUS_M * max(1.0, math.sqrt(BASE_COUNT / count))  # a smaller box, taller: room for its sites
     position = loose_lattice(radius, (0.0, 0.0, 0.0), (side, side, lattice_height), seed=2026)
-    system = bed_system(side, lattice_height, float(radius.max()), BASE_COUNT)
+    system = bed_system(side, lattice_height, float(radius.max()), count)
     particles = make_particles(radius, DENSITY_KG_PER_M3)
     _, state, steps = settle(system, contact_law("linear"), particles, position)
-    print(f"settled the base bed in {steps} steps", file=sys.stderr)
+    rest = "not at rest (rms speed ≥ 1 mm/s) after" if steps >= POUR_MAX_STEPS else "settled in"
+    print(f"the bed of {count} particles: {rest} {steps} steps", file=sys.stderr)
     np.savez(path, radius_m=radius, position_m=np.asarray(state.motion.position_m), side_m=side)
     return radius, np.asarray(state.motion.position_m), side
 
 
 def tiled_bed(count: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """A bed of `count` = BASE_COUNT · k² particles: the base bed tiled k × k in x–y."""
-    tiles = int(round(math.sqrt(count / BASE_COUNT)))
-    if tiles * tiles * BASE_COUNT != count:
-        raise SystemExit(f"--count must be {BASE_COUNT} times a square number, got {count}")
+    """A bed of `count` = BASE_COUNT · k² particles, the base bed tiled k × k in x–y; or, below
+    BASE_COUNT, a bed poured on its own (`base_bed(count)`)."""
+    if 0 < count < BASE_COUNT:
+        return base_bed(count)
+    tiles = int(round(math.sqrt(max(count, 0) / BASE_COUNT)))
+    if tiles == 0 or tiles * tiles * BASE_COUNT != count:
+        raise SystemExit(f"--count must be in [1, {BASE_COUNT}) or {BASE_COUNT} times a square number, got {count}")
     radius, position, side = base_bed()
     shifts = [(ix * side, iy * side, 0.0) for ix in range(tiles) for iy in range(tiles)]
     return np.tile(radius, len(shifts)), np.concatenate([position + s for s in shifts]), tiles * side
