@@ -37,13 +37,15 @@ inline void rotate(const T* v, int turns, T cosine, T sine, T* out) {
 // A member's space, from the kernels' space operand (8): box size x, y, z, periodic x, y, z (1 or 0), cos
 // and sin of the sector angle; with the box's inverse sizes (taken once a member and pass), so that the
 // nearest image of a pair slot multiplies instead of dividing (docs/performance.md, seventh pass).
+// For a sector, also sin²(θ/2) = (1 − cos θ) / 2 of its angle θ (the direct image's shortcut in nearest_image).
 template <typename T>
 struct SpaceImage {
   int64_t kind;
   T size[3], inverse_size[3], periodic[3];
-  T cosine, sine;
+  T cosine, sine, half_angle_sine_squared;
 
-  SpaceImage(int64_t space_kind, const T* space) : kind(space_kind), cosine(space[6]), sine(space[7]) {
+  SpaceImage(int64_t space_kind, const T* space)
+      : kind(space_kind), cosine(space[6]), sine(space[7]), half_angle_sine_squared((T(1) - space[6]) / T(2)) {
     for (int k = 0; k < 3; ++k) size[k] = space[k], inverse_size[k] = T(1) / space[k], periodic[k] = space[3 + k];
   }
 };
@@ -60,6 +62,16 @@ inline int nearest_image(const SpaceImage<T>& s, const T* xi, const T* xj, T* im
     return 0;
   }
   if (s.kind == kPeriodicSector) {
+    // j's rotated images lie 2 r_j sin(θ/2) from j in the x–y plane (r_j: j's distance from the axis), so
+    // where i is less than half of h = r_j sin(θ/2) from j in that plane, both are at least 2h − h/2 = 1.5 h
+    // from i in it, three times as far as j itself: the direct image is the nearest, as the comparison
+    // below would find, and the candidates need not be formed (most pairs, away from the seams).
+    const T dx = xi[0] - xj[0], dy = xi[1] - xj[1];
+    const T axis_distance_squared = xj[0] * xj[0] + xj[1] * xj[1];
+    if (T(4) * (dx * dx + dy * dy) < axis_distance_squared * s.half_angle_sine_squared) {
+      for (int k = 0; k < 3; ++k) image[k] = xj[k];
+      return 0;
+    }
     const T cosine = s.cosine, sine = s.sine;
     T candidates[3][3];
     T distance2[3];
