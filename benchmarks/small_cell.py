@@ -11,11 +11,17 @@ ones included, as the engine moves them).
     python -m benchmarks.small_cell --implementations native --steps 5000
     git worktree add /tmp/before f5fc08d                  # the engine when issue 13 was filed
     python -m benchmarks.small_cell --baseline-tree /tmp/before
+    python -m benchmarks.small_cell --config experiments/ring_narrow.toml --implementations native \
+        --baseline-tree /tmp/before --steps 400 --repetitions 6 --rounds 3
 
 `--baseline-tree PATH` also times, in a subprocess with that source tree's `jdem` first on the path
-(a checkout of an earlier commit), the same demo config with that tree's default engine, between
-this tree's implementations: the before and after of a change in one command. Only APIs that
-every version has are used there (`parse_config`, `build_scenario`, `initialize`, `run_chunk`).
+(a checkout of an earlier commit; the subprocess checks that its `jdem` is that tree's), the same
+config with that tree's default engine, between this tree's implementations: the before and after of
+a change in one command. Only APIs that every version has are used there (`parse_config`,
+`build_scenario`, `initialize`, `run_chunk`). `--config` times another `jdem run` config's cell
+instead of the demo's (a ring cell after its cached filling: the step of a large cell, not its fixed
+cost); `--rounds R` repeats the whole sequence R times, alternating the trees, so that a machine
+whose speed drifts shows in every arm. Each line gives the median and the fastest chunk.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import time
 import tomllib
 from pathlib import Path
 
-import jdem  # noqa: F401  (enables float64)
+import jdem  # its location is reported; importing it enables float64
 import jax
 
 from jdem.scenarios import build_scenario, parse_config
@@ -43,10 +49,10 @@ DEMO_CONFIG = Path(__file__).resolve().parents[1] / "jdem" / "presets" / "demo.t
 IMPLEMENTATIONS = ("native", "jax")
 
 
-def time_implementation(implementation: str | None, steps: int, repetitions: int) -> dict:
-    """ms per step of the demo cell with `implementation` (the median chunk), and its rate; None: the
-    engine's default (an older tree's engine, which may have no choice)."""
-    demo = build_scenario(parse_config(tomllib.loads(DEMO_CONFIG.read_text())))
+def time_implementation(implementation: str | None, steps: int, repetitions: int, config: Path = DEMO_CONFIG) -> dict:
+    """ms per step of the cell of `config` (the demo's by default) with `implementation` (the median chunk, and
+    the fastest), and its rate; None: the engine's default (an older tree's engine, which may have no choice)."""
+    demo = build_scenario(parse_config(tomllib.loads(config.read_text())))
     system = demo.system
     if implementation is not None:
         system = dataclasses.replace(system, contact_implementation=implementation)
@@ -62,24 +68,30 @@ def time_implementation(implementation: str | None, steps: int, repetitions: int
     step_s = statistics.median(seconds) / steps
     return {
         "implementation": implementation or "default",
+        "jdem": str(Path(jdem.__file__).resolve().parents[1]),
+        "config": str(config),
         "particles": demo.particles.count,
         "pair_slots": int(state.contacts.pairs.shape[0]),
         "steps": steps,
         "seconds": seconds,
         "ms_per_step": 1e3 * step_s,
+        "fastest_ms_per_step": 1e3 * min(seconds) / steps,
         "particle_steps_per_s": demo.particles.count / step_s,
     }
 
 
-def time_tree(tree: Path, steps: int, repetitions: int) -> dict:
-    """`time_implementation(None, ...)` in a subprocess whose `jdem` is the one of source tree `tree`."""
+def time_tree(tree: Path, steps: int, repetitions: int, config: Path) -> dict:
+    """`time_implementation(None, ...)` in a subprocess whose `jdem` is the one of source tree `tree` (checked:
+    an editable install's import hook would otherwise give the installed tree's)."""
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", "--steps", str(steps),
-               "--repetitions", str(repetitions)]
+               "--repetitions", str(repetitions), "--config", str(config)]
     environment = {**os.environ, "PYTHONPATH": str(tree)}
     done = subprocess.run(command, cwd=tree, env=environment, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the baseline tree {tree} failed:\n{done.stderr[-3000:]}")
     result = json.loads(done.stdout.strip().splitlines()[-1])
+    if Path(result["jdem"]) != tree:
+        raise RuntimeError(f"the baseline tree's subprocess imported jdem from {result['jdem']}, not from {tree}")
     return {**result, "implementation": str(tree)}
 
 
@@ -89,23 +101,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--baseline-tree", type=Path, help="also time the demo with the jdem of this source tree")
     parser.add_argument("--steps", type=int, default=2_000)
     parser.add_argument("--repetitions", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=1, help="repeat the sequence of trees and implementations")
+    parser.add_argument("--config", type=Path, default=DEMO_CONFIG, help="a jdem run config (default: the demo's)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.repetitions < 1:
-        parser.error(f"--steps {args.steps} and --repetitions {args.repetitions} must be >= 1")
+    if args.steps < 1 or args.repetitions < 1 or args.rounds < 1:
+        parser.error(f"--steps {args.steps}, --repetitions {args.repetitions} and --rounds {args.rounds} must be >= 1")
+    if not args.config.is_file():
+        parser.error(f"--config {args.config}: no such file")
+    config = args.config.resolve()
     if args.worker:
-        print(json.dumps(time_implementation(None, args.steps, args.repetitions)))
+        print(json.dumps(time_implementation(None, args.steps, args.repetitions, config)))
         return 0
     if args.baseline_tree is not None and not (args.baseline_tree / "jdem" / "__init__.py").is_file():
         parser.error(f"--baseline-tree {args.baseline_tree}: not a jdem source tree (no jdem/__init__.py)")
-    results = [time_implementation(implementation, args.steps, args.repetitions) for implementation in args.implementations[:1]]
-    if args.baseline_tree is not None:
-        results.append(time_tree(args.baseline_tree.resolve(), args.steps, args.repetitions))
-    results += [time_implementation(implementation, args.steps, args.repetitions) for implementation in args.implementations[1:]]
+    results = []
+    for _ in range(args.rounds):
+        results += [time_implementation(implementation, args.steps, args.repetitions, config) for implementation in args.implementations[:1]]
+        if args.baseline_tree is not None:
+            results.append(time_tree(args.baseline_tree.resolve(), args.steps, args.repetitions, config))
+        results += [time_implementation(implementation, args.steps, args.repetitions, config) for implementation in args.implementations[1:]]
     for result in results:
         print(
-            f"demo cell ({result['particles']} particles, {result['pair_slots']} slots), {result['implementation']:>6}: "
-            f"{result['ms_per_step']:.3f} ms/step, {result['particle_steps_per_s']:.3g} p-steps/s"
+            f"{config.stem} cell ({result['particles']} particles, {result['pair_slots']} slots), {result['implementation']:>6}: "
+            f"{result['ms_per_step']:.3f} ms/step (fastest chunk {result['fastest_ms_per_step']:.3f}), "
+            f"{result['particle_steps_per_s']:.3g} p-steps/s"
         )
     print(f"load average {' '.join(f'{value:.2f}' for value in os.getloadavg())}")
     print(json.dumps(results))

@@ -8,12 +8,15 @@
   friction and the linear law (Coulomb limit on |f_n|): every output, per slot and per particle,
   agrees to round-off (float64: 1e-12 of the output's largest value; float32: 1e-4), the branch
   codes exactly; the slots are split over threads, and two calls agree bitwise;
-- the wall pass: 12,000 particles against a wall (distances from overlapping to apart, random
-  normals, moving and resting surfaces, spins, histories, a tenth of the particles fixed), for the
-  same three laws and both precisions: every output agrees to the same round-off;
+- the walls pass: 12,000 particles against four walls (a split bottom moving beyond a radius, a
+  rotating outer and a resting inner cylinder, a tilted lid; distances from overlapping to apart,
+  spins, histories for every wall, a tenth of the particles fixed), for the same three laws and both
+  precisions: every output, per particle and summed over the particles, agrees to the same
+  round-off, untouched histories are reset exactly; with no contact the sums are zero and the
+  largest overlap is the reference's;
 - under `vmap` over laws (one call for all members) it matches the reference member by member;
 - derivatives are the reference's: `jax.jvp` and `jax.grad` through the native paths (pairs and
-  walls) equal those of the references;
+  walls, the latter also with respect to the positions) equal those of the references;
 - the engine: the 200-sphere scene of tests/test_engine_reference.py (compressed, with random
   velocities, adhesion and a wall), 1,000 steps with `contact_implementation="native"` and `"jax"`:
   positions agree to 1e-12 of the box width, the contacts are the same;
@@ -39,8 +42,9 @@ from engine_helpers import COMPRESSED_BOX_WIDTH_M, COMPRESSED_PERIODIC, compress
 from jdem.contact.history import ContactHistory, NormalBranch
 from jdem.contact.law import linear_law, luding_law
 from jdem.simulate.native_library import kernel_targets
-from jdem.simulate.pair_pass import SlotRecord, pair_pass, reference_pair_pass, reference_wall_pass, wall_pass
+from jdem.simulate.pair_pass import SlotRecord, pair_pass, reference_pair_pass, reference_walls_pass, walls_pass
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector
+from jdem.simulate.walls import CylinderWall, PlaneWall
 
 PAIR_COUNT = 6_000  # particles 2k and 2k + 1 near contact, one slot each
 EXTRA_SLOTS = 4_000  # random further pairs (mostly apart): several slots per particle to add up
@@ -182,44 +186,60 @@ def test_kernel_matches_the_reference(space_name, law_name, dtype, tolerance):
 
 
 WALL_PARTICLES = 12_000
+WALLS = (  # a split bottom, a rotating outer and a resting inner cylinder, a tilted lid
+    PlaneWall(point_m=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), rotation_rad_per_s=0.5, rotating_beyond_radius_m=0.02),
+    CylinderWall(radius_m=0.03, particles_inside=True, rotation_rad_per_s=0.5),
+    CylinderWall(radius_m=0.01, particles_inside=False),
+    PlaneWall(point_m=(0.0, 0.0, 0.02), normal=tuple(np.array([0.1, -0.2, -1.0]) / np.linalg.norm([0.1, -0.2, -1.0]))),
+)
 
 
-def random_wall_scene(seed: int, dtype=jnp.float64, count: int = WALL_PARTICLES) -> tuple:
-    """The wall pass's arguments: centres 0.5-1.3 radii from the wall (most touching), random unit
-    normals and spins, a surface moving at half the particles, random histories (the first without
-    a spring), one particle in ten fixed."""
+def random_walls_scene(seed: int, dtype=jnp.float64, count: int = WALL_PARTICLES) -> tuple:
+    """The walls pass's arguments (but the walls and dt): radii 0.5-1 mm in the annulus 10 mm < r < 30 mm,
+    0 < z < 20 mm of `WALLS`, a fifth of the particles each with its centre 0.5-1.3 radii from one wall (most
+    of them touching it; those at the bottom on both sides of the split radius, some in the corners with a
+    cylinder), the last fifth inside, apart from all; random velocities, spins and histories for every wall
+    (the untouched too, so that their reset shows), one particle in ten fixed."""
     rng = np.random.default_rng(seed)
     radius = rng.uniform(0.5e-3, 1e-3, count)
-    normal = rng.normal(size=(count, 3))
-    normal /= np.linalg.norm(normal, axis=1)[:, None]
-    surface_velocity = rng.normal(size=(count, 3)) * 0.02 * (rng.uniform(size=count) < 0.5)[:, None]
-    spring = rng.normal(size=(count, 3)) * 1e-5
-    spring[:100] = 0.0
+    gap = radius * rng.uniform(0.5, 1.3, count)
+    axis_distance = rng.uniform(0.0115, 0.0285, count)
+    height = rng.uniform(0.0015, 0.0185, count)
+    group = np.arange(count) % 5
+    height = np.where(group == 0, gap, height)
+    axis_distance = np.where(group == 1, 0.03 - gap, np.where(group == 2, 0.01 + gap, axis_distance))
+    angle = rng.uniform(0.0, 2.0 * np.pi, count)
+    position = np.stack([axis_distance * np.cos(angle), axis_distance * np.sin(angle), height], axis=1)
+    lid = WALLS[3]
+    lid_normal = np.asarray(lid.normal)
+    lid_distance = (position - np.asarray(lid.point_m)) @ lid_normal
+    position = np.where((group == 3)[:, None], position + (gap - lid_distance)[:, None] * lid_normal, position)
     as_array = lambda value: jnp.asarray(value, dtype)  # noqa: E731
+    history = tuple(
+        ContactHistory(as_array(rng.uniform(0.0, 3e-5, count)), as_array(rng.normal(size=(count, 3)) * 1e-5 * (rng.uniform(size=(count, 1)) < 0.8)))
+        for _ in WALLS
+    )
     return (
         as_array(radius),
+        as_array(position),
         as_array(rng.normal(size=(count, 3)) * 0.01),
         as_array(rng.normal(size=(count, 3)) * 10.0),
-        as_array(radius * rng.uniform(0.5, 1.3, count)),
-        as_array(normal),
-        as_array(surface_velocity),
         jnp.asarray(rng.uniform(size=count) > 0.1),
-        ContactHistory(as_array(rng.uniform(0.0, 3e-5, count)), as_array(spring)),
+        history,
     )
 
 
-def wall_outputs(result) -> dict[str, np.ndarray]:
-    return {
-        "force_N": np.asarray(result.force_N),
-        "torque_Nm": np.asarray(result.torque_Nm),
-        "overlap_m": np.asarray(result.overlap_m),
-        "max_overlap_m": np.asarray(result.history.max_overlap_m),
-        "tangential_spring_m": np.asarray(result.history.tangential_spring_m),
-    }
+def walls_outputs(result) -> dict[str, np.ndarray]:
+    fields = {name: np.asarray(getattr(result, name)) for name in (
+        "force_N", "torque_Nm", "force_by_wall_N", "moving_moment_Nm", "resting_moment_Nm", "largest_overlap_m")}
+    for wall, history in enumerate(result.history):
+        fields[f"max_overlap_m {wall}"] = np.asarray(history.max_overlap_m)
+        fields[f"tangential_spring_m {wall}"] = np.asarray(history.tangential_spring_m)
+    return fields
 
 
-native_wall_pass = jax.jit(lambda law, *arguments: wall_pass(law, *arguments, TIME_STEP_S))
-jax_wall_pass = jax.jit(lambda law, *arguments: reference_wall_pass(law, *arguments, TIME_STEP_S))
+native_walls_pass = jax.jit(lambda law, *arguments: walls_pass(WALLS, law, *arguments, TIME_STEP_S))
+jax_walls_pass = jax.jit(lambda law, *arguments: reference_walls_pass(WALLS, law, *arguments, TIME_STEP_S))
 
 
 @pytest.mark.parametrize("implementation", ["native", "jax"])
@@ -252,66 +272,96 @@ def test_a_pass_that_does_not_record_keeps_the_given_record_and_reports_its_larg
     assert float(no_contact.largest_overlap_m) == -1.0
 
 
-@pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)], ids=["float64", "float32"])
+@pytest.mark.parametrize("dtype, tolerance", [(jnp.float64, 1e-12), (jnp.float32, 3e-4)], ids=["float64", "float32"])
 @pytest.mark.parametrize("law_name", list(LAWS))
-def test_wall_kernel_matches_the_reference(law_name, dtype, tolerance):
-    law, arguments = LAWS[law_name], random_wall_scene(seed=7, dtype=dtype)
-    native, reference = wall_outputs(native_wall_pass(law, *arguments)), wall_outputs(jax_wall_pass(law, *arguments))
-    active = np.asarray(arguments[6])
-    touching = reference["overlap_m"] > 0
-    assert np.all(reference["overlap_m"][~active] == -1.0) and np.all(reference["force_N"][~active] == 0.0)
-    assert 0.5 * WALL_PARTICLES < np.sum(touching) < 0.9 * WALL_PARTICLES
-    assert np.any(reference["max_overlap_m"][touching] != np.asarray(arguments[7].max_overlap_m)[touching])
+def test_walls_kernel_matches_the_reference(law_name, dtype, tolerance):
+    """Every output of the walls kernel, per particle and summed, agrees with the JAX composition to round-off,
+    for a scene that touches each of four walls (two planes, one of them split into a moving and a resting part,
+    and two cylinders); two calls agree bitwise. (float32: the kernel takes each wall's normal from the
+    positions, as the reference does, but with other roundings; the torque (a − δ/2) n × F of a contact whose
+    force lies almost along n cancels, and n's error of 10⁻⁷ times |F| comes to 1.1·10⁻⁴ of the largest torque.
+    Every other output agrees to 10⁻⁵.)"""
+    law, arguments = LAWS[law_name], random_walls_scene(seed=7, dtype=dtype)
+    native, reference = walls_outputs(native_walls_pass(law, *arguments)), walls_outputs(jax_walls_pass(law, *arguments))
+    radius, position, _, _, active, history = (np.asarray(value) if not isinstance(value, tuple) else value for value in arguments)
+    for wall_index, wall in enumerate(WALLS):
+        distance = np.asarray(wall.contact(jnp.asarray(position))[0])
+        touching = active & (radius - distance > 0.0)
+        assert 0.1 * WALL_PARTICLES < np.sum(touching) < 0.3 * WALL_PARTICLES, wall_index
+        untouched = ~touching & (np.asarray(history[wall_index].max_overlap_m) > 0.0)
+        assert np.sum(untouched) > 0.5 * WALL_PARTICLES  # histories to reset
+        np.testing.assert_array_equal(native[f"max_overlap_m {wall_index}"][untouched], 0.0)
+        np.testing.assert_array_equal(native[f"tangential_spring_m {wall_index}"][untouched], 0.0)
+    assert np.all(reference["force_N"][~active] == 0.0) and np.all(np.abs(reference["force_by_wall_N"]) > 0.0)
+    assert reference["moving_moment_Nm"] != 0.0 and reference["resting_moment_Nm"] != 0.0
+    assert reference["largest_overlap_m"] > 0.0
     assert_close(native, reference, tolerance)
-    again = wall_outputs(native_wall_pass(law, *arguments))
+    again = walls_outputs(native_walls_pass(law, *arguments))
     for field, value in native.items():
-        np.testing.assert_array_equal(again[field], value)
+        np.testing.assert_array_equal(again[field], value, err_msg=field)
 
 
-def test_wall_tiles_that_touch_nothing_are_skipped_with_the_results_of_the_law():
-    """The kernel skips a tile of 32 particles none of which touches the wall (active with a − d > 0) and writes
-    what the law gives them: no force, no torque, a reset history (their old δ_max and springs are not zero
-    here), the overlap a − d (−1 if inactive). Particles 0–95 stand clear (three whole tiles), 96–127 too but
-    for one that touches (a tile that is evaluated), the rest as `random_wall_scene`."""
+def test_walls_kernel_with_no_contact_gives_zero_sums_and_reset_histories():
+    """Particles all clear of the walls: no force, zero sums (the largest overlap 0), reset histories, as the
+    reference gives; and the same with every particle fixed where they touch."""
     law = LAWS["luding"]
-    radius, velocity, spin, distance, normal, surface_velocity, active, history = random_wall_scene(seed=10, count=400)
-    clear = np.asarray(radius)[:128] * np.linspace(1.01, 1.5, 128)
-    clear[100] = 0.9 * float(radius[100])
-    distance = distance.at[:128].set(clear)
-    active = active.at[100].set(True)
-    arguments = (radius, velocity, spin, distance, normal, surface_velocity, active, history)
-    native, reference = wall_outputs(native_wall_pass(law, *arguments)), wall_outputs(jax_wall_pass(law, *arguments))
-    assert np.all(reference["overlap_m"][:96] < 0.0) and reference["overlap_m"][100] > 0.0
-    assert np.all(np.asarray(history.max_overlap_m)[:96] > 0.0)  # a history to reset
+    radius, position, velocity, spin, active, history = random_walls_scene(seed=11, count=500)
+    position = position.at[:, 2].set(0.01)
+    position = position.at[:, :2].multiply((0.02 / jnp.linalg.norm(position[:, :2], axis=1))[:, None])
+    arguments = (radius, position, velocity, spin, active, history)
+    native, reference = walls_outputs(native_walls_pass(law, *arguments)), walls_outputs(jax_walls_pass(law, *arguments))
     for field, value in reference.items():
-        np.testing.assert_array_equal(native[field][:96], value[:96], err_msg=field)  # the skipped tiles, exactly
-    assert np.all(native["force_N"][:96] == 0.0) and np.all(native["max_overlap_m"][:96] == 0.0)
-    assert_close(native, reference, 1e-12)
+        np.testing.assert_array_equal(native[field], value, err_msg=field)
+    assert np.all(native["force_N"] == 0.0) and native["moving_moment_Nm"] == 0.0 and native["largest_overlap_m"] == 0.0
+    assert np.all(native["max_overlap_m 0"] == 0.0) and np.any(np.asarray(history[0].max_overlap_m) > 0.0)
+    touching = random_walls_scene(seed=11, count=500)
+    all_fixed = (*touching[:4], jnp.zeros_like(active), touching[5])
+    native, reference = walls_outputs(native_walls_pass(law, *all_fixed)), walls_outputs(jax_walls_pass(law, *all_fixed))
+    for field, value in reference.items():
+        np.testing.assert_array_equal(native[field], value, err_msg=field)
+    assert np.all(native["force_N"] == 0.0) and native["largest_overlap_m"] == 0.0
 
 
-def test_wall_kernel_under_vmap_matches_each_member():
+def test_without_walls_the_pass_gives_nothing():
+    law = LAWS["luding"]
+    radius, position, velocity, spin, active, _ = random_walls_scene(seed=12, count=100)
+    for implementation in ("native", "jax"):
+        result = walls_pass((), law, radius, position, velocity, spin, active, (), TIME_STEP_S, implementation)
+        assert result.history == () and result.force_by_wall_N.shape == (0, 3)
+        assert np.all(np.asarray(result.force_N) == 0.0) and float(result.largest_overlap_m) == 0.0
+
+
+def test_walls_kernel_under_vmap_matches_each_member():
     laws = [luding_law(adhesive_over_elastic=kc, friction_coefficient=mu) for kc, mu in ((0.0, 0.01), (0.2, 0.3), (1.0, 0.5))]
     stacked = jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(leaf) for leaf in leaves]), *laws)
-    arguments = random_wall_scene(seed=8, count=3000)
-    batched = jax.jit(jax.vmap(lambda law: wall_pass(law, *arguments, TIME_STEP_S)))(stacked)
+    arguments = random_walls_scene(seed=8, count=3000)
+    batched = jax.jit(jax.vmap(lambda law: walls_pass(WALLS, law, *arguments, TIME_STEP_S)))(stacked)
     for member, law in enumerate(laws):
         member_result = jax.tree.map(lambda leaf: leaf[member], batched)
-        assert_close(wall_outputs(member_result), wall_outputs(jax_wall_pass(law, *arguments)), 1e-12, f"member {member}: ")
+        assert_close(walls_outputs(member_result), walls_outputs(jax_walls_pass(law, *arguments)), 1e-12, f"member {member}: ")
 
 
-def test_wall_derivatives_are_the_references():
-    law, arguments = luding_law(), random_wall_scene(seed=9, count=2000)
+def test_walls_derivatives_are_the_references():
+    """With respect to the law's parameters, the positions and the velocities; against the split bottom and the
+    rotating cylinder (the other two walls' derivatives are of the same code)."""
+    law, arguments, walls = luding_law(), random_walls_scene(seed=9, count=500), WALLS[:2]
 
     def loss(implementation):
-        def of(kc, mu, velocity):
-            result = implementation(law.with_adhesion_and_friction(kc, mu), arguments[0], velocity, *arguments[2:], TIME_STEP_S)
-            return jnp.sum(result.force_N**2) + jnp.sum(result.torque_Nm) * 1e3 + jnp.sum(result.history.tangential_spring_m)
+        def of(kc, mu, position, velocity):
+            result = implementation(
+                walls, law.with_adhesion_and_friction(kc, mu), arguments[0], position, velocity, arguments[3],
+                arguments[4], arguments[5][:2], TIME_STEP_S,
+            )
+            return (
+                jnp.sum(result.force_N**2) + jnp.sum(result.torque_Nm) * 1e3 + result.moving_moment_Nm * 1e2
+                + sum(jnp.sum(history.tangential_spring_m) for history in result.history)
+            )
 
         return of
 
-    primals = (jnp.asarray(100.0), jnp.asarray(0.2), arguments[1])
-    tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(arguments[1]) * 1e-3)
-    assert_derivatives_agree(loss(wall_pass), loss(reference_wall_pass), primals, tangents)
+    primals = (jnp.asarray(100.0), jnp.asarray(0.2), arguments[1], arguments[2])
+    tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(arguments[1]) * 1e-6, jnp.ones_like(arguments[2]) * 1e-3)
+    assert_derivatives_agree(loss(walls_pass), loss(reference_walls_pass), primals, tangents)
 
 
 def test_slots_across_periodic_faces_see_the_nearest_image():

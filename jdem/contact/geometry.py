@@ -88,3 +88,9 @@ def contact_torque(radius_m: Array, overlap_m: Array, normal: Array, force_on_i_
     same expression −(a − δ/2) n × F. Shapes: (...,), (...,), (..., 3), (..., 3).
     """
     return -(radius_m - 0.5 * overlap_m)[..., None] * jnp.cross(normal, force_on_i_N)
+
+
+def axial_moment_Nm(position_m: Array, force_N: Array, torque_Nm: Array) -> Array:
+    """z component of the moment about the z axis of forces (N, 3) acting on particles at `position_m`
+    with contact torques `torque_Nm` about their centres: (x × F)_z + T_z, shape (N,) (N m)."""
+    return position_m[:, 0] * force_N[:, 1] - position_m[:, 1] * force_N[:, 0] + torque_Nm[:, 2]

@@ -32,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jdem.contact.geometry import axial_moment_Nm
 from jdem.contact.history import ContactHistory
 from jdem.contact.law import ContactLaw
 from jdem.simulate.contact_list import ContactList, ContactListSpec, build, clear_overflow, maybe_rebuild
 from jdem.errors import SimulationError
 from jdem.simulate.integrator import Motion, velocity_verlet_step
-from jdem.simulate.pair_pass import ContactImplementation, SlotRecord, pair_pass, wall_pass
+from jdem.simulate.pair_pass import ContactImplementation, SlotRecord, WallsPass, pair_pass, walls_pass
 from jdem.simulate.particles import Particles
 from jdem.pytree import pytree_dataclass, replace
 from jdem.simulate.space import PeriodicSector, Space
@@ -158,12 +159,6 @@ class BoundaryLoad:
     resting_torque_Nm: Array
 
 
-def axial_moment_Nm(position_m: Array, force_N: Array, torque_Nm: Array) -> Array:
-    """z component of the moment about the z axis of forces (N, 3) acting on particles at `position_m`
-    with contact torques `torque_Nm` about their centres: (x × F)_z + T_z, shape (N,) (N m)."""
-    return position_m[:, 0] * force_N[:, 1] - position_m[:, 1] * force_N[:, 0] + torque_Nm[:, 2]
-
-
 def pair_forces(
     space: Space,
     law: ContactLaw,
@@ -215,31 +210,6 @@ def slot_record(network: ContactNetwork) -> SlotRecord:
     return SlotRecord(network.overlap_m, network.normal_force_N, network.tangential_force_N, network.branch)
 
 
-@pytree_dataclass
-class WallContactForces:
-    """What the analytic walls do to the particles in one force evaluation (N particles, W walls).
-
-    Attributes:
-        force_N: (N, 3) total wall force on each particle (zero on fixed particles) (N).
-        torque_Nm: (N, 3) total wall torque on each particle about its centre (N m).
-        history: W `ContactHistory`s, the walls' new contact histories, shapes (N,) and (N, 3).
-        max_overlap_m: (N,) each particle's largest overlap with a wall (m), ≤ 0 where it touches none
-            (−1 on fixed particles).
-        force_by_wall_N: (W, 3) total force of each wall on the particles (N).
-        moving_moment_Nm, resting_moment_Nm: (N,) the axial moment about z of the wall forces on each
-            particle, (x × F)_z + T_z, from the walls whose surface moves at the contact and from
-            those whose surface rests (N m).
-    """
-
-    force_N: Array
-    torque_Nm: Array
-    history: tuple[ContactHistory, ...]
-    max_overlap_m: Array
-    force_by_wall_N: Array
-    moving_moment_Nm: Array
-    resting_moment_Nm: Array
-
-
 def wall_forces(
     walls: tuple[Wall, ...],
     law: ContactLaw,
@@ -248,55 +218,13 @@ def wall_forces(
     wall_history: tuple[ContactHistory, ...],
     time_step_s: float,
     implementation: ContactImplementation = "native",
-) -> WallContactForces:
-    """The forces, torques and new histories of the walls' contacts with the free particles (see `WallContactForces`).
-
-    `implementation` chooses how the contacts are evaluated (`jdem.simulate.pair_pass.wall_pass`). What
-    is summed over the particles is left per particle (but the walls' force totals), so that a step
-    reduces its statistics in a few passes over all walls together (`_evaluate`), not one per wall
-    and quantity: on a small cell each pass is a kernel call, and their number sets the step's cost.
-    """
-    dtype = motion.position_m.dtype
-    force = jnp.zeros_like(motion.position_m)
-    torque = jnp.zeros_like(motion.position_m)
-    histories = []
-    largest_overlap = jnp.full(motion.position_m.shape[:1], -1.0, dtype)
-    wall_forces_N = []
-    moving_moment = resting_moment = jnp.zeros(motion.position_m.shape[:1], dtype)
-    for wall, history in zip(walls, wall_history):
-        distance, normal, surface_velocity = wall.contact(motion.position_m)
-        contact = wall_pass(
-            law,
-            particles.radius_m,
-            motion.velocity_m_per_s,
-            motion.angular_velocity_rad_per_s,
-            distance,
-            normal,
-            surface_velocity,
-            ~particles.fixed,
-            history,
-            time_step_s,
-            implementation,
-        )
-        wall_force, wall_torque = contact.force_N, contact.torque_Nm
-        force = force + wall_force
-        torque = torque + wall_torque
-        histories.append(contact.history)
-        largest_overlap = jnp.maximum(largest_overlap, contact.overlap_m)
-        wall_forces_N.append(wall_force)
-        moment = axial_moment_Nm(motion.position_m, wall_force, wall_torque)
-        moving = jnp.any(surface_velocity != 0.0, axis=-1)
-        moving_moment = moving_moment + jnp.where(moving, moment, 0.0)
-        resting_moment = resting_moment + jnp.where(moving, 0.0, moment)
-    force_by_wall = jnp.sum(jnp.stack(wall_forces_N), axis=1) if wall_forces_N else jnp.zeros((0, 3), dtype)
-    return WallContactForces(
-        force_N=force,
-        torque_Nm=torque,
-        history=tuple(histories),
-        max_overlap_m=largest_overlap,
-        force_by_wall_N=force_by_wall,
-        moving_moment_Nm=moving_moment,
-        resting_moment_Nm=resting_moment,
+) -> WallsPass:
+    """The forces, torques and new histories of the walls' contacts with the free particles, and the sums over
+    the particles that a step needs (`jdem.simulate.pair_pass.WallsPass`; `implementation` chooses how they are
+    evaluated, `jdem.simulate.pair_pass.walls_pass`)."""
+    return walls_pass(
+        walls, law, particles.radius_m, motion.position_m, motion.velocity_m_per_s, motion.angular_velocity_rad_per_s,
+        ~particles.fixed, wall_history, time_step_s, implementation,
     )
 
 
@@ -335,7 +263,7 @@ class _StepStatistics:
 
 
 def _boundary_load(
-    particles: Particles, motion: Motion, pair_force_N: Array, pair_torque_Nm: Array, walls: WallContactForces
+    particles: Particles, motion: Motion, pair_force_N: Array, pair_torque_Nm: Array, walls: WallsPass
 ) -> BoundaryLoad:
     """The boundary's load on the free particles: the walls' forces, and the axial torques of the walls and of the
     fixed particles, split into moving and resting parts, each summed in one pass over the particles.
@@ -349,8 +277,8 @@ def _boundary_load(
     resting = particles.fixed & ~moving
     return BoundaryLoad(
         wall_force_N=walls.force_by_wall_N,
-        moving_torque_Nm=jnp.sum(walls.moving_moment_Nm + jnp.where(moving, moment, 0.0)),
-        resting_torque_Nm=jnp.sum(walls.resting_moment_Nm + jnp.where(resting, moment, 0.0)),
+        moving_torque_Nm=walls.moving_moment_Nm + jnp.sum(jnp.where(moving, moment, 0.0)),
+        resting_torque_Nm=walls.resting_moment_Nm + jnp.sum(jnp.where(resting, moment, 0.0)),
     )
 
 
@@ -379,7 +307,7 @@ def _evaluate(
     acceleration = jnp.where(free, force * particles.inverse_mass_per_kg[:, None] + gravity, 0.0)
     angular_acceleration = torque * particles.inverse_inertia[:, None]
     motion = replace(motion, acceleration_m_per_s2=acceleration, angular_acceleration_rad_per_s2=angular_acceleration)
-    max_overlap = jnp.maximum(largest_pair_overlap, jnp.max(walls.max_overlap_m, initial=0.0))
+    max_overlap = jnp.maximum(largest_pair_overlap, walls.largest_overlap_m)
     statistics = _StepStatistics(max_overlap_over_min_radius=max_overlap / jnp.min(particles.radius_m), boundary=boundary)
     return motion, contacts, wall_history, network, statistics
 

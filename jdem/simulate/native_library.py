@@ -1,6 +1,6 @@
 """The native contact kernels' shared library: built on first use, cached, loaded and registered with XLA.
 
-`jdem/simulate/native/*.cc` (`pair_pass.cc`: the fused pair pass and the wall pass of
+`jdem/simulate/native/*.cc` (`pair_pass.cc`: the fused pair pass and the walls pass of
 `jdem.simulate.pair_pass`; `contact_search.cc`: the candidate search of `jdem.simulate.contact_list`;
 `common.h`: what they share) are compiled with the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers that jaxlib ships
 (`jax.ffi.include_dir()`) into one library, `$XDG_CACHE_HOME/jdem/native/<key>/libjdem_native.so`
@@ -36,11 +36,12 @@ from filelock import FileLock
 
 from jdem.atomic_files import replace_atomically
 from jdem.simulate.space import FreeSpace, PeriodicBox, PeriodicSector, Space
+from jdem.simulate.walls import CylinderWall, PlaneWall, Wall
 
 SOURCE_DIRECTORY = Path(__file__).with_name("native")
 SOURCES = ("pair_pass.cc", "contact_search.cc")
 HEADERS = ("common.h",)
-HANDLER_SYMBOLS = {"pair": "JdemPairPass", "wall": "JdemWallPass", "search": "JdemContactSearch"}
+HANDLER_SYMBOLS = {"pair": "JdemPairPass", "walls": "JdemWallsPass", "search": "JdemContactSearch"}
 LIBRARY_NAME = "libjdem_native.so"
 COMPILER_FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-std=c++17", "-fPIC", "-shared")
 DISABLE_VARIABLE = "JDEM_NATIVE_KERNEL"
@@ -109,10 +110,10 @@ def build_library(key: str) -> Path:
 
 @dataclass(frozen=True)
 class KernelTargets:
-    """Names of the registered custom-call targets (CPU): the pair pass, the wall pass and the candidate search."""
+    """Names of the registered custom-call targets (CPU): the pair pass, the walls pass and the candidate search."""
 
     pair: str
-    wall: str
+    walls: str
     search: str
 
 
@@ -158,3 +159,24 @@ def space_operand(space: Space, dtype: jnp.dtype) -> jax.Array:
         size, periodic = [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]
     angle = space.angle_rad if isinstance(space, PeriodicSector) else 0.0
     return jnp.asarray([*size, *periodic, math.cos(angle), math.sin(angle)], dtype)
+
+
+WALL_KINDS = {"plane": 0, "cylinder, particles inside": 1, "cylinder, particles outside": 2}
+"""The walls kernel's code for each kind of wall (`WallKind` in pair_pass.cc)."""
+
+
+def walls_operand(walls: tuple[Wall, ...], dtype: jnp.dtype) -> jax.Array:
+    """The walls kernel's walls operand (W, 10), a row per wall: its kind (`WALL_KINDS`), a plane's point (3)
+    and normal (3), a cylinder's radius, the rotation rate about z, the radius from which a plane's surface
+    rotates (unused entries 0)."""
+    rows = []
+    for wall in walls:
+        if isinstance(wall, PlaneWall):
+            rows.append([WALL_KINDS["plane"], *wall.point_m, *wall.normal, 0.0, wall.rotation_rad_per_s,
+                         wall.rotating_beyond_radius_m])
+        elif isinstance(wall, CylinderWall):
+            kind = WALL_KINDS["cylinder, particles inside" if wall.particles_inside else "cylinder, particles outside"]
+            rows.append([kind, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, wall.radius_m, wall.rotation_rad_per_s, 0.0])
+        else:
+            raise TypeError(f"walls: {type(wall).__name__} is not a wall the native kernel knows (PlaneWall, CylinderWall)")
+    return jnp.asarray(rows, dtype).reshape(len(walls), 10)

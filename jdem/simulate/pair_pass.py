@@ -1,5 +1,5 @@
 """All pair slots of a step in one pass (gathers, nearest images, the contact law, the scatter onto
-particles), and every particle's contact with one wall in another.
+particles), and every particle's contacts with all the walls in another.
 
 `reference_pair_pass` is the JAX composition, and the definition: gather both particles of each
 slot, take j's nearest image and its velocities in i's frame (`space.image`, `space.rotate`),
@@ -23,20 +23,22 @@ f_t, branch), which only output needs, and the largest overlap. With `record=Fal
 step only, so the kernel stores the record once a chunk (it writes it over the carried one, keeping
 it where not recording) and the engine reduces no slot array for the largest overlap.
 
-`reference_wall_pass` is the same for sphere–wall contacts: from a wall's distance, normal and
-surface velocity at each particle (`Wall.contact`), `sphere_wall_kinematics`, the law and the
-torque, per particle (fixed particles have no wall contact). `wall_pass` runs it in the same
-library's wall kernel under the same conditions.
+`reference_wall_pass` is the same for sphere–wall contacts with one wall: from the wall's distance,
+normal and surface velocity at each particle (`Wall.contact`), `sphere_wall_kinematics`, the law and
+the torque, per particle (fixed particles have no wall contact). `reference_walls_pass` runs it for
+every wall of a cell and adds up what a step needs (`WallsPass`); `walls_pass` gives the same from the
+same library's walls kernel under the same conditions (for `PlaneWall` and `CylinderWall`), the
+walls' geometry evaluated in the kernel too: one pass over the particles instead of some twenty.
 
 Derivatives are the reference's: the native pass is a `jax.custom_jvp` whose rule is `jax.jvp` of
 `reference_pair_pass`, so forward mode (`jax.jvp`, `jacfwd`) and reverse mode (`jax.grad`, through
 the rule's linearisation) see exactly the JAX law with its safe norms, and a differentiated run
-follows the JAX law's trajectory (the wall pass likewise). Under `vmap` the kernel takes the batch axes as leading axes of
+follows the JAX law's trajectory (the walls pass likewise). Under `vmap` the kernel takes the batch axes as leading axes of
 every operand (one call for all members). On other platforms (GPU: `jax.lax.platform_dependent`),
 for other spaces or laws, without a compiler, or with `implementation="jax"`, `pair_pass` and
-`wall_pass` are the references.
+`walls_pass` are the references.
 
-Shapes: N particles, C pair slots.
+Shapes: N particles, C pair slots, W walls.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jdem.contact.adhesion import LinearAdhesion
-from jdem.contact.geometry import contact_torque, sphere_wall_kinematics
+from jdem.contact.geometry import axial_moment_Nm, contact_torque, sphere_wall_kinematics
 from jdem.contact.history import ContactHistory
 from jdem.contact.law import ContactLaw
 from jdem.contact.normal import HystereticSpring, LinearSpring, NormalDashpot
@@ -62,8 +64,10 @@ from jdem.simulate.native_library import (
     check_implementation,
     kernel_targets,
     space_operand,
+    walls_operand,
 )
 from jdem.simulate.space import Space
+from jdem.simulate.walls import Wall
 
 
 
@@ -128,6 +132,31 @@ class WallPass:
     torque_Nm: Array
     overlap_m: Array
     history: ContactHistory
+
+
+@pytree_dataclass
+class WallsPass:
+    """What all W walls do to the N particles in one step: per particle the sums over the walls, and the sums
+    over the particles that a step's statistics need.
+
+    Attributes:
+        force_N: (N, 3) total wall force on each particle (zero on fixed particles) (N).
+        torque_Nm: (N, 3) total wall torque on each particle about its centre (N m).
+        history: W `ContactHistory`s, the walls' new contact histories, shapes (N,) and (N, 3).
+        force_by_wall_N: (W, 3) total force of each wall on the particles (N).
+        moving_moment_Nm, resting_moment_Nm: () the axial moment about z of the wall forces on the particles,
+            Σ (x × F)_z + T_z, from the walls whose surface moves at the contact and from those whose surface
+            rests (N m).
+        largest_overlap_m: () the largest overlap a − d > 0 of any wall contact (m), 0 if none touches.
+    """
+
+    force_N: Array
+    torque_Nm: Array
+    history: tuple[ContactHistory, ...]
+    force_by_wall_N: Array
+    moving_moment_Nm: Array
+    resting_moment_Nm: Array
+    largest_overlap_m: Array
 
 
 def reference_pair_pass(
@@ -240,31 +269,73 @@ def reference_wall_pass(
     )
 
 
-def wall_pass(
+def reference_walls_pass(
+    walls: tuple[Wall, ...],
     law: ContactLaw,
     radius_m: Array,
+    position_m: Array,
     velocity_m_per_s: Array,
     angular_velocity_rad_per_s: Array,
-    distance_m: Array,
-    wall_normal: Array,
-    surface_velocity_m_per_s: Array,
     active: Array,
-    history: ContactHistory,
+    history: tuple[ContactHistory, ...],
+    time_step_s: Array | float,
+) -> WallsPass:
+    """The walls pass in JAX (the definition): `reference_wall_pass` for each wall at its `contact` with the
+    particles, and the sums of `WallsPass`. `active` (N,) bool is False for the fixed particles; `history` holds
+    each wall's `ContactHistory`."""
+    dtype = position_m.dtype
+    force = jnp.zeros_like(position_m)
+    torque = jnp.zeros_like(position_m)
+    histories, forces_by_wall = [], []
+    moving_moment = resting_moment = jnp.zeros((), dtype)
+    largest_overlap = jnp.zeros((), dtype)
+    for wall, wall_history in zip(walls, history):
+        distance, normal, surface_velocity = wall.contact(position_m)
+        contact = reference_wall_pass(
+            law, radius_m, velocity_m_per_s, angular_velocity_rad_per_s, distance, normal, surface_velocity, active,
+            wall_history, time_step_s,
+        )
+        force = force + contact.force_N
+        torque = torque + contact.torque_Nm
+        histories.append(contact.history)
+        forces_by_wall.append(jnp.sum(contact.force_N, axis=0))
+        largest_overlap = jnp.maximum(largest_overlap, jnp.max(contact.overlap_m))  # from 0: the positive ones
+        moment = axial_moment_Nm(position_m, contact.force_N, contact.torque_Nm)
+        moving = jnp.any(surface_velocity != 0.0, axis=-1)
+        moving_moment = moving_moment + jnp.sum(jnp.where(moving, moment, 0.0))
+        resting_moment = resting_moment + jnp.sum(jnp.where(moving, 0.0, moment))
+    return WallsPass(
+        force_N=force,
+        torque_Nm=torque,
+        history=tuple(histories),
+        force_by_wall_N=jnp.stack(forces_by_wall) if forces_by_wall else jnp.zeros((0, 3), dtype),
+        moving_moment_Nm=moving_moment,
+        resting_moment_Nm=resting_moment,
+        largest_overlap_m=largest_overlap,
+    )
+
+
+def walls_pass(
+    walls: tuple[Wall, ...],
+    law: ContactLaw,
+    radius_m: Array,
+    position_m: Array,
+    velocity_m_per_s: Array,
+    angular_velocity_rad_per_s: Array,
+    active: Array,
+    history: tuple[ContactHistory, ...],
     time_step_s: Array | float,
     implementation: ContactImplementation = "native",
-) -> WallPass:
-    """The wall pass: the native kernel where it applies (see the module doc), else `reference_wall_pass`."""
-    arguments = (
-        radius_m, velocity_m_per_s, angular_velocity_rad_per_s, distance_m, wall_normal, surface_velocity_m_per_s,
-        active, history,
-    )
+) -> WallsPass:
+    """The walls pass: the native kernel where it applies (see the module doc), else `reference_walls_pass`."""
+    arguments = (radius_m, position_m, velocity_m_per_s, angular_velocity_rad_per_s, active, tuple(history))
     law_structure = _native_law_structure(law, implementation)
-    targets = kernel_targets() if law_structure is not None else None
+    targets = kernel_targets() if law_structure is not None and walls else None
     if targets is None:
-        return reference_wall_pass(law, *arguments, time_step_s)
-    kernel = functools.partial(_call_wall_kernel, targets.wall, law_structure)
-    reference = functools.partial(_reference_wall_from_parameters, law_structure)
-    return _native_pass(kernel, reference, _parameters(law, time_step_s, radius_m.dtype), *arguments)
+        return reference_walls_pass(walls, law, *arguments, time_step_s)
+    kernel = functools.partial(_call_walls_kernel, targets.walls, walls, law_structure)
+    reference = functools.partial(_reference_walls_from_parameters, walls, law_structure)
+    return _native_pass(kernel, reference, _parameters(law, time_step_s, position_m.dtype), *arguments)
 
 
 def _native_law_structure(law: ContactLaw, implementation: ContactImplementation) -> tuple[bool, bool] | None:
@@ -327,8 +398,8 @@ def _reference_pair_from_parameters(space: Space, law_structure, parameters: Arr
     return reference_pair_pass(space, law, *slots, parameters[8], record, recorded)
 
 
-def _reference_wall_from_parameters(law_structure, parameters: Array, *arguments) -> WallPass:
-    return reference_wall_pass(_law_from_parameters(law_structure, parameters), *arguments, parameters[8])
+def _reference_walls_from_parameters(walls: tuple[Wall, ...], law_structure, parameters: Array, *arguments) -> WallsPass:
+    return reference_walls_pass(walls, _law_from_parameters(law_structure, parameters), *arguments, parameters[8])
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -402,42 +473,54 @@ def _call_pair_kernel(
     )
 
 
-def _call_wall_kernel(
+def _call_walls_kernel(
     target: str,
+    walls: tuple[Wall, ...],
     law_structure: tuple[bool, bool],
     parameters: Array,
     radius_m: Array,
+    position_m: Array,
     velocity_m_per_s: Array,
     angular_velocity_rad_per_s: Array,
-    distance_m: Array,
-    wall_normal: Array,
-    surface_velocity_m_per_s: Array,
     active: Array,
-    history: ContactHistory,
-) -> WallPass:
-    dtype = velocity_m_per_s.dtype
-    scalar, vector = jax.ShapeDtypeStruct(radius_m.shape, dtype), jax.ShapeDtypeStruct(velocity_m_per_s.shape, dtype)
-    call = jax.ffi.ffi_call(  # the new history over the old, as in `_call_pair_kernel`
-        target, (vector, vector, scalar, scalar, vector), vmap_method="broadcast_all", input_output_aliases={8: 3, 9: 4}
+    history: tuple[ContactHistory, ...],
+) -> WallsPass:
+    dtype = position_m.dtype
+    count = len(walls)
+    scalar, vector = jax.ShapeDtypeStruct(radius_m.shape, dtype), jax.ShapeDtypeStruct(position_m.shape, dtype)
+    total = jax.ShapeDtypeStruct((), dtype)
+    result_shapes = (
+        vector, vector, jax.ShapeDtypeStruct((count, 3), dtype), total, total, total, *[scalar] * count, *[vector] * count
+    )
+    # The walls' new histories over the old ones (operands 7 .. 7 + 2W − 1 -> results 6 .. 6 + 2W − 1), as in
+    # `_call_pair_kernel`: the step's loop carries them without a copy.
+    call = jax.ffi.ffi_call(
+        target, result_shapes, vmap_method="broadcast_all",
+        input_output_aliases={7 + index: 6 + index for index in range(2 * count)},
     )
     linear_spring, absolute_normal = law_structure
-    force, torque, overlap, max_overlap, spring = call(
+    force, torque, force_by_wall, moving_moment, resting_moment, largest_overlap, *new_history = call(
         parameters,
+        walls_operand(walls, dtype),
         active.astype(bool),
         radius_m.astype(dtype),
-        velocity_m_per_s,
+        position_m,
+        velocity_m_per_s.astype(dtype),
         angular_velocity_rad_per_s.astype(dtype),
-        distance_m.astype(dtype),
-        wall_normal.astype(dtype),
-        jnp.broadcast_to(surface_velocity_m_per_s, velocity_m_per_s.shape).astype(dtype),
-        history.max_overlap_m.astype(dtype),
-        history.tangential_spring_m.astype(dtype),
+        *[wall_history.max_overlap_m.astype(dtype) for wall_history in history],
+        *[wall_history.tangential_spring_m.astype(dtype) for wall_history in history],
         linear_spring=int(linear_spring),
         absolute_normal=int(absolute_normal),
     )
-    return WallPass(
+    return WallsPass(
         force_N=force,
         torque_Nm=torque,
-        overlap_m=overlap,
-        history=ContactHistory(max_overlap_m=max_overlap, tangential_spring_m=spring),
+        history=tuple(
+            ContactHistory(max_overlap_m=max_overlap, tangential_spring_m=spring)
+            for max_overlap, spring in zip(new_history[:count], new_history[count:])
+        ),
+        force_by_wall_N=force_by_wall,
+        moving_moment_Nm=moving_moment,
+        resting_moment_Nm=resting_moment,
+        largest_overlap_m=largest_overlap,
     )

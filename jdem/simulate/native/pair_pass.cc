@@ -1,6 +1,6 @@
 // One fused pass over the pair slots: gathers, nearest image, kinematics, contact law, torques and the
 // scatter of forces and torques onto the particles, for sphere-sphere contacts (JdemPairPass); and
-// the same law for every particle against one analytic wall (JdemWallPass, at the end).
+// every particle against all of a cell's analytic walls (JdemWallsPass, at the end).
 //
 // The XLA FFI CPU kernel behind jdem.simulate.pair_pass.pair_pass (see that module). Per slot it does
 // what the JAX reference there does (the space's image and rotations of j's vectors,
@@ -585,227 +585,280 @@ ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuf
 }
 
 // ---------------------------------------------------------------------------------------------
-// Sphere-wall contacts: the same law for every particle against one wall, from the wall's distance,
-// normal and surface velocity at the particle (Wall.contact, evaluated in JAX). What
-// jdem.simulate.pair_pass.reference_wall_pass does: sphere_wall_kinematics, the mask of fixed
-// particles, ContactLaw.evaluate and contact_torque.
+// Sphere-wall contacts: every particle against all of the cell's analytic walls in one pass
+// (JdemWallsPass). What jdem.simulate.pair_pass.reference_walls_pass does, wall after wall: the
+// wall's distance, normal and surface velocity at the particle (PlaneWall.contact,
+// CylinderWall.contact), sphere_wall_kinematics, the mask of fixed particles, ContactLaw.evaluate and
+// contact_torque; the forces and torques summed over the walls in wall order, and the sums over the
+// particles that the step needs (each wall's force, the axial moments of the moving and of the resting
+// surfaces, the largest overlap). XLA would run the walls' geometry and sums as some twenty passes
+// over the particles, each with its intermediates in memory (docs/performance.md, eighth pass); here
+// a particle stays in registers, and one that cannot touch a wall (most of them: a cell's walls are
+// lined with glued grains) costs a comparison per wall (`may_touch`), neither the geometry nor the law.
 //
-// Operands (B members of N particles): parameters (B, 9) as above, active (B, N) bool, radius
-//   (B, N), velocity, angular_velocity (B, N, 3), distance (B, N), normal, surface_velocity (B, N, 3),
-//   max_overlap (B, N), tangential_spring (B, N, 3).
-// Results: force, torque (B, N, 3) on the particles, overlap (B, N) (-1 where inactive),
-//   max_overlap (B, N), tangential_spring (B, N, 3).
-// Threads: blocks of kBlockSlots particles; each particle's results are its own, so the bits do not
-// depend on the threads.
+// Operands (B members of N particles, W walls):
+//   parameters (B, 9) as above; walls (B, W, kWallParameterCount), each wall as
+//     jdem.simulate.native_library.walls_operand gives it: kind (kPlane, kCylinderInside,
+//     kCylinderOutside), point (3), normal (3) of a plane, radius of a cylinder, rotation rate about z,
+//     the radius from which a plane's surface rotates;
+//   active (B, N) bool, radius (B, N), position, velocity, angular_velocity (B, N, 3);
+//   then the walls' histories: W max_overlap (B, N), then W tangential_spring (B, N, 3).
+// Results: force, torque (B, N, 3) on the particles (summed over the walls); force_by_wall (B, W, 3);
+//   moving_moment, resting_moment (B,): the sums over particles and walls of (x × F)_z + T_z from
+//   surfaces that move at the contact and that rest; largest_overlap (B,): the largest overlap a − d > 0
+//   of any wall contact (0 if none touches); then the walls' new histories, W max_overlap (B, N) and W
+//   tangential_spring (B, N, 3), aliased to the old ones (each particle's is read before it is
+//   written; a history that was zero and stays zero is not written again when the result is the
+//   operand itself).
+// Threads: blocks of kWallBlockParticles particles; each block sums its particles in order into its
+// own partial sums, which are added in block order at the end, so the bits do not depend on the threads.
+
+constexpr int64_t kWallParameterCount = 10;
+constexpr int64_t kWallBlockParticles = 2048;
+enum WallKind : int64_t { kPlane = 0, kCylinderInside = 1, kCylinderOutside = 2 };
 
 template <typename T>
-struct WallOperands {
+struct WallGeometry {
+  int64_t kind;
+  T point[3], normal[3];
+  T radius, rotation, rotating_beyond;
+
+  explicit WallGeometry(const T* w)
+      : kind(static_cast<int64_t>(w[0])), point{w[1], w[2], w[3]}, normal{w[4], w[5], w[6]}, radius(w[7]),
+        rotation(w[8]), rotating_beyond(w[9]) {}
+};
+
+// The wall's `contact` at x: the distance from the surface, the unit normal towards the particle and
+// the surface's velocity at the foot of x on it.
+template <typename T>
+inline void wall_contact(const WallGeometry<T>& w, const T* x, T& distance, T* normal, T* surface_velocity) {
+  T foot[3];
+  if (w.kind == kPlane) {
+    const T offset[3] = {x[0] - w.point[0], x[1] - w.point[1], x[2] - w.point[2]};
+    distance = dot(offset, w.normal);
+    for (int k = 0; k < 3; ++k) normal[k] = w.normal[k], foot[k] = x[k] - distance * w.normal[k];
+    if (!(std::hypot(foot[0], foot[1]) >= w.rotating_beyond)) {
+      surface_velocity[0] = surface_velocity[1] = surface_velocity[2] = T(0);
+      return;
+    }
+  } else {
+    const T radial[3] = {x[0], x[1], T(0)};
+    const T axis_distance = safe_norm(radial);
+    const T inverse = safe_divide(T(1), axis_distance, T(0));
+    const T outward[3] = {radial[0] * inverse, radial[1] * inverse, radial[2] * inverse};
+    const bool inside = w.kind == kCylinderInside;
+    distance = inside ? w.radius - axis_distance : axis_distance - w.radius;
+    for (int k = 0; k < 3; ++k) normal[k] = inside ? -outward[k] : outward[k];
+    foot[0] = w.radius * outward[0], foot[1] = w.radius * outward[1], foot[2] = w.radius * outward[2] + x[2];
+  }
+  surface_velocity[0] = w.rotation * -foot[1];
+  surface_velocity[1] = w.rotation * foot[0];
+  surface_velocity[2] = w.rotation * T(0);
+}
+
+// False if a particle of radius a at x (x² + y² = axis_distance_squared) does not touch the wall: the test
+// that spares most particles the geometry of `wall_contact` (a square root, a division, a hypot). For a
+// plane a − d > 0 with d as `wall_contact` takes it (the compiler may round the two differently, so a
+// contact whose overlap is within round-off of zero, whose force is of order k 10⁻¹⁶ a, may be missed); for
+// a cylinder a comparison of squares with a margin of 16 ulps in the contact's favour, so that every
+// particle with a − d > 0 passes it and the test that decides is `wall_contact`'s.
+template <typename T>
+inline bool may_touch(const WallGeometry<T>& w, const T* x, T a, T axis_distance_squared) {
+  constexpr T margin = T(16) * std::numeric_limits<T>::epsilon();
+  if (w.kind == kPlane) {
+    const T offset[3] = {x[0] - w.point[0], x[1] - w.point[1], x[2] - w.point[2]};
+    return a - dot(offset, w.normal) > T(0);
+  }
+  if (w.kind == kCylinderInside) {  // a − (R − r) > 0: r > R − a
+    const T nearest = w.radius - a;
+    return nearest <= T(0) || axis_distance_squared > nearest * nearest * (T(1) - margin);
+  }
+  const T farthest = w.radius + a;  // a − (r − R) > 0: r < R + a
+  return axis_distance_squared < farthest * farthest * (T(1) + margin);
+}
+
+template <typename T>
+struct WallsOperands {
   const T* parameters;
+  const T* walls;
   const bool* active;
   const T* radius;
+  const T* position;
   const T* velocity;
   const T* angular_velocity;
-  const T* distance;
-  const T* normal;
-  const T* surface_velocity;
-  const T* max_overlap;
-  const T* spring;
+  std::vector<const T*> max_overlap, spring;  // per wall
   T* force;
   T* torque;
-  T* overlap;
-  T* new_max_overlap;
-  T* new_spring;
-  int64_t members;
-  int64_t particles_per_member;
-  bool linear_spring;
-  bool absolute_normal;
+  T* force_by_wall;
+  T* moving_moment;
+  T* resting_moment;
+  T* largest_overlap;
+  std::vector<T*> new_max_overlap, new_spring;  // per wall
+  int64_t members, walls_per_member, particles_per_member;
+  bool linear_spring, absolute_normal;
 };
 
+// One block's sums over its particles: each wall's force (3 W), the moving and resting moments, the
+// largest overlap.
 template <typename T>
-struct WallTile {
-  T velocity[3][kTileSlots], angular_velocity[3][kTileSlots], normal[3][kTileSlots];
-  T surface_velocity[3][kTileSlots], spring[3][kTileSlots];
-  T radius[kTileSlots], distance[kTileSlots], active[kTileSlots], max_overlap[kTileSlots];
-  T force[3][kTileSlots], torque[3][kTileSlots], new_spring[3][kTileSlots];
-  T overlap[kTileSlots], new_max_overlap[kTileSlots];
+struct WallSums {
+  std::vector<T> force_by_wall;
+  T moving_moment = T(0), resting_moment = T(0), largest_overlap = T(0);
 };
 
-template <typename T>
-void load_wall_tile(const WallOperands<T>& o, int64_t begin, int64_t count, WallTile<T>& t) {
-  for (int64_t l = 0; l < kTileSlots; ++l) {
-    const bool used = l < count;
-    const int64_t i = used ? begin + l : begin;
-    for (int k = 0; k < 3; ++k) {
-      t.velocity[k][l] = o.velocity[3 * i + k];
-      t.angular_velocity[k][l] = o.angular_velocity[3 * i + k];
-      t.normal[k][l] = o.normal[3 * i + k];
-      t.surface_velocity[k][l] = o.surface_velocity[3 * i + k];
-      t.spring[k][l] = o.spring[3 * i + k];
-    }
-    t.radius[l] = o.radius[i];
-    t.distance[l] = o.distance[i];
-    t.active[l] = used && o.active[i] ? T(1) : T(0);
-    t.max_overlap[l] = o.max_overlap[i];
-  }
-}
-
+// Particles [begin, end) of member `member`: their results, and the block's sums in `sums`.
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
-void compute_wall_tile(const T* p, WallTile<T>& t) {
-  for (int64_t l = 0; l < kTileSlots; ++l) {
-    // Kinematics (sphere_wall_kinematics): the wall's normal, the overlap a - d, the relative
-    // velocity at the contact point (lever a - overlap/2) split into normal and tangential parts.
-    const T a = t.radius[l];
-    const T n[3] = {t.normal[0][l], t.normal[1][l], t.normal[2][l]};
-    const T touching_overlap = a - t.distance[l];
-    const T lever = a - T(0.5) * touching_overlap;
-    const T w[3] = {t.angular_velocity[0][l], t.angular_velocity[1][l], t.angular_velocity[2][l]};
-    T spin[3];
-    cross(w, n, spin);
-    T relative[3];
-    #pragma GCC unroll 3
-    for (int k = 0; k < 3; ++k) relative[k] = t.velocity[k][l] - lever * spin[k] - t.surface_velocity[k][l];
-    const T normal_velocity = dot(relative, n);
-    T tangential_velocity[3];
-    #pragma GCC unroll 3
-    for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
-    // ContactKinematics.only_where: a fixed particle has no wall contact.
-    const T overlap = t.active[l] != T(0) ? touching_overlap : T(-1);
-    const T old_spring[3] = {t.spring[0][l], t.spring[1][l], t.spring[2][l]};
-    LawResult<T> r;
-    contact_law<T, kLinearSpring, kAbsoluteNormal>(p, overlap, n, T(2) * a, normal_velocity, tangential_velocity,
-                                                   t.max_overlap[l], old_spring, r);
-    T moment[3];
-    cross(n, r.force_on_i, moment);
-    const T arm = -(a - T(0.5) * overlap);
-    #pragma GCC unroll 3
-    for (int k = 0; k < 3; ++k) {
-      t.force[k][l] = r.force_on_i[k];
-      t.torque[k][l] = arm * moment[k];
-      t.new_spring[k][l] = r.spring[k];
+void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin, int64_t end, WallSums<T>& sums) {
+  const int64_t walls = o.walls_per_member;
+  const T* p = o.parameters + member * kParameterCount;
+  std::vector<WallGeometry<T>> geometry;
+  for (int64_t w = 0; w < walls; ++w) geometry.emplace_back(o.walls + (member * walls + w) * kWallParameterCount);
+  sums.force_by_wall.assign(3 * walls, T(0));
+  for (int64_t i = begin; i < end; ++i) {
+    const T a = o.radius[i];
+    const T* x = o.position + 3 * i;
+    const bool active = o.active[i];
+    const T axis_distance_squared = x[0] * x[0] + x[1] * x[1];
+    T force[3] = {T(0), T(0), T(0)}, torque[3] = {T(0), T(0), T(0)};
+    for (int64_t w = 0; w < walls; ++w) {
+      T distance = T(0), n[3], surface_velocity[3];
+      // A fixed particle has no wall contact (ContactKinematics.only_where).
+      const bool candidate = active && may_touch(geometry[w], x, a, axis_distance_squared);
+      if (candidate) wall_contact(geometry[w], x, distance, n, surface_velocity);
+      const T overlap = a - distance;
+      T* new_max_overlap = o.new_max_overlap[w] + i;
+      T* new_spring = o.new_spring[w] + 3 * i;
+      if (!candidate || !(overlap > T(0))) {  // what the law gives: no force or torque, a reset history
+        const T* old_spring = o.spring[w] + 3 * i;
+        const bool in_place = new_spring == old_spring && new_max_overlap == o.max_overlap[w] + i;
+        if (!in_place || *new_max_overlap != T(0) || new_spring[0] != T(0) || new_spring[1] != T(0) ||
+            new_spring[2] != T(0)) {
+          *new_max_overlap = T(0);
+          new_spring[0] = new_spring[1] = new_spring[2] = T(0);
+        }
+        continue;
+      }
+      sums.largest_overlap = overlap > sums.largest_overlap ? overlap : sums.largest_overlap;
+      // Kinematics (sphere_wall_kinematics): the relative velocity at the contact point (lever a − δ/2)
+      // split into normal and tangential parts.
+      const T lever = a - T(0.5) * overlap;
+      const T* v = o.velocity + 3 * i;
+      const T* omega = o.angular_velocity + 3 * i;
+      T spin[3];
+      cross(omega, n, spin);
+      T relative[3];
+      #pragma GCC unroll 3
+      for (int k = 0; k < 3; ++k) relative[k] = v[k] - lever * spin[k] - surface_velocity[k];
+      const T normal_velocity = dot(relative, n);
+      T tangential_velocity[3];
+      #pragma GCC unroll 3
+      for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
+      const T old_spring[3] = {o.spring[w][3 * i], o.spring[w][3 * i + 1], o.spring[w][3 * i + 2]};
+      LawResult<T> r;
+      contact_law<T, kLinearSpring, kAbsoluteNormal>(p, overlap, n, T(2) * a, normal_velocity, tangential_velocity,
+                                                     o.max_overlap[w][i], old_spring, r);
+      T moment[3];
+      cross(n, r.force_on_i, moment);
+      const T arm = -(a - T(0.5) * overlap);
+      T wall_torque[3];
+      #pragma GCC unroll 3
+      for (int k = 0; k < 3; ++k) {
+        wall_torque[k] = arm * moment[k];
+        force[k] += r.force_on_i[k];
+        torque[k] += wall_torque[k];
+        sums.force_by_wall[3 * w + k] += r.force_on_i[k];
+        new_spring[k] = r.spring[k];
+      }
+      *new_max_overlap = r.max_overlap;
+      // The axial moment about z (jdem.simulate.engine.axial_moment_Nm), to the moving or the resting surface.
+      const T axial = x[0] * r.force_on_i[1] - x[1] * r.force_on_i[0] + wall_torque[2];
+      const bool moving = surface_velocity[0] != T(0) || surface_velocity[1] != T(0) || surface_velocity[2] != T(0);
+      (moving ? sums.moving_moment : sums.resting_moment) += axial;
     }
-    t.overlap[l] = overlap;
-    t.new_max_overlap[l] = r.max_overlap;
+    for (int k = 0; k < 3; ++k) o.force[3 * i + k] = force[k], o.torque[3 * i + k] = torque[k];
   }
 }
 
 template <typename T>
-void store_wall_tile(const WallTile<T>& t, const WallOperands<T>& o, int64_t begin, int64_t count) {
-  for (int64_t l = 0; l < count; ++l) {
-    const int64_t i = begin + l;
-    for (int k = 0; k < 3; ++k) {
-      o.force[3 * i + k] = t.force[k][l];
-      o.torque[3 * i + k] = t.torque[k][l];
-      o.new_spring[3 * i + k] = t.new_spring[k][l];
-    }
-    o.overlap[i] = t.overlap[l];
-    o.new_max_overlap[i] = t.new_max_overlap[l];
-  }
-}
-
-// True if no particle of [begin, begin + count) touches the wall (active and overlap a - d > 0, as
-// compute_wall_tile decides). A cell's walls are mostly lined with glued grains and touch few free
-// particles, so most tiles are such tiles.
-template <typename T>
-inline bool none_touching(const WallOperands<T>& o, int64_t begin, int64_t count) {
-  bool any = false;
-  for (int64_t l = 0; l < count; ++l) {
-    const int64_t i = begin + l;
-    any |= o.active[i] && o.radius[i] - o.distance[i] > T(0);
-  }
-  return !any;
-}
-
-// The results of particles that do not touch the wall, what compute_wall_tile gives them (no force
-// or torque, a reset history; the overlap a - d, or -1 for an inactive particle), written without
-// evaluating the law.
-template <typename T>
-void store_untouched_wall_tile(const WallOperands<T>& o, int64_t begin, int64_t count) {
-  std::fill(o.force + 3 * begin, o.force + 3 * (begin + count), T(0));
-  std::fill(o.torque + 3 * begin, o.torque + 3 * (begin + count), T(0));
-  std::fill(o.new_max_overlap + begin, o.new_max_overlap + begin + count, T(0));
-  std::fill(o.new_spring + 3 * begin, o.new_spring + 3 * (begin + count), T(0));
-  for (int64_t i = begin; i < begin + count; ++i) o.overlap[i] = o.active[i] ? o.radius[i] - o.distance[i] : T(-1);
-}
-
-// Particles [begin, end) of one member.
-template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
-void run_wall_block_as(const WallOperands<T>& o, const T* parameters, int64_t begin, int64_t end) {
-  WallTile<T> tile;
-  for (int64_t first = begin; first < end; first += kTileSlots) {
-    const int64_t count = std::min(kTileSlots, end - first);
-    if (none_touching(o, first, count)) {
-      store_untouched_wall_tile(o, first, count);
-      continue;
-    }
-    load_wall_tile(o, first, count, tile);
-    compute_wall_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
-    store_wall_tile(tile, o, first, count);
-  }
-}
-
-template <typename T>
-void run_wall_block(const WallOperands<T>& o, const T* parameters, int64_t begin, int64_t end) {
-  with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
-    run_wall_block_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(o, parameters, begin, end);
-  });
-}
-
-template <typename T>
-ffi::Error run_wall(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer active, ffi::AnyBuffer radius,
-                    ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::AnyBuffer distance,
-                    ffi::AnyBuffer normal, ffi::AnyBuffer surface_velocity, ffi::AnyBuffer max_overlap,
-                    ffi::AnyBuffer spring, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
-                    ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> new_max_overlap,
-                    ffi::Result<ffi::AnyBuffer> new_spring, int64_t linear_spring, int64_t absolute_normal) {
+ffi::Error run_walls(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer walls, ffi::AnyBuffer active,
+                     ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
+                     ffi::AnyBuffer angular_velocity, ffi::RemainingArgs histories, ffi::Result<ffi::AnyBuffer> force,
+                     ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> force_by_wall,
+                     ffi::Result<ffi::AnyBuffer> moving_moment, ffi::Result<ffi::AnyBuffer> resting_moment,
+                     ffi::Result<ffi::AnyBuffer> largest_overlap, ffi::RemainingRets new_histories,
+                     int64_t linear_spring, int64_t absolute_normal) {
   const int64_t members = parameters.element_count() / kParameterCount;
   const int64_t particles = radius.element_count();
-  const bool consistent = parameters.element_count() == members * kParameterCount && members > 0 &&
-                          particles % members == 0 && particles > 0 && active.element_count() == particles &&
-                          distance.element_count() == particles && max_overlap.element_count() == particles &&
-                          velocity.element_count() == 3 * particles && normal.element_count() == 3 * particles &&
-                          surface_velocity.element_count() == 3 * particles &&
-                          spring.element_count() == 3 * particles && active.element_type() == ffi::DataType::PRED;
-  if (!consistent) return ffi::Error::InvalidArgument("jdem wall pass: inconsistent operand shapes or types");
-  const WallOperands<T> o{parameters.typed_data<T>(),
-                          active.typed_data<bool>(),
-                          radius.typed_data<T>(),
-                          velocity.typed_data<T>(),
-                          angular_velocity.typed_data<T>(),
-                          distance.typed_data<T>(),
-                          normal.typed_data<T>(),
-                          surface_velocity.typed_data<T>(),
-                          max_overlap.typed_data<T>(),
-                          spring.typed_data<T>(),
-                          force->typed_data<T>(),
-                          torque->typed_data<T>(),
-                          overlap->typed_data<T>(),
-                          new_max_overlap->typed_data<T>(),
-                          new_spring->typed_data<T>(),
-                          members,
-                          particles / members,
-                          linear_spring != 0,
-                          absolute_normal != 0};
+  const int64_t wall_values = walls.element_count();
+  const int64_t walls_per_member = members > 0 ? wall_values / (members * kWallParameterCount) : 0;
+  bool consistent = parameters.element_count() == members * kParameterCount && members > 0 && particles % members == 0 &&
+                    particles > 0 && walls_per_member > 0 &&
+                    wall_values == members * walls_per_member * kWallParameterCount &&
+                    active.element_count() == particles && active.element_type() == ffi::DataType::PRED &&
+                    position.element_count() == 3 * particles && velocity.element_count() == 3 * particles &&
+                    angular_velocity.element_count() == 3 * particles &&
+                    histories.size() == static_cast<size_t>(2 * walls_per_member) &&
+                    new_histories.size() == static_cast<size_t>(2 * walls_per_member) &&
+                    force_by_wall->element_count() == 3 * members * walls_per_member;
+  WallsOperands<T> o{parameters.typed_data<T>(), walls.typed_data<T>(), active.typed_data<bool>(),
+                     radius.typed_data<T>(), position.typed_data<T>(), velocity.typed_data<T>(),
+                     angular_velocity.typed_data<T>(), {}, {}, force->typed_data<T>(), torque->typed_data<T>(),
+                     force_by_wall->typed_data<T>(), moving_moment->typed_data<T>(), resting_moment->typed_data<T>(),
+                     largest_overlap->typed_data<T>(), {}, {}, members, walls_per_member, particles / members,
+                     linear_spring != 0, absolute_normal != 0};
+  for (int64_t h = 0; consistent && h < 2 * walls_per_member; ++h) {
+    const auto old_history = histories.get<ffi::AnyBuffer>(h);
+    auto new_history = new_histories.get<ffi::AnyBuffer>(h);
+    const int64_t width = h < walls_per_member ? 1 : 3;
+    consistent = old_history.has_value() && new_history.has_value() &&
+                 old_history->element_count() == width * particles;
+    if (!consistent) break;
+    ffi::Result<ffi::AnyBuffer> result = *new_history;
+    consistent = result->element_count() == width * particles;
+    if (!consistent) break;
+    (h < walls_per_member ? o.max_overlap : o.spring).push_back(old_history->typed_data<T>());
+    (h < walls_per_member ? o.new_max_overlap : o.new_spring).push_back(result->typed_data<T>());
+  }
+  if (!consistent) return ffi::Error::InvalidArgument("jdem walls pass: inconsistent operand shapes or types");
   const int64_t per_member = o.particles_per_member;
-  const int64_t blocks = (per_member + kBlockSlots - 1) / kBlockSlots;
-  run_items(pool, members * blocks, [&o, per_member, blocks](int64_t item) {
+  const int64_t blocks = (per_member + kWallBlockParticles - 1) / kWallBlockParticles;
+  std::vector<WallSums<T>> sums(members * blocks);
+  run_items(pool, members * blocks, [&o, &sums, per_member, blocks](int64_t item) {
     const int64_t member = item / blocks, block = item % blocks;
-    const int64_t begin = member * per_member + block * kBlockSlots;
-    const int64_t end = std::min((member + 1) * per_member, begin + kBlockSlots);
-    run_wall_block(o, o.parameters + member * kParameterCount, begin, end);
+    const int64_t begin = member * per_member + block * kWallBlockParticles;
+    const int64_t end = std::min((member + 1) * per_member, begin + kWallBlockParticles);
+    with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
+      run_walls_block_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(o, member, begin, end,
+                                                                                                 sums[item]);
+    });
   });
+  const int64_t walls_values = 3 * walls_per_member;
+  for (int64_t member = 0; member < members; ++member) {
+    T* member_force = o.force_by_wall + member * walls_values;
+    std::fill(member_force, member_force + walls_values, T(0));
+    T moving = T(0), resting = T(0), largest = T(0);
+    for (int64_t block = 0; block < blocks; ++block) {
+      const WallSums<T>& s = sums[member * blocks + block];
+      for (int64_t k = 0; k < walls_values; ++k) member_force[k] += s.force_by_wall[k];
+      moving += s.moving_moment, resting += s.resting_moment;
+      largest = s.largest_overlap > largest ? s.largest_overlap : largest;
+    }
+    o.moving_moment[member] = moving, o.resting_moment[member] = resting, o.largest_overlap[member] = largest;
+  }
   return ffi::Error::Success();
 }
 
-ffi::Error dispatch_wall(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer active, ffi::AnyBuffer radius,
-                         ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::AnyBuffer distance,
-                         ffi::AnyBuffer normal, ffi::AnyBuffer surface_velocity, ffi::AnyBuffer max_overlap,
-                         ffi::AnyBuffer spring, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
-                         ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> new_max_overlap,
-                         ffi::Result<ffi::AnyBuffer> new_spring, int64_t linear_spring, int64_t absolute_normal) {
-  return with_float_type(parameters.element_type(), "jdem wall pass", [&](auto zero) {
-    return run_wall<decltype(zero)>(pool, parameters, active, radius, velocity, angular_velocity, distance, normal,
-                                    surface_velocity, max_overlap, spring, force, torque, overlap, new_max_overlap,
-                                    new_spring, linear_spring, absolute_normal);
+ffi::Error dispatch_walls(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer walls, ffi::AnyBuffer active,
+                          ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
+                          ffi::AnyBuffer angular_velocity, ffi::RemainingArgs histories,
+                          ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+                          ffi::Result<ffi::AnyBuffer> force_by_wall, ffi::Result<ffi::AnyBuffer> moving_moment,
+                          ffi::Result<ffi::AnyBuffer> resting_moment, ffi::Result<ffi::AnyBuffer> largest_overlap,
+                          ffi::RemainingRets new_histories, int64_t linear_spring, int64_t absolute_normal) {
+  return with_float_type(parameters.element_type(), "jdem walls pass", [&](auto zero) {
+    return run_walls<decltype(zero)>(pool, parameters, walls, active, radius, position, velocity, angular_velocity,
+                                     histories, force, torque, force_by_wall, moving_moment, resting_moment,
+                                     largest_overlap, new_histories, linear_spring, absolute_normal);
   });
 }
 
@@ -842,23 +895,23 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch,
                                   .Attr<int64_t>("linear_spring")
                                   .Attr<int64_t>("absolute_normal"));
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallPass, dispatch_wall,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPass, dispatch_walls,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::AnyBuffer>()  // parameters
+                                  .Arg<ffi::AnyBuffer>()  // walls
                                   .Arg<ffi::AnyBuffer>()  // active
                                   .Arg<ffi::AnyBuffer>()  // radius
+                                  .Arg<ffi::AnyBuffer>()  // position
                                   .Arg<ffi::AnyBuffer>()  // velocity
                                   .Arg<ffi::AnyBuffer>()  // angular_velocity
-                                  .Arg<ffi::AnyBuffer>()  // distance
-                                  .Arg<ffi::AnyBuffer>()  // normal
-                                  .Arg<ffi::AnyBuffer>()  // surface_velocity
-                                  .Arg<ffi::AnyBuffer>()  // max_overlap
-                                  .Arg<ffi::AnyBuffer>()  // tangential_spring
+                                  .RemainingArgs()        // W max_overlap, W tangential_spring
                                   .Ret<ffi::AnyBuffer>()  // force
                                   .Ret<ffi::AnyBuffer>()  // torque
-                                  .Ret<ffi::AnyBuffer>()  // overlap
-                                  .Ret<ffi::AnyBuffer>()  // max_overlap
-                                  .Ret<ffi::AnyBuffer>()  // tangential_spring
+                                  .Ret<ffi::AnyBuffer>()  // force_by_wall
+                                  .Ret<ffi::AnyBuffer>()  // moving_moment
+                                  .Ret<ffi::AnyBuffer>()  // resting_moment
+                                  .Ret<ffi::AnyBuffer>()  // largest_overlap
+                                  .RemainingRets()        // W max_overlap, W tangential_spring
                                   .Attr<int64_t>("linear_spring")
                                   .Attr<int64_t>("absolute_normal"));
