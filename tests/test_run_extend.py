@@ -159,6 +159,8 @@ def test_estimate_measures_the_rate_and_writes_nothing(config_path, tmp_path, ca
     assert "estimate for the box scenario (nothing is written):" in printed
     assert "N = 64 particles (64 free, 0 fixed); 10000 steps (0.04 s); 6.4e+05 particle-steps" in printed
     rate = float(printed.split("  rate: ")[1].split(" particle-steps/s")[0])
+    slowest, fastest = (float(value) for value in printed.split("the median of 3 timings of 200 steps (")[1].split(")")[0].split(" to "))
+    assert slowest <= rate <= fastest
     wall_s = float(printed.split("expected wall time: ")[1].split(" s in the time loop")[0])
     assert rate > 0.0 and wall_s == pytest.approx(6.4e5 / rate, rel=1e-2)  # both printed to 3 digits
     assert list(tmp_path.iterdir()) == []
@@ -173,6 +175,9 @@ def test_estimate_of_a_ring_cell_without_its_filling_measures_the_filling_and_fi
     printed = capsys.readouterr().out
     assert f"filling: not cached ({tmp_path / 'cache' / 'jdem' / 'fillings'}" in printed
     assert "it is computed first, for at most 112000 steps ([filling] max_duration_s = 0.4 s" in printed
-    assert "measured over 200 steps of the filling from its loose initial lattice" in printed
+    assert "particle-steps/s, the median of 3 timings of 200 steps (" in printed
+    assert ") of the filling from its loose initial lattice" in printed
     assert "(100 free, " in printed and "138362 steps (0.5 s)" in printed and " of filling, then " in printed
-    assert list(tmp_path.iterdir()) == []
+    # nothing written but, in a process that had not built them yet, the native kernels in the cache
+    assert [path.name for path in tmp_path.iterdir()] in ([], ["cache"])
+    assert not (tmp_path / "cache" / "jdem" / "fillings").exists() or not any((tmp_path / "cache" / "jdem" / "fillings").iterdir())

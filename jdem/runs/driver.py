@@ -53,6 +53,7 @@ import dataclasses
 import enum
 import json
 import signal
+import statistics
 import sys
 import threading
 import time
@@ -530,6 +531,7 @@ def _start(config: RunnableConfig, paths: OutputPaths, force: bool, show_progres
 
 
 ESTIMATE_STEPS = 200  # the timed chunk of `estimate`
+ESTIMATE_TIMINGS = 3  # how many times `estimate` times it: the median is its rate (one timing varied by 1.7x)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -592,21 +594,30 @@ def _estimate_with_preparation(
     the preparation's first chunks.
 
     Preparing takes minutes to hours, so it is not done here: one chunk of `steps`, then (timed) one and two
-    such chunks of the preparation are run from its start; their difference gives the rate.
+    such chunks of the preparation are run from its start, `ESTIMATE_TIMINGS` times; the median of their
+    differences gives the rate.
     """
     preparation.time_chunks(1, steps)  # compiles
     startup = time.monotonic() - started
-    one, two = preparation.time_chunks(1, steps), preparation.time_chunks(2, steps)
-    chunk_s = two - one if two > one else two  # timing noise can hide the difference: then an upper bound
+    chunk_s = []
+    for _ in range(ESTIMATE_TIMINGS):
+        one, two = preparation.time_chunks(1, steps), preparation.time_chunks(2, steps)
+        chunk_s.append(two - one if two > one else two)  # timing noise can hide the difference: then an upper bound
     count = preparation.particle_count
-    rate = steps * count / chunk_s
+    rate = steps * count / statistics.median(chunk_s)
     time_step, _ = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
     total_steps = make_schedule(config.run, time_step).total_steps
     log(f"  {preparation.description}")
-    log(f"  rate: {rate:.3g} particle-steps/s, measured over {steps} steps of {preparation.measured_on}")
+    log(f"  rate: {rate:.3g} particle-steps/s, {_timings(steps, count, chunk_s)} of {preparation.measured_on}")
     return Estimate(
         count, preparation.fixed_count, total_steps, rate, startup, preparation.max_steps * count, preparation.name
     )
+
+
+def _timings(steps: int, count: int, chunk_s: list[float]) -> str:
+    """How a rate was measured: the median of `len(chunk_s)` timed chunks of `steps` steps, and their range."""
+    rates = [steps * count / seconds for seconds in chunk_s]
+    return f"the median of {len(chunk_s)} timings of {steps} steps ({min(rates):.3g} to {max(rates):.3g})"
 
 
 def _estimate_scenario(config: RunnableConfig, started: float, steps: int, log: Log) -> Estimate:
@@ -615,13 +626,15 @@ def _estimate_scenario(config: RunnableConfig, started: float, steps: int, log: 
     system, state = _initial_state(scenario)
     system, state, *_ = run_chunk(system, state, scenario.law, scenario.particles, steps)  # compiles
     startup = time.monotonic() - started
-    _, elapsed = _timed(lambda: run_chunk(system, state, scenario.law, scenario.particles, steps)[1])
     particles = scenario.particles
-    rate = steps * particles.count / elapsed
+    elapsed = [
+        _timed(lambda: run_chunk(system, state, scenario.law, particles, steps)[1])[1] for _ in range(ESTIMATE_TIMINGS)
+    ]
+    rate = steps * particles.count / statistics.median(elapsed)
     for note in scenario.notes:
         log(f"  {note}")
     log(
-        f"  rate: {rate:.3g} particle-steps/s, measured over {steps} steps from t = 0 "
+        f"  rate: {rate:.3g} particle-steps/s, {_timings(steps, particles.count, elapsed)} from t = 0 "
         f"(after {startup:.3g} s of building and compiling)"
     )
     fixed = int(np.sum(np.asarray(particles.fixed)))
