@@ -12,7 +12,8 @@ Options beyond the config file:
   only, and the result is bitwise the run configured with duration T from the
   start (`jdem.runs.driver.resume` with `extend`). The run file records the new duration.
 - `--estimate` prints the particle count, steps, particle-steps and the expected
-  wall time at a rate measured on a short chunk of the run itself (for a ring
+  wall time at a rate measured on a short chunk of the run itself, timed three
+  times (the median; for a ring
   cell whose filling is not cached, on the filling, whose cost is added), then
   exits without writing anything (`jdem.runs.driver.estimate`).
 

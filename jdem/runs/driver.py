@@ -621,7 +621,8 @@ def _timings(steps: int, count: int, chunk_s: list[float]) -> str:
 
 
 def _estimate_scenario(config: RunnableConfig, started: float, steps: int, log: Log) -> Estimate:
-    """Build the scenario (what it prepares from its cache), compile, then time a chunk of `steps` steps."""
+    """Build the scenario (what it prepares from its cache), compile, then time a chunk of `steps` steps
+    `ESTIMATE_TIMINGS` times (the median)."""
     scenario = build_scenario(config)
     system, state = _initial_state(scenario)
     system, state, *_ = run_chunk(system, state, scenario.law, scenario.particles, steps)  # compiles
@@ -644,8 +645,8 @@ def _estimate_scenario(config: RunnableConfig, started: float, steps: int, log: 
 def estimate(config: RunnableConfig, log: Log, steps: int = ESTIMATE_STEPS) -> Estimate:
     """Measure what the run of `config` will cost and log it; writes no output (see `Estimate`).
 
-    The rate is measured on the run itself (a chunk of `steps` steps from t = 0,
-    after compiling), or, for a scenario that building would first prepare
+    The rate is measured on the run itself (the median of `ESTIMATE_TIMINGS` timed
+    chunks of `steps` steps from t = 0, after compiling), or, for a scenario that building would first prepare
     (`jdem.scenarios.pending_preparation`: a ring cell whose filling is not
     cached yet), on that preparation (`_estimate_with_preparation`), whose cost
     is then added.
