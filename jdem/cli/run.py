@@ -13,9 +13,9 @@ Options beyond the config file:
   start (`jdem.runs.driver.resume` with `extend`). The run file records the new duration.
 - `--estimate` prints the particle count, steps, particle-steps and the expected
   wall time at a rate measured on a short chunk of the run itself, timed three
-  times (the median; for a ring
-  cell whose filling is not cached, on the filling, whose cost is added), then
-  exits without writing anything (`jdem.runs.driver.estimate`).
+  times, the median (for a ring cell whose filling is not cached, on the
+  filling, whose cost is added), then exits without writing anything
+  (`jdem.runs.driver.estimate`).
 
 Exit codes: 0 completed (or already complete, or estimated), 2 invalid config,
 options or files (nothing written; also another process writing the same run,
