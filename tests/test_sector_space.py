@@ -19,7 +19,9 @@ through the seam, by a further −Φ. So after every chunk of 500 steps
   torque/I) map by those rotations, and speeds are equal;
 - the contact's normal and tangential force magnitudes agree;
 - the pair spring ξ (stored in the first sphere's frame) and the wall springs
-  map by their owner's rotation, δ_max agrees,
+  map by their owner's rotation, δ_max agrees;
+- the contact list is rebuilt as often in both runs (a crossing of the seam is not a move:
+  the list's reference positions turn with the spheres),
 
 to round-off: positions to 1e-12 of their scale, the rest to 1e-9 of their
 largest value (measured: ≤ 6e-15 and ≤ 7e-11). Before the fix in
@@ -170,6 +172,8 @@ def test_seam_run_is_the_interior_run_rotated() -> None:
     seam_run, interior_run = _run(_scene(0.0)), _run(_scene(INTERIOR_TURN_RAD))
     _check_stack_crosses_the_seam_with_live_springs(seam_run)
     for chunk, (seam, interior) in enumerate(zip(seam_run, interior_run)):
+        # a sphere's crossing of the seam is not a move: the list is rebuilt as often as the interior run's
+        assert int(seam.state.contacts.rebuilds) == int(interior.state.contacts.rebuilds), chunk
         turns = _to_interior_turns(seam.state)
         _check_motion_and_forces_map(seam, interior, turns)
         _check_springs_map(seam, interior, turns)

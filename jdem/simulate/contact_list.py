@@ -263,7 +263,12 @@ def build(
 
 
 def needs_rebuild(contacts: ContactList, position_m: Array, skin_m: float) -> Array:
-    """True if some particle moved more than skin/2 since the last build (a wrap counts as a move)."""
+    """True if some particle moved more than skin/2 since the last build.
+
+    In a periodic box a wrap counts as a move. A periodic sector turns the reference positions with the
+    particles that cross its seam (`jdem.simulate.engine._wrap`), so there a crossing is not one: in a ring
+    cell the rotating layers cross it all the time, and that alone rebuilt the list every few hundred steps.
+    """
     moved = safe_norm(position_m - contacts.reference_position_m)
     return jnp.max(moved) > 0.5 * skin_m
 

@@ -336,7 +336,9 @@ def _wrap(
     wall_history: tuple[ContactHistory, ...],
     batch_axis_name: str | tuple[str, ...] | None = None,
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
-    """Map particles into the primary cell; rotate their vectors and their pair and wall contacts' springs.
+    """Map particles into the primary cell; rotate their vectors, their pair and wall contacts' springs and,
+    in a periodic sector, the contact list's reference positions (so that a crossing of the seam is no move
+    for the rebuild test: the pairs stay valid, their images are taken at every evaluation).
 
     A pair's spring lives in the frame of its first particle; a wall contact's in its particle's. In a
     periodic sector few steps move a particle across the seam: the rotations run under a `lax.cond` only
@@ -361,14 +363,19 @@ def _wrap(
 def _wrapped(
     space: Space, motion: Motion, turns: Array, contacts: ContactList, wall_history: tuple[ContactHistory, ...]
 ) -> tuple[Motion, ContactList, tuple[ContactHistory, ...]]:
-    """The wrapped `motion` with the contacts' springs rotated by its wrap's `turns` (N,)."""
+    """The wrapped `motion` with the contacts' springs and reference positions rotated by its wrap's `turns` (N,)."""
     position = motion.position_m
     first = jnp.minimum(contacts.pairs[:, 0], position.shape[0] - 1)
     spring = space.rotate(contacts.history.tangential_spring_m, turns[first])
     wall_history = tuple(
         replace(history, tangential_spring_m=space.rotate(history.tangential_spring_m, turns)) for history in wall_history
     )
-    return motion, replace(contacts, history=replace(contacts.history, tangential_spring_m=spring)), wall_history
+    contacts = replace(
+        contacts,
+        history=replace(contacts.history, tangential_spring_m=spring),
+        reference_position_m=space.rotate(contacts.reference_position_m, turns),
+    )
+    return motion, contacts, wall_history
 
 
 def initialize(
