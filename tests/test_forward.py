@@ -132,6 +132,15 @@ def test_the_window_equals_run_fields_and_locus_on_the_same_window(pipeline: Pip
 GRADIENT_STEPS, GRADIENT_FRAME, GRADIENT_SEGMENT = 60, 10, 20
 
 
+def _due_for_a_rebuild(restart: Restart):
+    """The restart's state with particle 0's position at the last build moved up by the skin, so that the first
+    step of a window from it rebuilds the list (the short window sees no rebuild of its own: in this sector the
+    rotating glued grains cross the seam, which since the seventeenth session is no move for the rebuild test)."""
+    contacts = restart.state.contacts
+    moved = contacts.reference_position_m.at[0, 2].add(restart.system.contact_list.skin_m)
+    return replace(restart.state, contacts=replace(contacts, reference_position_m=moved))
+
+
 def _short_spec(pipeline: Pipeline) -> WindowSpec:
     """The short window of the gradient, vmap and overflow tests (one compilation shared by them)."""
     return _spec(pipeline, GRADIENT_STEPS, GRADIENT_FRAME, steps_per_checkpoint=GRADIENT_SEGMENT)
@@ -145,13 +154,14 @@ def test_gradients_of_the_fit_and_a_bin_match_central_differences_and_are_finite
     contact history is zero (each touching pair at onset: δ_max = 0, no spring) at kc = 0: finite.
     """
     restart = pipeline.restart
+    start = _due_for_a_rebuild(restart)
     spec = _short_spec(pipeline)
     window = make_window_map(restart.system, spec, pipeline.kernel)
     primal_window = jitted_window_map(restart.system, spec, pipeline.kernel)
     parameters = _parameters(restart)
-    primal = primal_window(restart.state, _law(restart, parameters), restart.particles)
+    primal = primal_window(start, _law(restart, parameters), restart.particles)
     assert not bool(primal.overflow) and not bool(primal.nonfinite)
-    assert int(primal.state.contacts.rebuilds) > int(restart.state.contacts.rebuilds)  # a rebuild inside the window
+    assert int(primal.state.contacts.rebuilds) > int(start.contacts.rebuilds)  # a rebuild inside the window
     weight = np.asarray(primal.locus.weight)
     assert weight.sum() >= 5
     chosen_bin = int(np.argmax(np.where(weight == 1.0, np.asarray(primal.locus.shear_stress_Pa), -np.inf)))
@@ -160,11 +170,11 @@ def test_gradients_of_the_fit_and_a_bin_match_central_differences_and_are_finite
         return jnp.stack([result.fit.friction, result.fit.cohesion_Pa, result.locus.shear_stress_Pa[chosen_bin]])
 
     jacobian = jax.jit(jax.jacrev(lambda theta, state: stacked(window(state, _law(restart, theta), restart.particles))))
-    automatic = np.asarray(jacobian(parameters, restart.state))
+    automatic = np.asarray(jacobian(parameters, start))
     assert np.all(np.isfinite(automatic)) and np.all(automatic != 0.0)
 
     def evaluated(theta: jax.Array) -> np.ndarray:
-        return np.asarray(stacked(primal_window(restart.state, _law(restart, theta), restart.particles)))
+        return np.asarray(stacked(primal_window(start, _law(restart, theta), restart.particles)))
 
     step = 1e-4
     central = np.stack(
@@ -175,11 +185,11 @@ def test_gradients_of_the_fit_and_a_bin_match_central_differences_and_are_finite
     relative = np.abs(automatic - central) / np.abs(central)
     assert np.all(relative < 1e-4), relative
 
-    contacts = restart.state.contacts
+    contacts = start.contacts
     onset = replace(
-        restart.state,
+        start,
         contacts=replace(contacts, history=jax.tree.map(jnp.zeros_like, contacts.history)),
-        wall_history=jax.tree.map(jnp.zeros_like, restart.state.wall_history),
+        wall_history=jax.tree.map(jnp.zeros_like, start.wall_history),
     )
     at_onset = np.asarray(jacobian(jnp.array([0.0, float(parameters[1])]), onset))
     assert np.all(np.isfinite(at_onset)) and np.any(at_onset != 0.0)
@@ -209,14 +219,15 @@ def test_vmap_over_three_parameter_sets_equals_three_calls(pipeline: Pipeline) -
 def test_an_overflowing_window_is_reported_then_grown_and_redone(pipeline: Pipeline) -> None:
     """A cell capacity of one particle: the rebuild inside the window overflows (the start list is intact)."""
     restart = pipeline.restart
+    start = _due_for_a_rebuild(restart)
     spec = _short_spec(pipeline)
-    roomy_system, roomy = run_window(restart.system, spec, pipeline.kernel, restart.state, restart.law, restart.particles)
+    roomy_system, roomy = run_window(restart.system, spec, pipeline.kernel, start, restart.law, restart.particles)
     assert roomy_system.contact_list == restart.system.contact_list  # the roomy one did not need to grow
     tight = dataclasses.replace(restart.system, contact_list=dataclasses.replace(restart.system.contact_list, cell_capacity=1))
     # the cached map that run_window below uses too (one compilation for the tight system)
-    reported = jitted_window_map(tight, spec, pipeline.kernel)(restart.state, restart.law, restart.particles)
+    reported = jitted_window_map(tight, spec, pipeline.kernel)(start, restart.law, restart.particles)
     assert bool(reported.overflow) and int(reported.needed_per_cell) > 1
-    grown_system, grown = run_window(tight, spec, pipeline.kernel, restart.state, restart.law, restart.particles)
+    grown_system, grown = run_window(tight, spec, pipeline.kernel, start, restart.law, restart.particles)
     assert not bool(grown.overflow)
     assert grown_system.contact_list.cell_capacity >= int(reported.needed_per_cell)
     # the grown list is rebuilt at the window's start: the same contacts, summed in another order
