@@ -712,7 +712,11 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
   const int64_t walls = o.walls_per_member;
   const T* p = o.parameters + member * kParameterCount;
   std::vector<WallGeometry<T>> geometry;
-  for (int64_t w = 0; w < walls; ++w) geometry.emplace_back(o.walls + (member * walls + w) * kWallParameterCount);
+  std::vector<char> in_place;  // per wall: are the new histories the old ones' buffers (aliased)?
+  for (int64_t w = 0; w < walls; ++w) {
+    geometry.emplace_back(o.walls + (member * walls + w) * kWallParameterCount);
+    in_place.push_back(o.new_spring[w] == o.spring[w] && o.new_max_overlap[w] == o.max_overlap[w]);
+  }
   sums.force_by_wall.assign(3 * walls, T(0));
   for (int64_t i = begin; i < end; ++i) {
     const T a = o.radius[i];
@@ -729,9 +733,7 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
       T* new_max_overlap = o.new_max_overlap[w] + i;
       T* new_spring = o.new_spring[w] + 3 * i;
       if (!candidate || !(overlap > T(0))) {  // what the law gives: no force or torque, a reset history
-        const T* old_spring = o.spring[w] + 3 * i;
-        const bool in_place = new_spring == old_spring && new_max_overlap == o.max_overlap[w] + i;
-        if (!in_place || *new_max_overlap != T(0) || new_spring[0] != T(0) || new_spring[1] != T(0) ||
+        if (!in_place[w] || *new_max_overlap != T(0) || new_spring[0] != T(0) || new_spring[1] != T(0) ||
             new_spring[2] != T(0)) {
           *new_max_overlap = T(0);
           new_spring[0] = new_spring[1] = new_spring[2] = T(0);
@@ -770,7 +772,7 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
         new_spring[k] = r.spring[k];
       }
       *new_max_overlap = r.max_overlap;
-      // The axial moment about z (jdem.simulate.engine.axial_moment_Nm), to the moving or the resting surface.
+      // The axial moment about z (jdem.contact.geometry.axial_moment_Nm), to the moving or the resting surface.
       const T axial = x[0] * r.force_on_i[1] - x[1] * r.force_on_i[0] + wall_torque[2];
       const bool moving = surface_velocity[0] != T(0) || surface_velocity[1] != T(0) || surface_velocity[2] != T(0);
       (moving ? sums.moving_moment : sums.resting_moment) += axial;
