@@ -14,7 +14,8 @@
   precisions: every output, per particle and summed over the particles, agrees to the same
   round-off, untouched histories are reset exactly; with no contact the sums are zero and the
   largest overlap is the reference's;
-- under `vmap` over laws (one call for all members) it matches the reference member by member;
+- under `vmap` over laws (one call for all members) it matches the reference member by member; members
+  whose lists differ in length are each split over the threads by their own list (the same bits as alone);
 - derivatives are the reference's: `jax.jvp` and `jax.grad` through the native paths (pairs and
   walls, the latter also with respect to the positions) equal those of the references;
 - the engine: the 200-sphere scene of tests/test_engine_reference.py (compressed, with random
@@ -386,6 +387,36 @@ def test_kernel_under_vmap_matches_each_member():
     for member, law in enumerate(laws):
         member_result = jax.tree.map(lambda leaf: leaf[member], batched)
         assert_close(outputs(member_result), outputs(reference_pass(law, *scene.arguments())), 1e-12, f"member {member}: ")
+
+
+def test_each_member_is_split_over_the_threads_by_its_own_list():
+    """The kernel cuts a member's used slots (up to its last active one) into 1, 2 or 4 parts, one accumulator
+    each. Members whose lists are 300 slots (100 pairs, each in three slots in a row, whose forces add), 5,000
+    (with empty slots among the used ones) and about 10,000 slots long (one, two and four parts) give under
+    `vmap` the bits of their own calls, whatever the members beside them (so a batch split over devices is the
+    same bits), and the reference's results. (Split as the longest member's, the first would differ.)"""
+    space, law = SPACES["periodic box"], luding_law()
+    scene = random_scene(space, seed=5)
+    count, slots = scene.radius_m.shape[0], scene.pairs.shape[0]  # slots: the last EMPTY_SLOTS are sentinels
+    sentinel = np.full(2, count, np.int32)
+    short, middle = np.array(scene.pairs), np.array(scene.pairs)
+    short[:300] = np.repeat(short[:100], 3, axis=0)  # each pair thrice, with three histories: its forces add
+    short[300:] = sentinel
+    middle[5_000:] = sentinel
+    middle[1_000:1_700] = sentinel  # a hole: slots the parts' edges fall into are empty and idle
+    member_pairs = [jnp.asarray(short), jnp.asarray(middle), scene.pairs]
+    assert slots - EMPTY_SLOTS > 4 * 2048  # four parts
+    single = jax.jit(lambda pairs: pair_pass(space, law, scene.radius_m, scene.position_m, scene.velocity_m_per_s,
+                                             scene.angular_velocity_rad_per_s, pairs, scene.history, TIME_STEP_S))
+    batched = jax.jit(jax.vmap(single))(jnp.stack(member_pairs))
+    _, reference_pass = passes(space)
+    for member, pairs in enumerate(member_pairs):
+        member_result = outputs(jax.tree.map(lambda leaf: leaf[member], batched))
+        own = outputs(single(pairs))
+        for field, value in own.items():
+            np.testing.assert_array_equal(member_result[field], value, err_msg=f"member {member}: {field}")
+        arguments = (scene.radius_m, scene.position_m, scene.velocity_m_per_s, scene.angular_velocity_rad_per_s, pairs, scene.history)
+        assert_close(own, outputs(reference_pass(law, *arguments)), 1e-12, f"member {member}: ")
 
 
 def test_derivatives_are_the_references():

@@ -30,10 +30,13 @@
 //   hysteretic spring, 1: linear), absolute_normal (0: the Coulomb limit refers to the repulsive part,
 //   1: to |f_n|).
 //
-// Threads: a member's slots are cut into blocks of kBlockSlots; block b belongs to participant
-// b mod P (P = min(kParticipants, blocks)), which adds its forces into its own accumulator; the
-// accumulators are summed in participant order at the end. Which thread runs a participant does not
-// matter, so results are the same bits on every call, whatever the number of threads.
+// Threads: a member's used slots (up to its last active one; the list keeps its empty slots at the
+// end) are cut into P parts of equal length in whole tiles, P = 4, 2 or 1, the most for which every
+// part has at least kParticipantSlots, and so are its empty slots after them. Participant p evaluates
+// part p and adds its forces into its own accumulator; the accumulators are summed in participant order at the
+// end. The parts depend on the member's own operands only, and which thread runs a participant does not
+// matter, so results are the same bits on every call, whatever the number of threads or the members
+// beside it.
 
 #include <algorithm>
 #include <cmath>
@@ -53,9 +56,9 @@ namespace {
 using namespace jdem_native;
 
 constexpr int kParameterCount = 9;
-constexpr int64_t kBlockSlots = 4096;
 constexpr int64_t kTileSlots = 32;
-constexpr int64_t kParticipants = 4;
+constexpr int64_t kParticipants = 4;  // the most participants of one member
+constexpr int64_t kParticipantSlots = 2048;  // the fewest used slots of a part
 
 enum Branch : int8_t { kNoContact = 0, kLoading = 1, kUnloading = 2, kLimit = 3, kAdhesive = 4 };
 
@@ -377,43 +380,62 @@ void compute_tile(const T* p, Tile<T>& t) {
   }
 }
 
-// The blocks of one participant of one member: blocks p, p + P, p + 2P, ... of the member's slots.
+// How a member's slots are shared: `used`, the slots up to its last active one, and its participants.
+struct Partition {
+  int64_t used;
+  int64_t participants;
+};
+
+template <typename T>
+Partition partition_of(const Operands<T>& o, int64_t member) {
+  const bool* active = o.active + member * o.slots_per_member;
+  int64_t used = o.slots_per_member;
+  while (used > 0 && !active[used - 1]) --used;
+  const int64_t parts = used / kParticipantSlots;  // 1, 2 or 4: as many as a pool of 2 or 4 threads shares evenly
+  return {used, parts >= kParticipants ? kParticipants : (parts >= 2 ? 2 : 1)};
+}
+
+// Part `part` of `parts` of [0, count) in whole tiles (the last one may be short): [first, last).
+inline std::pair<int64_t, int64_t> part_of(int64_t count, int64_t part, int64_t parts) {
+  const int64_t tiles = (count + kTileSlots - 1) / kTileSlots;
+  return {std::min(count, tiles * part / parts * kTileSlots), std::min(count, tiles * (part + 1) / parts * kTileSlots)};
+}
+
+// Participant `participant` of one member: its part of the used slots, then its part of the empty ones.
 // Returns the largest overlap of its slots (-1 if none is active).
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
-T run_participant_as(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
+T run_participant_as(const Operands<T>& o, int64_t member, Partition partition, int64_t participant, T* force,
                      T* torque) {
-  const int64_t per_member = o.slots_per_member;
-  const int64_t blocks = (per_member + kBlockSlots - 1) / kBlockSlots;
+  const int64_t origin = member * o.slots_per_member;
   const T* parameters = o.parameters + member * kParameterCount;
   const SpaceImage<T> space(o.space_kind, o.space + member * kSpaceParameterCount);
   const bool record = o.record[member];
   T largest = T(-1);
   Tile<T> tile;
-  for (int64_t block = participant; block < blocks; block += participants) {
-    const int64_t begin = member * per_member + block * kBlockSlots;
-    const int64_t end = std::min((member + 1) * per_member, begin + kBlockSlots);
-    for (int64_t first = begin; first < end; first += kTileSlots) {
-      const int64_t count = std::min(kTileSlots, end - first);
-      if (none_active(o, first, count)) {
-        store_empty_tile(o, first, count, record);
-        continue;
-      }
-      load_tile(o, space, member, first, count, tile);
-      compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
-      const T tile_largest = store_tile(tile, o, space, first, count, record, force, torque);
-      largest = tile_largest > largest ? tile_largest : largest;
+  const auto [begin, end] = part_of(partition.used, participant, partition.participants);
+  for (int64_t first = origin + begin; first < origin + end; first += kTileSlots) {
+    const int64_t count = std::min(kTileSlots, origin + end - first);
+    if (none_active(o, first, count)) {
+      store_empty_tile(o, first, count, record);
+      continue;
     }
+    load_tile(o, space, member, first, count, tile);
+    compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
+    const T tile_largest = store_tile(tile, o, space, first, count, record, force, torque);
+    largest = tile_largest > largest ? tile_largest : largest;
   }
+  const auto [empty_begin, empty_end] = part_of(o.slots_per_member - partition.used, participant, partition.participants);
+  store_empty_tile(o, origin + partition.used + empty_begin, empty_end - empty_begin, record);
   return largest;
 }
 
 template <typename T>
-T run_participant(const Operands<T>& o, int64_t member, int64_t participant, int64_t participants, T* force,
+T run_participant(const Operands<T>& o, int64_t member, Partition partition, int64_t participant, T* force,
                   T* torque) {
   T largest = T(-1);
   with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
     largest = run_participant_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(
-        o, member, participant, participants, force, torque);
+        o, member, partition, participant, force, torque);
   });
   return largest;
 }
@@ -468,42 +490,55 @@ ScratchPool<T>& accumulator_pool() {
 
 constexpr int64_t kSumChunk = 16384;  // accumulator elements per work item of the final sum
 
-// Work items (member, participant); participant 0 adds into the results, which it zeroes first, p > 0 into
-// its own scratch, zero already (ScratchPool). Then the scratch accumulators are summed into the results in
-// participant order, in work items of kSumChunk elements, and left zero for the next call.
+// Work items (member, participant), a member's after the last one's; participant 0 adds into the results,
+// which it zeroes first, p > 0 into its own scratch, zero already (ScratchPool). Then the scratch accumulators
+// are summed into the results in participant order, in work items of kSumChunk elements, and left zero for
+// the next call.
 template <typename T>
 void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   const int64_t n3 = 3 * o.particles_per_member;
-  const int64_t blocks = (o.slots_per_member + kBlockSlots - 1) / kBlockSlots;
-  const int64_t participants = std::max<int64_t>(1, std::min(kParticipants, blocks));
-  typename ScratchPool<T>::Lease lease(accumulator_pool<T>(), static_cast<size_t>(o.members * (participants - 1) * 2 * n3));
+  std::vector<Partition> partitions(static_cast<size_t>(o.members));
+  std::vector<int64_t> first_item(static_cast<size_t>(o.members) + 1, 0);  // member m's items: [first_item[m], first_item[m + 1])
+  int64_t most_participants = 1;
+  for (int64_t member = 0; member < o.members; ++member) {
+    partitions[member] = partition_of(o, member);
+    first_item[member + 1] = first_item[member] + partitions[member].participants;
+    most_participants = std::max(most_participants, partitions[member].participants);
+  }
+  typename ScratchPool<T>::Lease lease(accumulator_pool<T>(),
+                                       static_cast<size_t>(o.members * (most_participants - 1) * 2 * n3));
   T* partial = lease.data();
-  auto accumulators = [&o, partial, participants, n3](int64_t member, int64_t participant) {
+  auto accumulators = [&o, partial, most_participants, n3](int64_t member, int64_t participant) {
     if (participant == 0) return std::make_pair(o.force + member * n3, o.torque + member * n3);
-    T* base = partial + ((member * (participants - 1) + participant - 1) * 2) * n3;
+    T* base = partial + ((member * (most_participants - 1) + participant - 1) * 2) * n3;
     return std::make_pair(base, base + n3);
   };
-  std::vector<T> largest(static_cast<size_t>(o.members * participants), T(-1));
-  run_items(pool, o.members * participants, [participants, n3, &o, &accumulators, &largest](int64_t item) {
-    const int64_t member = item / participants, participant = item % participants;
+  const int64_t items = first_item[o.members];
+  std::vector<int64_t> member_of(static_cast<size_t>(items));
+  for (int64_t member = 0; member < o.members; ++member) {
+    std::fill(member_of.begin() + first_item[member], member_of.begin() + first_item[member + 1], member);
+  }
+  std::vector<T> largest(static_cast<size_t>(items), T(-1));
+  run_items(pool, items, [n3, &o, &partitions, &first_item, &member_of, &accumulators, &largest](int64_t item) {
+    const int64_t member = member_of[item], participant = item - first_item[member];
     auto [force, torque] = accumulators(member, participant);
     if (participant == 0) {
       std::fill(force, force + n3, T(0));
       std::fill(torque, torque + n3, T(0));
     }
-    largest[item] = run_participant(o, member, participant, participants, force, torque);
+    largest[item] = run_participant(o, member, partitions[member], participant, force, torque);
   });
   for (int64_t member = 0; member < o.members; ++member) {
-    const T* member_largest = largest.data() + member * participants;
-    o.largest_overlap[member] = *std::max_element(member_largest, member_largest + participants);
+    o.largest_overlap[member] =
+        *std::max_element(largest.begin() + first_item[member], largest.begin() + first_item[member + 1]);
   }
-  if (participants == 1) return;
+  if (most_participants == 1) return;
   const int64_t chunks = (n3 + kSumChunk - 1) / kSumChunk;
-  run_items(pool, o.members * chunks, [participants, n3, chunks, &o, &accumulators](int64_t item) {
+  run_items(pool, o.members * chunks, [n3, chunks, &o, &partitions, &accumulators](int64_t item) {
     const int64_t member = item / chunks, begin = (item % chunks) * kSumChunk, end = std::min(n3, begin + kSumChunk);
     T* total_force = o.force + member * n3;
     T* total_torque = o.torque + member * n3;
-    for (int64_t participant = 1; participant < participants; ++participant) {
+    for (int64_t participant = 1; participant < partitions[member].participants; ++participant) {
       auto [force, torque] = accumulators(member, participant);
       for (int64_t k = begin; k < end; ++k) {
         total_force[k] += force[k], total_torque[k] += torque[k];
