@@ -490,19 +490,17 @@ ScratchPool<T>& accumulator_pool() {
 
 constexpr int64_t kSumChunk = 16384;  // accumulator elements per work item of the final sum
 
-// Work items (member, participant), a member's after the last one's; participant 0 adds into the results,
-// which it zeroes first, p > 0 into its own scratch, zero already (ScratchPool). Then the scratch accumulators
-// are summed into the results in participant order, in work items of kSumChunk elements, and left zero for
-// the next call.
+// Work items (member, participant) for participants 0 .. P_max - 1 of every member, those beyond a member's own
+// P doing nothing; participant 0 adds into the results, which it zeroes first, p > 0 into its own scratch, zero
+// already (ScratchPool). Then the scratch accumulators are summed into the results in participant order, in
+// work items of kSumChunk elements, and left zero for the next call.
 template <typename T>
 void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   const int64_t n3 = 3 * o.particles_per_member;
   std::vector<Partition> partitions(static_cast<size_t>(o.members));
-  std::vector<int64_t> first_item(static_cast<size_t>(o.members) + 1, 0);  // member m's items: [first_item[m], first_item[m + 1])
   int64_t most_participants = 1;
   for (int64_t member = 0; member < o.members; ++member) {
     partitions[member] = partition_of(o, member);
-    first_item[member + 1] = first_item[member] + partitions[member].participants;
     most_participants = std::max(most_participants, partitions[member].participants);
   }
   typename ScratchPool<T>::Lease lease(accumulator_pool<T>(),
@@ -513,24 +511,21 @@ void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
     T* base = partial + ((member * (most_participants - 1) + participant - 1) * 2) * n3;
     return std::make_pair(base, base + n3);
   };
-  const int64_t items = first_item[o.members];
-  std::vector<int64_t> member_of(static_cast<size_t>(items));
+  std::vector<T> largest(static_cast<size_t>(o.members * most_participants), T(-1));
+  run_items(pool, o.members * most_participants,
+            [n3, most_participants, &o, &partitions, &accumulators, &largest](int64_t item) {
+              const int64_t member = item / most_participants, participant = item % most_participants;
+              if (participant >= partitions[member].participants) return;
+              auto [force, torque] = accumulators(member, participant);
+              if (participant == 0) {
+                std::fill(force, force + n3, T(0));
+                std::fill(torque, torque + n3, T(0));
+              }
+              largest[item] = run_participant(o, member, partitions[member], participant, force, torque);
+            });
   for (int64_t member = 0; member < o.members; ++member) {
-    std::fill(member_of.begin() + first_item[member], member_of.begin() + first_item[member + 1], member);
-  }
-  std::vector<T> largest(static_cast<size_t>(items), T(-1));
-  run_items(pool, items, [n3, &o, &partitions, &first_item, &member_of, &accumulators, &largest](int64_t item) {
-    const int64_t member = member_of[item], participant = item - first_item[member];
-    auto [force, torque] = accumulators(member, participant);
-    if (participant == 0) {
-      std::fill(force, force + n3, T(0));
-      std::fill(torque, torque + n3, T(0));
-    }
-    largest[item] = run_participant(o, member, partitions[member], participant, force, torque);
-  });
-  for (int64_t member = 0; member < o.members; ++member) {
-    o.largest_overlap[member] =
-        *std::max_element(largest.begin() + first_item[member], largest.begin() + first_item[member + 1]);
+    const auto member_largest = largest.begin() + member * most_participants;
+    o.largest_overlap[member] = *std::max_element(member_largest, member_largest + most_participants);
   }
   if (most_participants == 1) return;
   const int64_t chunks = (n3 + kSumChunk - 1) / kSumChunk;
@@ -796,11 +791,10 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
                                                      o.max_overlap[w][i], old_spring, r);
       T moment[3];
       cross(n, r.force_on_i, moment);
-      const T arm = -(a - T(0.5) * overlap);
-      T wall_torque[3];
+      T wall_torque[3];  // contact_torque: −(a − δ/2) n × F
       #pragma GCC unroll 3
       for (int k = 0; k < 3; ++k) {
-        wall_torque[k] = arm * moment[k];
+        wall_torque[k] = -lever * moment[k];
         force[k] += r.force_on_i[k];
         torque[k] += wall_torque[k];
         sums.force_by_wall[3 * w + k] += r.force_on_i[k];
