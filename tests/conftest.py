@@ -24,3 +24,20 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     """The controller (or a run without workers) removes the folder it made."""
     if not hasattr(config, "workerinput") and SESSION_CACHE in os.environ:
         shutil.rmtree(os.environ.pop(SESSION_CACHE), ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """A module whose tests share a module-scoped fixture runs on one xdist worker (its own xdist group).
+
+    Under `--dist loadgroup` the tests of no group go to whichever worker is free, so each worker that ran one
+    of a module's tests built that module's fixture again (a filled bed or ring cell: 10–20 s each). A test
+    that names its own group keeps it.
+    """
+    for item in items:
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        definitions = getattr(item, "_fixtureinfo", None)
+        if definitions is not None and any(
+            definition.scope == "module" for chain in definitions.name2fixturedefs.values() for definition in chain
+        ):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition, space
 
 import jdem  # noqa: F401
 from jdem.simulate.contact_list import ContactListSpec, build
@@ -16,6 +15,8 @@ from jdem.simulate.space import PeriodicBox
 
 
 def test_periodic_box_candidates_equal_jax_md_neighbour_pairs():
+    from jax_md import partition, space  # here, not at the top: importing jax_md takes ~12 s, paid only where this runs
+
     rng = np.random.default_rng(7)
     count, side, skin = 400, 0.025, 3e-4
     radius = rng.uniform(0.7333e-3, 1.4667e-3, count)
