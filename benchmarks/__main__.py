@@ -6,6 +6,13 @@
     python -m benchmarks --contact-implementations native jax   # the native contact kernels and the JAX law, side by side
     python -m benchmarks --jdem-cores 0 1      # jdem as it runs, and pinned to one core (taskset)
     python -m benchmarks --install-peers       # apt-get install the missing peers first
+    python -m benchmarks --counts 1000 2000 8000 98000 --no-peers --rounds 3   # the scaling, interleaved
+
+With ``--rounds R`` every case (and its peers) runs R times, the cases one after another in each
+round, so that a slow spell of the shared machine falls on every case alike rather than on the
+cases it happens to meet; a last table gives each case's median over the rounds and, per model,
+precision and implementation, the spread of the cost per particle-step over the bed sizes (the
+dearest over the cheapest).
 
 Particle-steps per second are the median of the timed repetitions after a
 compiling (warm-up) run; peak memory is the peak resident set size of the
@@ -28,6 +35,7 @@ import itertools
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -157,6 +165,110 @@ def format_table(results: list[dict], peers: dict[tuple[str, int], list[dict]]) 
     return "\n".join(lines)
 
 
+def case_key(result: dict) -> tuple:
+    """What makes a jdem case: (model, count, precision, contact implementation, pinned cores)."""
+    return (result["model"], result["count"], result["precision"], result["contact_implementation"], result.get("pinned_cores"))
+
+
+def rounds_summary(rounds: list[list[dict]]) -> list[dict]:
+    """Each case's median rate over the rounds that measured it (failed ones left out), in the first round's order.
+
+    `rounds`: per round, its jdem results. Returns per case its key's fields, `rates` (particle-steps/s, one
+    per round that measured it), `particle_steps_per_s` (their median) and `us_per_particle_step` (10⁶ / median).
+    """
+    rates: dict[tuple, list[float]] = {}
+    for results in rounds:
+        for result in results:
+            rates.setdefault(case_key(result), [])
+            if "error" not in result:
+                rates[case_key(result)].append(result["particle_steps_per_s"])
+    summary = []
+    for key, measured in rates.items():
+        model, count, precision, implementation, cores = key
+        median = statistics.median(measured) if measured else None
+        summary.append({
+            "model": model, "count": count, "precision": precision, "contact_implementation": implementation,
+            "pinned_cores": cores, "rates": measured, "particle_steps_per_s": median,
+            "us_per_particle_step": None if median is None else 1e6 / median,
+        })
+    return summary
+
+
+def cost_spread(summary: list[dict]) -> dict[tuple, float]:
+    """Per (model, precision, implementation, pinned cores) measured at two bed sizes or more: the dearest
+    median cost per particle-step over the cheapest (1.0: flat)."""
+    costs: dict[tuple, list[float]] = {}
+    for case in summary:
+        if case["us_per_particle_step"] is not None:
+            group = (case["model"], case["precision"], case["contact_implementation"], case["pinned_cores"])
+            costs.setdefault(group, []).append(case["us_per_particle_step"])
+    return {group: max(values) / min(values) for group, values in costs.items() if len(values) > 1}
+
+
+def peer_medians(rounds: list[dict[tuple[str, int], list[dict]]]) -> dict[tuple[str, int], dict[str, float]]:
+    """Per bed (model, count), each peer's median rate over the rounds (failed runs left out)."""
+    rates: dict[tuple[str, int], dict[str, list[float]]] = {}
+    for peers in rounds:
+        for key, runs in peers.items():
+            for run in runs:
+                if "error" not in run:
+                    rates.setdefault(key, {}).setdefault(run["peer"], []).append(run["particle_steps_per_s"])
+    return {key: {peer: statistics.median(values) for peer, values in by_peer.items()} for key, by_peer in rates.items()}
+
+
+def format_summary(summary: list[dict], peers: dict[tuple[str, int], dict[str, float]], rounds: int) -> str:
+    """The table of the medians over the rounds, then the spread of the cost over the bed sizes."""
+    header = f"{'case':<{CASE_WIDTH}}{'N':>7}{'precision':>10}{'median p-s/s':>13}{'µs/p-step':>10}  rounds (p-s/s); against the peers' medians"
+    lines = [f"median over {rounds} rounds", header, "-" * len(header)]
+    for case in summary:
+        notes = [] if case["contact_implementation"] == "native" else [case["contact_implementation"]]
+        notes += [] if case["pinned_cores"] is None else [f"{case['pinned_cores']} core{'s' if case['pinned_cores'] > 1 else ''}"]
+        name = f"bed/{case['model']}" + (f" ({', '.join(notes)})" if notes else "")
+        head = f"{name:<{CASE_WIDTH}}{case['count']:>7}{case['precision']:>10}"
+        if case["particle_steps_per_s"] is None:
+            lines.append(f"{head}  failed in every round")
+            continue
+        against = [
+            f"{peer} {rate:.3g} (ratio {case['particle_steps_per_s'] / rate:.2f})"
+            for peer, rate in peers.get((case["model"], case["count"]), {}).items()
+        ]
+        lines.append(
+            f"{head}{case['particle_steps_per_s']:>13.3g}{case['us_per_particle_step']:>10.3f}  "
+            + " ".join(f"{rate:.3g}" for rate in case["rates"]) + ("; " + ", ".join(against) if against else "")
+        )
+    for (model, precision, implementation, cores), spread in cost_spread(summary).items():
+        pinned = "" if cores is None else f", {cores} core{'s' if cores > 1 else ''}"
+        lines.append(f"cost per particle-step over the bed sizes, bed/{model} {precision} {implementation}{pinned}: dearest / cheapest = {spread:.2f}")
+    return "\n".join(lines)
+
+
+def run_round(args: argparse.Namespace, peer_of: dict[str, str], round_index: int) -> tuple[list[dict], dict[tuple[str, int], list[dict]]]:
+    """Every case once, in order, each bed's peers after its first case; each row printed as it comes.
+
+    Returns the jdem results (each with its `round`) and, per bed (model, count), the peers' runs."""
+    results: list[dict] = []
+    peers: dict[tuple[str, int], list[dict]] = {}
+    for model in args.models:
+        for count in args.counts:
+            cases = itertools.product(args.precisions, args.contact_implementations, args.jdem_cores)
+            for precision, implementation, cores in cases:
+                key = (model, count)
+                # the peers run once per bed and round, from the first case's export (float64, native by default)
+                bed = WORK / f"bed_{model}_{count}.npz" if model in peer_of and key not in peers else None
+                pinned = cores or None
+                result = run_case(model, count, precision, implementation, pinned, args.steps, args.repetitions, bed, args.order)
+                results.append({**result, "round": round_index})
+                if bed is not None and "error" not in result:
+                    peer, option = PEERS[model]
+                    peers[key] = [
+                        {**run_peer(peer, option, parallel, bed, args.steps, args.repetitions, count), "round": round_index}
+                        for parallel in args.peer_parallel
+                    ]
+                for row in table_rows(result, peers.get(key, [])):
+                    print(row, flush=True)
+    return results, peers
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description="jdem benchmarks, with peers")
     parser.add_argument("--models", nargs="+", default=["linear", "luding"], choices=("linear", "luding"))
@@ -187,31 +299,22 @@ def main(argv: list[str] | None = None) -> int:
         "--peer-parallel", nargs="+", type=int, default=[1, 2],
         help="MPI processes (LIGGGHTS) / OpenMP threads (Yade) per peer run (default: 1 2)",
     )
+    parser.add_argument(
+        "--rounds", type=int, default=1,
+        help="run every case (and its peers) this many times, one round of all cases after another, and report the medians",
+    )
     args = parser.parse_args(argv)
     if any(not 0 <= cores <= (os.cpu_count() or 1) for cores in args.jdem_cores):
         parser.error(f"--jdem-cores {args.jdem_cores}: each value must be in [0, {os.cpu_count()}] (0: not pinned)")
+    if args.rounds < 1:
+        parser.error(f"--rounds {args.rounds}: must be at least 1")
     peer_of = available_peers(args.models, args.install_peers) if args.peers else {}
-    results: list[dict] = []
-    peers: dict[tuple[str, int], list[dict]] = {}
+    rounds: list[tuple[list[dict], dict[tuple[str, int], list[dict]]]] = []
     start_load = os.getloadavg()
-    for model in args.models:
-        for count in args.counts:
-            cases = itertools.product(args.precisions, args.contact_implementations, args.jdem_cores)
-            for precision, implementation, cores in cases:
-                key = (model, count)
-                # the peers run once per bed, from the first case's export (float64, native by default)
-                bed = WORK / f"bed_{model}_{count}.npz" if model in peer_of and key not in peers else None
-                pinned = cores or None
-                result = run_case(model, count, precision, implementation, pinned, args.steps, args.repetitions, bed, args.order)
-                results.append(result)
-                if bed is not None and "error" not in result:
-                    peer, option = PEERS[model]
-                    peers[key] = [
-                        run_peer(peer, option, parallel, bed, args.steps, args.repetitions, count)
-                        for parallel in args.peer_parallel
-                    ]
-                for row in table_rows(result, peers.get(key, [])):
-                    print(row, flush=True)
+    for round_index in range(args.rounds):
+        if args.rounds > 1:
+            print(f"round {round_index + 1} of {args.rounds}", flush=True)
+        rounds.append(run_round(args, peer_of, round_index))
     print()
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {platform.system()}, "
@@ -219,7 +322,15 @@ def main(argv: list[str] | None = None) -> int:
         f"{', '.join(f'{v:.1f}' for v in start_load)}, at the end {', '.join(f'{v:.1f}' for v in os.getloadavg())}"
     )
     print(f"same work: '!' marks a jdem/peer difference above {TOLERANCE:.0%}; ratio = jdem / peer particle-steps/s")
-    print(format_table(results, peers))
+    for round_index, (results, peers) in enumerate(rounds):
+        if args.rounds > 1:
+            print(f"round {round_index + 1} of {args.rounds}")
+        print(format_table(results, peers))
+    summary = rounds_summary([results for results, _ in rounds])
+    if args.rounds > 1:
+        print()
+        print(format_summary(summary, peer_medians([peers for _, peers in rounds]), args.rounds))
+    results = [result for results, _ in rounds for result in results]
     weights = {(r["model"], r["count"]): r["weight_pressure_Pa"] for r in results if "weight_pressure_Pa" in r}
     if weights:
         print("weight / area (the wall pressure of a bed at rest): " + ", ".join(
@@ -231,8 +342,10 @@ def main(argv: list[str] | None = None) -> int:
                 "machine": platform.platform(),
                 "load_average_start": start_load,
                 "load_average_end": os.getloadavg(),
+                "rounds": args.rounds,
                 "results": results,
-                "peers": [peer for runs in peers.values() for peer in runs],
+                "peers": [peer for _, peers in rounds for runs in peers.values() for peer in runs],
+                "summary": summary,
             },
             indent=2,
         )
