@@ -125,10 +125,20 @@ def _pair(ours, theirs, digits: str) -> str:
 CASE_WIDTH = 26  # "bed/linear (jax, 1 core)" and the like
 
 
-def table_rows(result: dict, peers: list[dict]) -> list[str]:
+def cores_label(cores: int) -> str:
+    """"1 core", "2 cores"."""
+    return f"{cores} core{'s' if cores > 1 else ''}"
+
+
+def case_label(result: dict) -> str:
+    """"bed/linear", with the contact implementation where it is not the native one and the pinned cores where pinned."""
     notes = [] if result["contact_implementation"] == "native" else [result["contact_implementation"]]
-    notes += [] if result.get("pinned_cores") is None else [f"{result['pinned_cores']} core{'s' if result['pinned_cores'] > 1 else ''}"]
-    case = f"bed/{result['model']}" + (f" ({', '.join(notes)})" if notes else "")
+    notes += [] if result.get("pinned_cores") is None else [cores_label(result["pinned_cores"])]
+    return f"bed/{result['model']}" + (f" ({', '.join(notes)})" if notes else "")
+
+
+def table_rows(result: dict, peers: list[dict]) -> list[str]:
+    case = case_label(result)
     head = f"{case:<{CASE_WIDTH}}{result['count']:>7}{result['precision']:>10}"
     if "error" in result:
         return [f"{head}  failed: {result['error']}"]
@@ -221,10 +231,7 @@ def format_summary(summary: list[dict], peers: dict[tuple[str, int], dict[str, f
     header = f"{'case':<{CASE_WIDTH}}{'N':>7}{'precision':>10}{'median p-s/s':>13}{'µs/p-step':>10}  rounds (p-s/s); against the peers' medians"
     lines = [f"median over {rounds} rounds", header, "-" * len(header)]
     for case in summary:
-        notes = [] if case["contact_implementation"] == "native" else [case["contact_implementation"]]
-        notes += [] if case["pinned_cores"] is None else [f"{case['pinned_cores']} core{'s' if case['pinned_cores'] > 1 else ''}"]
-        name = f"bed/{case['model']}" + (f" ({', '.join(notes)})" if notes else "")
-        head = f"{name:<{CASE_WIDTH}}{case['count']:>7}{case['precision']:>10}"
+        head = f"{case_label(case):<{CASE_WIDTH}}{case['count']:>7}{case['precision']:>10}"
         if case["particle_steps_per_s"] is None:
             lines.append(f"{head}  failed in every round")
             continue
@@ -237,7 +244,7 @@ def format_summary(summary: list[dict], peers: dict[tuple[str, int], dict[str, f
             + " ".join(f"{rate:.3g}" for rate in case["rates"]) + ("; " + ", ".join(against) if against else "")
         )
     for (model, precision, implementation, cores), spread in cost_spread(summary).items():
-        pinned = "" if cores is None else f", {cores} core{'s' if cores > 1 else ''}"
+        pinned = "" if cores is None else f", {cores_label(cores)}"
         lines.append(f"cost per particle-step over the bed sizes, bed/{model} {precision} {implementation}{pinned}: dearest / cheapest = {spread:.2f}")
     return "\n".join(lines)
 
