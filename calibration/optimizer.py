@@ -389,9 +389,9 @@ class Groups:
     bins: float
 
 
-def grouped(edges: np.ndarray, locus: PooledLocus, measured: list[Measured]) -> Groups:
-    """The groups (`Groups`) of the average's bins `locus`, split at the pressures `edges` (G − 1,), with the
-    Jacobians of the same bins in the `measured` windows (a bin counts where the window has it as a candidate)."""
+def group_means(edges: np.ndarray, locus: PooledLocus) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n_g (G,), R_g (G,), group of each bin (B,)): the bins of `locus` on its locus counted and their residuals
+    averaged per group, split at the pressures `edges` (G − 1,)."""
     used = locus.used
     pressure = np.nan_to_num(np.asarray(locus.pressure_Pa, dtype=np.float64))
     group = np.searchsorted(edges, pressure)
@@ -399,6 +399,16 @@ def grouped(edges: np.ndarray, locus: PooledLocus, measured: list[Measured]) -> 
     size = edges.size + 1
     count = np.bincount(group[used], minlength=size).astype(np.float64)
     residual = np.bincount(group[used], vector[used], minlength=size) / np.maximum(count, 1.0)
+    return count, residual, group
+
+
+def grouped(edges: np.ndarray, locus: PooledLocus, measured: list[Measured]) -> Groups:
+    """The groups (`Groups`) of the average's bins `locus`, split at the pressures `edges` (G − 1,), with the
+    Jacobians of the same bins in the `measured` windows (a bin counts where the window has it as a candidate)."""
+    used = locus.used
+    count, residual, group = group_means(edges, locus)
+    vector = np.asarray(locus.residuals, dtype=np.float64)
+    size = edges.size + 1
     parameters = np.asarray(measured[0].jacobian).shape[1]
     jacobian_sum, pairs = np.zeros((size, parameters)), np.zeros(size)
     for window in measured:
@@ -553,6 +563,56 @@ class Windows:
             self.compile_s += _COMPILED[key].compile_s
         return _COMPILED[key].for_target(self.target)
 
+    def evaluated(self, kind: str, z: Array, timings: dict[str, float]) -> Callable[[System, SimulationState], object]:
+        """`evaluate(system, state)` for `redo_until_fits`: the `kind` ("forward" or "measured") window at z, its
+        wall time (compilation excluded) added to `timings[kind]`."""
+        particles = self.problem.particles
+
+        def evaluate(grown: System, start: SimulationState):
+            function = getattr(self.for_system(grown, start, z), kind)
+            begun = time.perf_counter()
+            output = jax.block_until_ready(function(start, z, particles))
+            timings[kind] += time.perf_counter() - begun
+            return output
+
+        return evaluate
+
+
+def forward_windows(
+    windows: Windows, system: System, state: SimulationState, z: Array, count: int, timings: dict[str, float]
+) -> tuple[System, SimulationState, list[BinSums]]:
+    """`count` forward windows at z, each continuing the last: the (possibly grown) system, the end state and the
+    windows' sums."""
+    sums: list[BinSums] = []
+    for _ in range(count):
+        system, result = redo_until_fits(
+            system, state, windows.problem.particles, windows.evaluated("forward", z, timings), lambda r: r,
+            windows.problem.settings.window_steps,
+        )
+        state = result.state
+        sums.append(result.sums)
+    return system, state, sums
+
+
+def selected_sums(settings: CalibrationSettings, previous: BinSums | None, pooled: BinSums) -> BinSums:
+    """The running sums S_k = m S_{k−1} + (the iteration's) that select the locus (module doc, step 3)."""
+    if previous is None:
+        return pooled
+    memory = settings.selection_memory
+    return combine(jax.tree.map(lambda leaf: memory * leaf, previous), pooled)
+
+
+def profile_misfit(problem: Problem, windows: Windows, progress: Progress, z: np.ndarray, count: int, variance: float) -> float:
+    """χ² = Σ_g n_g R_g² / σ² of `count` forward windows at the full z (2,) continuing `progress`'s state (which
+    is left as it is: the windows branch off it), the locus selected as the next iteration would
+    (`identifiability.profile`)."""
+    timings = {"forward": 0.0, "measured": 0.0}
+    _, _, sums = forward_windows(windows, progress.system, progress.state, jnp.asarray(z), count, timings)
+    pooled = combine_all(sums)
+    locus = windows.pooled_locus(pooled, selected_sums(problem.settings, progress.selection_sums, pooled))
+    group_count, residual, _ = group_means(pressure_groups(problem.target), locus)
+    return float(np.sum(group_count * residual**2)) / variance
+
 
 def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: optax.GradientTransformationExtraArgs) -> Progress:
     """One iteration (module doc) from `progress`; returns the progress after it."""
@@ -564,33 +624,17 @@ def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: o
     free = list(settings.free_index)
     started = time.perf_counter()
 
-    def evaluated(kind: str):
-        def evaluate(grown: System, start: SimulationState):
-            function = getattr(windows.for_system(grown, start, z), kind)
-            begun = time.perf_counter()
-            output = jax.block_until_ready(function(start, z, particles))
-            timings[kind] += time.perf_counter() - begun
-            return output
-        return evaluate
-
     timings = {"forward": 0.0, "measured": 0.0}
     compile_before = windows.compile_s
-    window_sums: list[BinSums] = []
-    for _ in range(settings.relaxation_windows):
-        system, result = redo_until_fits(system, state, particles, evaluated("forward"), lambda r: r, steps)
-        state = result.state
-        window_sums.append(result.sums)
+    system, state, window_sums = forward_windows(windows, system, state, z, settings.relaxation_windows, timings)
     measured_windows: list[Measured] = []
     for _ in range(settings.measured_windows):
-        system, measured = redo_until_fits(system, state, particles, evaluated("measured"), lambda m: m.result, steps)
+        system, measured = redo_until_fits(system, state, particles, windows.evaluated("measured", z, timings), lambda m: m.result, steps)
         state = measured.result.state
         window_sums.append(measured.result.sums)
         measured_windows.append(measured)
     pooled = combine_all(window_sums)
-    memory = settings.selection_memory
-    selection_sums = pooled if progress.selection_sums is None else combine(
-        jax.tree.map(lambda leaf: memory * leaf, progress.selection_sums), pooled
-    )
+    selection_sums = selected_sums(settings, progress.selection_sums, pooled)
     locus = windows.pooled_locus(pooled, selection_sums)  # the locus of the iteration's whole average (module doc)
     groups = grouped(pressure_groups(problem.target), locus, measured_windows)
 
@@ -666,12 +710,16 @@ def finished(settings: CalibrationSettings, progress: Progress) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class ParameterEstimate:
-    """One fitted parameter: value, standard error and its two parts (module doc)."""
+    """One fitted parameter: value, standard error and its parts (module doc): the Gauss–Newton error, the
+    spread of the estimates, and the marginal error of the information corrected by the computed misfit
+    profile (`calibration.identifiability.with_profile`; NaN before the profile is computed). The standard
+    error is the largest of them."""
 
     value: float
     standard_error: float
     gauss_newton_error: float
     spread_error: float
+    profile_error: float = math.nan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -683,12 +731,19 @@ class CalibrationEstimate:
         correlation: the kc–μ correlation of the pooled Gauss–Newton covariance (NaN with one free parameter).
         iterations_averaged: K.
         converged: whether the stopping rule was met (else `max_iterations` ended the loop).
+        information_z: F = (Σ A) / σ² (P, P) of the pooled iterations in the free z: the Gauss–Newton error's
+            inverse covariance (`calibration.identifiability`).
+        variance: σ², one bin's residual variance of the pooled iterations (`residual_variance`).
+        centre_z: (2,) the mean ẑ, the estimate in z.
     """
 
     parameters: dict[str, ParameterEstimate]
     correlation: float
     iterations_averaged: int
     converged: bool
+    information_z: np.ndarray
+    variance: float
+    centre_z: np.ndarray
 
 
 def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...], has_sd: bool) -> CalibrationEstimate:
@@ -705,7 +760,8 @@ def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...]
     bins = sum(record.bins for record in last)
     group_chi_squared = sum(record.group_chi_squared for record in last)
     group_dof = sum(record.group_dof for record in last)
-    covariance = covariance_z(curvature, residual_variance(chi_squared, bins, size, has_sd, group_chi_squared, group_dof))
+    variance = residual_variance(chi_squared, bins, size, has_sd, group_chi_squared, group_dof)
+    covariance = covariance_z(curvature, variance)
     gauss_newton_z = np.zeros(2)
     gauss_newton_z[free] = np.sqrt(np.abs(np.diag(covariance)))
     spread_z = np.zeros(2)  # a fixed parameter's ẑ differs between iterations by round-off only: no error
@@ -724,7 +780,17 @@ def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...]
     }
     correlation = float(covariance[0, 1] / math.sqrt(covariance[0, 0] * covariance[1, 1])) if size == 2 else math.nan
     converged = len(last) >= settings.patience and all(record.quiet for record in last)
-    return CalibrationEstimate(parameters, correlation, len(last), converged)
+    return CalibrationEstimate(parameters, correlation, len(last), converged, curvature / variance, variance, mean)
+
+
+def with_profile_errors(result: CalibrationEstimate, profile_errors: dict[str, float]) -> CalibrationEstimate:
+    """`result` with each fitted parameter's `profile_error` from `profile_errors` (name -> error; a fixed parameter
+    gets 0) and its standard error the largest of its parts."""
+    parameters = {}
+    for name, parameter in result.parameters.items():
+        error = profile_errors.get(name, 0.0)
+        parameters[name] = dataclasses.replace(parameter, profile_error=error, standard_error=max(parameter.standard_error, error))
+    return dataclasses.replace(result, parameters=parameters)
 
 
 def to_z(kc_over_k2: float, mu: float) -> np.ndarray:

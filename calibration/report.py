@@ -13,7 +13,12 @@
   (tuples as `;`-separated values).
 - `calibration.png`: the target and the simulated locus of the last iteration (the bins of the
   average of its windows and their Eq. 5 fit), the parameters' paths with the result's ± 1 standard error,
-  and the loss.
+  the loss; the 68 % confidence region in (kc/k2, μ) of each target and the joint one
+  (`calibration.identifiability.region_boundary`), the computed misfit profile along the worst-fixed
+  direction against the curvature's parabola, and the report's verdict.
+- result.json's `identifiability`: the report of `calibration.identifiability.report` (the information's
+  eigenvalues and eigenvectors per target and joint, the best- and worst-fixed combinations, the profile,
+  whether every parameter is fixed to 10 %, and the verdict); each parameter's `profile_error`.
 
 All three are written to a temporary and renamed (`jdem.atomic_files.write_bytes_atomically`).
 """
@@ -24,8 +29,9 @@ import csv
 import dataclasses
 import io
 import json
+import textwrap
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -34,6 +40,7 @@ from matplotlib.figure import Figure
 from jdem.analysis.locus import parabolic_locus_Pa
 from jdem.atomic_files import write_bytes_atomically
 
+from calibration.identifiability import ProfilePoint
 from calibration.optimizer import CalibrationEstimate, IterationRecord, Progress
 from calibration.settings import PARAMETER_KEYS, PARAMETERS, CalibrationSettings
 from calibration.targets import Target
@@ -78,19 +85,26 @@ class ForwardRun:
             raise ValueError(f"a forward run of {self.particle_steps} particle-steps from {self.source!r}")
 
 
-def cost(history: tuple[IterationRecord, ...], particle_count: int, start_particle_steps: int, unit: ForwardRun) -> dict[str, Any]:
+def cost(
+    history: tuple[IterationRecord, ...], particle_count: int, start_particle_steps: int, unit: ForwardRun,
+    profile_particle_steps: int = 0, profile_wall_s: float = 0.0,
+) -> dict[str, Any]:
     """The cost of the iterations `history` on a cell of `particle_count` particles from a start (a pre-shear, or a
-    whole sweep) that took `start_particle_steps`, in particle-steps and in forward runs `unit` (module doc), and
+    whole sweep) that took `start_particle_steps`, and of the misfit profile's forward windows
+    (`profile_particle_steps`, `profile_wall_s`), in particle-steps and in forward runs `unit` (module doc), and
     their wall time."""
     windows = float(sum(record.forward_equivalent_steps for record in history)) * particle_count
     return {
-        "particle_steps": int(sum(record.particle_steps for record in history)),
+        "particle_steps": int(sum(record.particle_steps for record in history)) + int(profile_particle_steps),
         "forward_equivalent_particle_steps": windows,
         "start_particle_steps": int(start_particle_steps),
+        "profile_particle_steps": int(profile_particle_steps),
         "forward_run": dataclasses.asdict(unit),
-        "forward_run_equivalents": (windows + start_particle_steps) / unit.particle_steps,
+        "forward_run_equivalents": (windows + start_particle_steps + profile_particle_steps) / unit.particle_steps,
         "window_run_equivalents": windows / unit.particle_steps,
-        "wall_s": float(sum(record.wall_s for record in history)),
+        "profile_run_equivalents": profile_particle_steps / unit.particle_steps,
+        "wall_s": float(sum(record.wall_s for record in history)) + float(profile_wall_s),
+        "profile_wall_s": float(profile_wall_s),
     }
 
 
@@ -112,6 +126,7 @@ def result_document(
             "standard_error": estimate.standard_error,
             "gauss_newton_error": estimate.gauss_newton_error,
             "spread_error": estimate.spread_error,
+            "profile_error": estimate.profile_error,
             "fitted": name in settings.free_parameters,
         }
     document["correlation"] = None if np.isnan(result.correlation) else result.correlation
@@ -139,12 +154,25 @@ def _json(value: Any) -> Any:
 
 
 def calibration_png(
-    target: Target, progress: Progress, result: CalibrationEstimate, settings: CalibrationSettings
+    target: Target,
+    progress: Progress,
+    result: CalibrationEstimate,
+    settings: CalibrationSettings,
+    regions: Sequence[tuple[str, np.ndarray, np.ndarray]],
+    profile: Sequence[ProfilePoint],
+    verdict: str,
 ) -> bytes:
-    """The three panels of calibration.png (module doc), as PNG bytes."""
-    figure = Figure(figsize=(12.0, 4.0), layout="constrained")
+    """The five panels of calibration.png (module doc), as PNG bytes.
+
+    Args:
+        regions: (label, kc/k2 (M,), μ (M,)) the boundary of each target's 68 % confidence region and the joint
+            one, last (`calibration.identifiability.region_boundary`).
+        profile: the computed misfit profile along the worst-fixed direction.
+        verdict: the identifiability report's verdict (the title's second line).
+    """
+    figure = Figure(figsize=(12.0, 8.0), layout="constrained")
     FigureCanvasAgg(figure)
-    locus, parameters, loss = figure.subplots(1, 3)
+    (locus, parameters, loss), (confidence, misfit, note) = figure.subplots(2, 3)
     last = progress.history[-1]
     pressure, shear = progress.last_locus
     locus.scatter(pressure, shear, s=8, color="tab:blue", alpha=0.4, edgecolors="none", label="simulated bins (last iteration)")
@@ -180,8 +208,48 @@ def calibration_png(
     loss.set_xlabel("iteration")
     loss.set_ylabel(r"misfit $\sum r^2$ / bins")
     loss.grid(True, linewidth=0.3)
+    _confidence_panel(confidence, progress, result, regions)
+    _profile_panel(misfit, profile)
+    note.axis("off")
+    note.text(0.0, 1.0, textwrap.fill(verdict, 52), va="top", ha="left", fontsize="small", transform=note.transAxes)
     status = "converged" if result.converged else "not converged"
     figure.suptitle(f"calibration: {progress.iteration} iterations, {status}", fontsize="small")
     image = io.BytesIO()
     figure.savefig(image, dpi=120, format="png")
     return image.getvalue()
+
+
+def _confidence_panel(axes, progress: Progress, result: CalibrationEstimate, regions: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> None:
+    """The 68 % confidence regions in (kc/k2, μ): one line per target, the joint one filled, the path and the estimate."""
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:brown")
+    for index, (label, kc_over_k2, mu) in enumerate(regions):
+        if index == len(regions) - 1:
+            axes.fill(kc_over_k2, mu, color="0.6", alpha=0.35, label=f"{label} (68 %)")
+        else:
+            axes.plot(kc_over_k2, mu, "-", color=colours[index % len(colours)], label=label)
+    axes.plot([record.kc_over_k2 for record in progress.history], [record.mu for record in progress.history], ".-",
+              color="0.3", linewidth=0.6, markersize=3, label="iterations")
+    axes.plot([result.parameters["kc"].value], [result.parameters["mu"].value], "k*", markersize=9, label="estimate")
+    axes.set_xscale("log")
+    axes.set_xlabel(r"$k_c/k_2$")
+    axes.set_ylabel(r"$\mu$")
+    axes.set_ylim(0.0, 1.0)
+    axes.legend(fontsize="x-small")
+    axes.grid(True, linewidth=0.3)
+
+
+def _profile_panel(axes, profile: Sequence[ProfilePoint]) -> None:
+    """The computed misfit along the worst-fixed direction against the curvature's parabola."""
+    if not profile:
+        axes.axis("off")
+        return
+    steps = np.array([point.steps for point in profile])
+    values = np.array([point.chi_squared for point in profile])
+    centre = float(values[np.argmin(np.abs(steps))])
+    curve = np.linspace(steps.min(), steps.max(), 100)
+    axes.plot(steps, values - centre, "o-", color="k", markersize=4, label="computed")
+    axes.plot(curve, curve**2, "--", color="tab:red", label="Gauss-Newton curvature")
+    axes.set_xlabel("standard errors along the worst-fixed combination")
+    axes.set_ylabel(r"$\Delta\chi^2$")
+    axes.legend(fontsize="x-small")
+    axes.grid(True, linewidth=0.3)

@@ -9,7 +9,11 @@
    member of a sweep) and sets up the window of the cell (`jdem.forward.ring_window_spec`);
 3. iterates (`calibration.optimizer.iterate`) with a progress bar (iteration, loss, parameters,
    ETA), writing the checkpoint and history.csv after every iteration, until the stopping rule
-   or the iteration limit, and writes result.json and calibration.png (`calibration.report`).
+   or the iteration limit;
+4. profiles the misfit along the worst-fixed direction (`calibration.identifiability`: 7 points of
+   `profile_windows` forward windows branching off the last state), corrects the errors by it, and writes
+   result.json with the identifiability report and calibration.png with the confidence regions
+   (`calibration.report`).
 
 Resume (`resume=True`): the checkpoint must be of the same calibration (its identity: target
 file digest, scaling, binning, config, start, settings except `max_iterations`, which a resume
@@ -23,9 +27,11 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable
 
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -37,7 +43,17 @@ from jdem.runs.file_safety import writer_lock
 from jdem.scenarios import RunnableConfig
 
 from calibration.checkpoint import check_resumable, load_calibration, save_calibration
-from calibration.objective import with_relative_uncertainty
+from calibration.identifiability import (
+    PROFILE_STEPS,
+    Information,
+    corrected_joint,
+    from_matrix,
+    parameter_errors,
+    profile,
+    region_boundary,
+    report,
+)
+from calibration.objective import from_unconstrained, with_relative_uncertainty
 from calibration.optimizer import (
     CalibrationEstimate,
     Problem,
@@ -47,7 +63,9 @@ from calibration.optimizer import (
     finished,
     iterate,
     make_optimizer,
+    profile_misfit,
     to_z,
+    with_profile_errors,
 )
 from calibration.report import (
     CHECKPOINT_FILE,
@@ -198,8 +216,8 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         "config_toml": canonical_config_toml(job.config),
         "start_checkpoint_sha256": start.sha256,
         "start": {"kc_over_k2": start_kc, "mu": start_mu},
-        "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key != "max_iterations"},
-    }  # max_iterations may change on a resume: it extends the calibration
+        "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key not in ("max_iterations", "profile_windows")},
+    }  # max_iterations may change on a resume (it extends the calibration), and profile_windows (the loop does not use it)
     if start.ranking:
         identity["start_sweep"] = {"member": start.ranking[0].label, "from_s": job.sweep_from_s}
     context = {
@@ -256,8 +274,31 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
                     f"{' (quiet)' if record.quiet else ''}; {record.wall_s:.1f} s"
                 )
     result = estimate(settings, progress.history, measured_sd)
-    run_cost = cost(progress.history, particle_count, start.particle_steps, unit)
+    parts = [information_of(result, f"termination locus ({job.target_path.name})")]
+    log(f"profiling the misfit along the worst-fixed direction: {len(PROFILE_STEPS)} points of {settings.profile_windows} windows")
+    profile_started = time.perf_counter()
+    points = profile(
+        result.centre_z, free, parts[0].worst_direction, parts[0].worst_error_z,
+        lambda z: profile_misfit(problem, windows, progress, z, settings.profile_windows, result.variance),
+        lambda z: tuple(float(value) for value in from_unconstrained(jnp.asarray(z))),
+    )
+    profile_wall_s = time.perf_counter() - profile_started
+    result = with_profile_errors(result, parameter_errors(
+        corrected_joint(parts, points), settings.free_parameters, result.parameters["kc"].value, result.parameters["mu"].value,
+    ))
+    identifiability = report(parts, settings.free_parameters, result.parameters["mu"].value, profile_points=points)
+    log(f"identifiability: {identifiability['verdict']}")
+    profile_steps = len(points) * settings.profile_windows * settings.window_steps * particle_count
+    run_cost = cost(progress.history, particle_count, start.particle_steps, unit, profile_steps, profile_wall_s)
     document = result_document(result, settings, progress, run_cost, compile_before + windows.compile_s, context)
+    document["identifiability"] = identifiability
     write_result(job.out / RESULT_FILE, document)
-    write_bytes_atomically(job.out / PLOT_FILE, calibration_png(target, progress, result, settings), "the calibration plot")
+    regions = [(part.label, *region_boundary(result.centre_z, free, part)) for part in (*parts, corrected_joint(parts, points))]
+    plot = calibration_png(target, progress, result, settings, regions, points, identifiability["verdict"])
+    write_bytes_atomically(job.out / PLOT_FILE, plot, "the calibration plot")
     return result
+
+
+def information_of(result: CalibrationEstimate, label: str) -> Information:
+    """The information of a calibration's pooled iterations (`CalibrationEstimate.information_z`), labelled."""
+    return from_matrix(label, result.information_z)

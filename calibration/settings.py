@@ -39,6 +39,8 @@ class CalibrationSettings:
         selection_memory: m in [0, 1): the locus is selected (γ̇ ≥ γ̇_c) on the flow of the running sums
             S_k = m S_{k−1} + (iteration k's windows), an exponentially weighted average over about
             1/(1 − m) iterations (0: the iteration's own windows only).
+        profile_windows: forward windows at each point of the misfit profile along the worst-fixed
+            direction (`calibration.identifiability.profile`, 7 points after the loop; >= 1).
     """
 
     free_parameters: tuple[str, ...] = PARAMETERS
@@ -55,6 +57,7 @@ class CalibrationSettings:
     pressure_scale_Pa: float = 200.0
     jacobian_prior_weight: float = 0.05
     selection_memory: float = 0.75
+    profile_windows: int = 20
 
     def __post_init__(self) -> None:
         free = self.free_parameters
@@ -64,6 +67,7 @@ class CalibrationSettings:
             ("window_steps", self.window_steps, 1), ("steps_per_frame", self.steps_per_frame, 1),
             ("relaxation_windows", self.relaxation_windows, 1), ("measured_windows", self.measured_windows, 1),
             ("max_iterations", self.max_iterations, 1), ("patience", self.patience, 1),
+            ("profile_windows", self.profile_windows, 1),
         )
         for name, value, least in integers:
             if not (isinstance(value, int) and value >= least):

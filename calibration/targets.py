@@ -153,7 +153,8 @@ class Target:
         return text + "".join(f"; {step}" for step in self.scalings)
 
 
-def _error(path: Path, row: str, column: str, value: object, allowed: str, problem: str) -> ConfigError:
+def target_error(path: Path, row: str, column: str, value: object, allowed: str, problem: str) -> ConfigError:
+    """The error of a target file: names the file, the row ("header", or the data row and its line) and the column."""
     return ConfigError(
         f"target {path}", value, allowed, f"target {path}, row {row}, column {column!r}: {problem} (allowed: {allowed})"
     )
@@ -196,20 +197,20 @@ def _header_columns(path: Path, header: list[str]) -> tuple[Column, str, Column,
             if unit is not None and unit.lower() in {u.lower() for u in STRESS_UNITS}:
                 hint = f" (units are case-sensitive: {unit!r} is not one of {', '.join(STRESS_UNITS)})"
             problem = f"no unit: name it {stem}_Pa or {stem}_kPa" if unit is None else f"unknown unit {unit!r}{hint}"
-            raise _error(path, "header", name, name, f"{stem}_<unit>, <unit> = {'/'.join(STRESS_UNITS)}", problem)
+            raise target_error(path, "header", name, name, f"{stem}_<unit>, <unit> = {'/'.join(STRESS_UNITS)}", problem)
         found[quantity].append((Column(name, index, unit), stem))
     names = [raw.strip() for raw in header]
     for quantity, label in (("pressure", "pressure"), ("shear", "shear stress")):
         if not found[quantity]:
             column = "pressure_Pa" if quantity == "pressure" else "shear_stress_Pa"
-            raise _error(
+            raise target_error(
                 path, "header", column, names, _accepted_names(),
                 f"no {label} column; the header has {', '.join(map(repr, names)) or 'no columns'}",
             )
     for quantity in found:
         if len(found[quantity]) > 1:
             both = [column.name for column, _ in found[quantity]]
-            raise _error(
+            raise target_error(
                 path, "header", both[1], both, _accepted_names(),
                 f"{len(both)} columns for one quantity ({', '.join(both)}): keep one",
             )
@@ -219,7 +220,7 @@ def _header_columns(path: Path, header: list[str]) -> tuple[Column, str, Column,
     return pressure, PRESSURE_STEMS[stem], shear, sd
 
 
-def _rows(path: Path) -> list[tuple[int, list[str]]]:
+def csv_rows(path: Path) -> list[tuple[int, list[str]]]:
     """(line number, cells) of every non-blank, non-comment line."""
     try:
         with path.open(newline="", encoding="utf-8-sig") as stream:
@@ -248,9 +249,9 @@ def _run_particle_steps(path: Path, header: list[str], data: list[tuple[int, lis
         if not cell:
             continue
         if not (cell.isdigit() and int(cell) > 0):
-            raise _error(path, f"{row} (line {line})", RUN_PARTICLE_STEPS_COLUMN, cell, "a positive integer", f"{cell!r} is not a positive integer")
+            raise target_error(path, f"{row} (line {line})", RUN_PARTICLE_STEPS_COLUMN, cell, "a positive integer", f"{cell!r} is not a positive integer")
         if found is not None and int(cell) != found:
-            raise _error(
+            raise target_error(
                 path, f"{row} (line {line})", RUN_PARTICLE_STEPS_COLUMN, cell, "one value on every row",
                 f"{cell} differs from the {found} of the rows above (one target, one run)",
             )
@@ -272,9 +273,9 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS, drop_ten
         ConfigError: naming the file, the row ("header" or the 1-based data row and its line) and the column.
     """
     path = Path(path)
-    rows = _rows(path)
+    rows = csv_rows(path)
     if not rows:
-        raise _error(path, "header", "pressure_Pa", "", _accepted_names(), "the file is empty (no header)")
+        raise target_error(path, "header", "pressure_Pa", "", _accepted_names(), "the file is empty (no header)")
     (_, header), data = rows[0], rows[1:]
     pressure_column, kind, shear_column, sd_column = _header_columns(path, header)
     columns = [column for column in (pressure_column, shear_column, sd_column) if column is not None]
@@ -291,23 +292,23 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS, drop_ten
                 value = float(cell)
             except ValueError:
                 shown = "an empty cell" if not cell else f"{cell!r}"
-                raise _error(path, where, column.name, cell, "a number", f"{shown} is not a number") from None
+                raise target_error(path, where, column.name, cell, "a number", f"{shown} is not a number") from None
             if not math.isfinite(value):
-                raise _error(path, where, column.name, cell, "a finite number", f"{cell!r} is not finite")
+                raise target_error(path, where, column.name, cell, "a finite number", f"{cell!r} is not finite")
             if column is pressure_column and value < 0.0:
-                raise _error(
+                raise target_error(
                     path, where, column.name, value, "a pressure >= 0",
                     f"negative pressure {cell} (a tensile bin of a cohesive run? --drop-tensile leaves such rows out)",
                 )
             if column is sd_column and value <= 0.0:
-                raise _error(
+                raise target_error(
                     path, where, column.name, value, "a standard deviation > 0",
                     f"standard deviation {cell} is not positive",
                 )
             values[column.name].append(value * column.factor_to_Pa)
     kept = len(data) - tensile
     if kept < min_points:
-        raise _error(
+        raise target_error(
             path, f"{len(data)} (the last)" if data else "header", pressure_column.name, kept,
             f"at least {min_points} points (more points than parameters)",
             f"{kept} data row{'s' if kept != 1 else ''}{' with p >= 0' if tensile else ''}, fewer than the {min_points} needed",

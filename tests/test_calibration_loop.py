@@ -346,7 +346,8 @@ def _calibrate(cell: dict[str, Path], out: Path, *extra: str) -> int:
     return main([
         "calibrate", "--target", str(cell["target"]), "--config", str(cell["config"]), "--out", str(out),
         "--start-checkpoint", str(cell["checkpoint"]), "--window-steps", str(WINDOW_STEPS), "--steps-per-frame", "50",
-        "--relaxation-windows", "1", "--measured-windows", "1", "--start", "kc_over_k2=0.3,mu=0.1", "--no-progress", *extra,
+        "--relaxation-windows", "1", "--measured-windows", "1", "--start", "kc_over_k2=0.3,mu=0.1", "--no-progress",
+        "--profile-windows", "1", *extra,
     ])
 
 
@@ -360,13 +361,23 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
         assert set(document[key]) >= {"value", "standard_error"}
         assert math.isfinite(document[key]["value"]) and document[key]["standard_error"] >= 0.0
     assert document["iterations"] == 2
-    assert document["particle_steps"] == 2 * (1 + 1) * WINDOW_STEPS * document["cell"]["particles"]
+    profile_steps = 7 * 1 * WINDOW_STEPS * document["cell"]["particles"]  # the profile: 7 points of one window
+    assert document["profile_particle_steps"] == profile_steps
+    assert document["particle_steps"] == 2 * (1 + 1) * WINDOW_STEPS * document["cell"]["particles"] + profile_steps
     assert document["forward_run"]["source"] == "config" and "loss" in document  # an Eq. 5 target states no run
     preshear = document["start_particle_steps"]
     assert preshear == document["cell"]["particles"] * round(document["start"]["time_s"] / document["cell"]["time_step_s"]) > 0
     assert document["forward_run_equivalents"] == pytest.approx(
-        (document["forward_equivalent_particle_steps"] + preshear) / document["forward_run"]["particle_steps"], rel=1e-12
+        (document["forward_equivalent_particle_steps"] + preshear + profile_steps) / document["forward_run"]["particle_steps"], rel=1e-12
     )
+    report = document["identifiability"]  # the report: eigen decomposition, the profile computed at 7 points, a verdict
+    assert len(report["targets"]) == 1 and len(report["joint"]["eigenvalues"]) == 2
+    assert [point["steps"] for point in report["profile"]] == [-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0]
+    assert len({point["mu"] for point in report["profile"]}) == 7 and all(math.isfinite(point["chi_squared"]) for point in report["profile"])
+    assert report["verdict"].startswith("determined" if report["determined"] else "NOT DETERMINED")
+    for key in ("adhesive_over_elastic", "friction_coefficient"):
+        parts = document[key]
+        assert parts["standard_error"] == max(parts["gauss_newton_error"], parts["spread_error"], parts["profile_error"])
     assert (straight / "calibration.png").stat().st_size > 10_000
     rows = (straight / "history.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("iteration,kc_over_k2,mu,loss")
@@ -432,7 +443,7 @@ def test_a_start_sweep_gives_its_member_nearest_the_target_at_that_members_param
     arguments = [
         "calibrate", "--target", str(target), "--config", str(cell["config"]), "--out", str(out), "--drop-tensile",
         "--target-bins", "0", "--window-steps", str(WINDOW_STEPS), "--steps-per-frame", "50", "--relaxation-windows", "1",
-        "--measured-windows", "1", "--iterations", "1", "--no-progress",
+        "--measured-windows", "1", "--iterations", "1", "--no-progress", "--profile-windows", "1",
     ]
     capsys.readouterr()
     assert main([*arguments, "--start-sweep", str(sweep), "--sweep-from", "0"]) == 0

@@ -23,7 +23,11 @@ Options beyond the files:
   one row per coarse-graining bin) is averaged into N pressure bins first; 0 never.
 - The loop: `--iterations`, `--window-steps`, `--steps-per-frame`, `--relaxation-windows`,
   `--measured-windows`, `--damping`, `--max-step`, `--tolerance`, `--patience`,
-  `--selection-memory`, `--pressure-scale` (`calibration.settings.CalibrationSettings`).
+  `--selection-memory`, `--pressure-scale`, `--profile-windows` (`calibration.settings.CalibrationSettings`).
+- The identifiability report (`calibration.identifiability`) follows the loop: the information's
+  eigen decomposition, the best- and worst-fixed combinations of (log kc/k2, logit μ), a misfit
+  profile along the worst one computed at 7 points, and a verdict that says NOT DETERMINED where a
+  fitted parameter is not fixed to 10 %. It is printed, in result.json and in calibration.png.
 - `--start-sweep SWEEP` starts from the best member of a `jdem sweep` of the cell over a coarse
   grid of (kc/k2, μ): the member whose locus (over t ≥ `--sweep-from`, default the second half of
   its run) is nearest the target, at its own parameters and with its sheared packing
@@ -80,6 +84,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--selection-memory", type=float, default=defaults.selection_memory,
         help=f"select the locus on the flow averaged over about 1/(1 - m) iterations (default {defaults.selection_memory:g}; 0: each iteration's own)",
+    )
+    parser.add_argument(
+        "--profile-windows", type=int, default=defaults.profile_windows,
+        help=f"forward windows at each of the 7 points of the misfit profile along the worst-fixed direction (default {defaults.profile_windows})",
     )
     parser.add_argument("--pressure-scale", type=float, default=defaults.pressure_scale_Pa, help=f"p_f of Eq. 5 for the reported fits (Pa, default {defaults.pressure_scale_Pa:g})")
     units = parser.add_mutually_exclusive_group()
@@ -161,6 +169,7 @@ def handle(args: argparse.Namespace) -> int:
         tolerance=args.tolerance,
         patience=args.patience,
         pressure_scale_Pa=args.pressure_scale,
+        profile_windows=args.profile_windows,
     )
     job = CalibrationJob(
         target_path=args.target,
