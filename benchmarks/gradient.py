@@ -48,7 +48,7 @@ worker of its kind, linear in W past compiling) would not fit in what is left. A
 table, the memory growth exponents d log M / d log W, the AD–FD table and one JSON line.
 
     python -m benchmarks.gradient --checkpoint out/ring_tiny_preshear.checkpoint.h5 \\
-        --windows 100 300 1000 3000 10000 --jobs 2 --json /tmp/gradient.json
+        --windows 100 300 1000 3000 10000 --jobs 2 --json gradient.json
 
 The start state of docs/performance.md ("Gradients through a window"): `experiments/ring_tiny.toml`
 with kc/k2 = 1/10, filled for 0.1 s and sheared to t = 0.1 s:

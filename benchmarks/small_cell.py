@@ -9,10 +9,10 @@ ones included, as the engine moves them).
 
     python -m benchmarks.small_cell                       # native and jax, 2,000-step chunks, 5 repetitions
     python -m benchmarks.small_cell --implementations native --steps 5000
-    git worktree add /tmp/before f5fc08d                  # the engine when issue 13 was filed
-    python -m benchmarks.small_cell --baseline-tree /tmp/before
+    git worktree add BEFORE_DIR f5fc08d                   # the engine when issue 13 was filed, in a new folder
+    python -m benchmarks.small_cell --baseline-tree BEFORE_DIR
     python -m benchmarks.small_cell --config experiments/ring_narrow.toml --implementations native \
-        --baseline-tree /tmp/before --steps 400 --repetitions 6 --rounds 3
+        --baseline-tree BEFORE_DIR --steps 400 --repetitions 6 --rounds 3
 
 `--baseline-tree PATH` also times, in a subprocess with that source tree's `jdem` first on the path
 (a checkout of an earlier commit; the subprocess checks that its `jdem` is that tree's), the same

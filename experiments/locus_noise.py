@@ -13,7 +13,8 @@ r_b = (|τ_b| − τ_target(p_b)) / s_b, `calibration.objective.residuals`), wit
 γ̇_c) on the block's own average and on the average of all the windows; and, for every block of 44
 windows, the mean residual of the single windows in it against that of their average (the bias of a
 short window's |τ|). At the target's own parameters the residuals measure the noise of the objective
-and its bias. Results: docs/calibration.md, "Noise, not bias".
+and its bias. Results: docs/notes/2026-12-20-calibration-recovery.md, "The objective's noise at the
+target's own parameters"; what they mean for a calibration: docs/calibration.md, "Known limits".
 """
 
 from __future__ import annotations

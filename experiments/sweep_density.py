@@ -13,7 +13,7 @@ For every completed member of a `jdem sweep` of a ring cell:
    the whole run: with the particle count fixed, a bed that dilates (lower bulk density) raises z̄.
    A steady value is a critical-state density; a drift means the packing is still changing.
 
-Results: docs/calibration.md, "A second observable: the packing's density".
+Results: docs/notes/2026-12-20-calibration-identifiability.md, "A second observable: the packing's density".
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@ the table gives the misfit of member i's first-half locus to it (`calibration.ob
 the objective of `jdem calibrate --start-sweep`'s ranking). The diagonal (a member against itself,
 independent halves) is the noise floor of the misfit at that averaging time: two members whose
 misfits to each other are near their diagonals give loci the objective cannot tell apart, and a
-calibration between them has no direction. Results: docs/calibration.md, "Identifiability".
+calibration between them has no direction. Results: docs/calibration.md, "Identifiability" (the full
+table: docs/notes/2026-12-20-calibration-identifiability.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The persistent compilation cache that importing jdem turns on (jdem/__init__.py).
 
-Each check runs in a fresh interpreter: JAX reads the cache options once, and this session's own
+Each check runs in a fresh interpreter: JAX reads the cache options once, and the test run's own
 cache (tests/conftest.py) must not leak into what is checked.
 """
 

@@ -135,7 +135,7 @@ GRADIENT_STEPS, GRADIENT_FRAME, GRADIENT_SEGMENT = 60, 10, 20
 def _due_for_a_rebuild(restart: Restart):
     """The restart's state with particle 0's position at the last build moved up by the skin, so that the first
     step of a window from it rebuilds the list (the short window sees no rebuild of its own: in this sector the
-    rotating glued grains cross the seam, which since the seventeenth session is no move for the rebuild test)."""
+    rotating glued grains cross the seam, which since b14a16c (2026-12-21) is no move for the rebuild test)."""
     contacts = restart.state.contacts
     moved = contacts.reference_position_m.at[0, 2].add(restart.system.contact_list.skin_m)
     return replace(restart.state, contacts=replace(contacts, reference_position_m=moved))

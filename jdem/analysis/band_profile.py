@@ -162,7 +162,8 @@ def slice_profiles(
     """Bin the free particles of one or more snapshots into slices and radial bins.
 
     Args:
-        position_m, velocity_m_per_s: (..., N, 3), e.g. one snapshot (N, 3) or T snapshots (T, N, 3).
+        position_m: (..., N, 3), e.g. one snapshot (N, 3) or T snapshots (T, N, 3).
+        velocity_m_per_s: (..., N, 3), the shape of `position_m`.
         free: (N,) True for the particles to include (not fixed to a wall).
         bin_edges_m: (B + 1,) increasing radial edges (m); particles outside them are left out.
         heights_m: (S,) slice centres (m); slices may overlap (a particle then counts in each).

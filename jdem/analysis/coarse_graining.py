@@ -260,7 +260,8 @@ def make_frame(
     """A `Frame` from host arrays, N particles and K contacts, padded to `contact_capacity` slots (default K).
 
     Args:
-        position_m, velocity_m_per_s: (N, 3) (m, m/s).
+        position_m: (N, 3) (m).
+        velocity_m_per_s: (N, 3) (m/s).
         pairs: (K, 2) particle ids; overlap_m (K,) δ (m); normal_force_N (K,) f_n (N);
             tangential_force_N (K, 3) f_t on the first particle (N), e.g. a run file's `Contacts`.
         contact_capacity: C ≥ K slots; a fixed capacity across the snapshots of a window keeps
@@ -580,7 +581,8 @@ def frame_sums(
         frame: one snapshot (no leading axis).
         particles: the N particles; only `radius_m`, `mass_kg` and `fixed` are used (fixed
             particles are walls: `~particles.fixed` selects those that count).
-        grid, kernel: the bins and the kernel.
+        grid: the bins.
+        kernel: the kernel.
         space: the run's `jdem.simulate.space` space; only `space.image` is used (seam contacts).
         chunk_size: particles per kernel-sum chunk (memory ~ chunk_size · Nz · 40 floats).
     """
@@ -713,7 +715,8 @@ def fields_from_sums(
 
     Args:
         sums: `BinSums` of the window (from `series_sums`, or `frame_sums` combined).
-        grid, kernel: those the sums were made with.
+        grid: the bins the sums were made with.
+        kernel: the kernel the sums were made with.
         bounds: the cell's walls for the wall correction (None: no correction).
         include_tangential: whether `stress_Pa` includes the tangential contact forces (the
             paper leaves them out, Sect. 3.2; both parts are always stored).

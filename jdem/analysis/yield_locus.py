@@ -128,7 +128,8 @@ def fit_linear_yield_locus(
     it is NaN.
 
     Args:
-        normal_Pa, shear_Pa: (n,) σ_sh and τ_sh of the points (Pa), n ≥ 2, at two or more normal stresses.
+        normal_Pa: (n,) σ_sh of the points (Pa), n ≥ 2, at two or more normal stresses.
+        shear_Pa: (n,) τ_sh of the points (Pa).
         shear_error_Pa: (n,) the standard errors of τ_sh (Pa), all positive, or None.
 
     Raises:
@@ -392,12 +393,12 @@ def yield_locus_report(points: Sequence[YieldPoint]) -> dict:
     Returns:
         {"fit": tan φ_lin, φ_lin, τ_c with their `_error`s, the covariance, the rms residual, the point count
             and whether weighted;
-         "preshear": the mean σ_pre and τ_pre with their errors (Pa);
-         "mohr": the `MohrAnalysis` fields; "mohr_errors": the `MohrUncertainty` fields (both None where the
+            "preshear": the mean σ_pre and τ_pre with their errors (Pa);
+            "mohr": the `MohrAnalysis` fields; "mohr_errors": the `MohrUncertainty` fields (both None where the
             fitted slope is not positive: no Mohr circle is tangent to such a line);
-         "problem": why there is no Mohr analysis ("" where there is one);
-         "bulk_density_kg_per_m3", "bulk_density_error_kg_per_m3": the mean ρ_b and its error;
-         "points": the `YieldPoint` fields of each point}.
+            "problem": why there is no Mohr analysis ("" where there is one);
+            "bulk_density_kg_per_m3", "bulk_density_error_kg_per_m3": the mean ρ_b and its error;
+            "points": the `YieldPoint` fields of each point}.
     """
     if len(points) < 2:
         raise ValueError(f"a yield locus needs at least 2 points, got {len(points)}")

@@ -27,9 +27,12 @@ def sphere_sphere_kinematics(
 
     Args:
         separation_m: x_i − x_j (m), shape (..., 3) (the image of j nearest to i).
-        radius_i_m, radius_j_m: a_i, a_j (m), shape (...,).
-        velocity_i, velocity_j: (m/s), shape (..., 3), both in i's frame.
-        angular_velocity_i, angular_velocity_j: (rad/s), shape (..., 3), both in i's frame.
+        radius_i_m: a_i (m), shape (...,).
+        radius_j_m: a_j (m), shape (...,).
+        velocity_i: (m/s), shape (..., 3), in i's frame.
+        velocity_j: (m/s), shape (..., 3), in i's frame.
+        angular_velocity_i: (rad/s), shape (..., 3), in i's frame.
+        angular_velocity_j: (rad/s), shape (..., 3), in i's frame.
     """
     distance = safe_norm(separation_m)
     normal = safe_unit(separation_m)
@@ -60,7 +63,8 @@ def sphere_wall_kinematics(
         distance_to_wall_m: distance from the centre to the wall surface (m), shape (...,).
         wall_normal: the wall's unit normal at the closest point, pointing towards the sphere, (..., 3).
         radius_m: a_i (m), shape (...,).
-        velocity, angular_velocity: the sphere's (m/s, rad/s), shape (..., 3).
+        velocity: the sphere's velocity (m/s), shape (..., 3).
+        angular_velocity: the sphere's angular velocity (rad/s), shape (..., 3).
         wall_velocity_at_contact: the wall's surface velocity at the contact point (m/s), (..., 3).
     """
     overlap = radius_m - distance_to_wall_m

@@ -152,9 +152,13 @@ def save_yield_locus_png(
     """Write the tester's sheet (`draw_stress_record` left, `draw_mohr_diagram` right) to the PNG file `path`.
 
     Args:
-        time_s, shear_stress_Pa, normal_stress_Pa: (T,) the record (s, Pa).
-        phase_index: (T,) int, each row's phase, an index into `phase_kinds` (one str per phase).
-        points: the tester's points; report: their `yield_locus_report`.
+        time_s: (T,) the record's times (s).
+        shear_stress_Pa: (T,) the record's shear stress (Pa).
+        normal_stress_Pa: (T,) the record's normal stress (Pa).
+        phase_index: (T,) int, each row's phase, an index into `phase_kinds`.
+        phase_kinds: one str per phase.
+        points: the tester's points.
+        report: their `yield_locus_report`.
     """
     figure = Figure(figsize=(13.0, 6.0), layout="constrained")
     FigureCanvasAgg(figure)
