@@ -1,6 +1,6 @@
 """The calibration loop: damped Gauss–Newton steps in (log kc/k2, logit μ) through windows of the forward map.
 
-One **iteration** at parameters z (`calibration.objective.to_unconstrained`):
+The locus part of one **iteration** at parameters z (`calibration.objective.to_unconstrained`):
 
 1. `relaxation_windows` windows of W steps run forward only (`jdem.forward`), so that the packing,
    which carries the previous parameters' structure, relaxes towards the current ones (each
@@ -63,29 +63,13 @@ whole: A is the curvature without second derivatives, each step is scaled per pa
 kc–μ coupling (a steeper locus with less cohesion fits almost as well) is undone by A⁻¹ instead
 of zig-zagging along the valley; A is also what the uncertainty needs.
 
-**Stopping rule.** Each iteration has a standard error se_k of z from its own groups
-(σ² A⁻¹, σ² the larger of the bins' own variance, Σr² / (bins − P) where the target has no
-standard deviations, else 1, and the scatter of the group means about the linear model at ẑ,
-`group_misfit`: the bins of a group move together, so the groups, not the bins, are the samples).
-An iteration is *quiet* when |δ_i| ≤ `tolerance` × se_k,i for every free parameter: the step is
-inside the noise; the first P iterations never are (before P + 1 responses the regressed Jacobian
-is still mostly the windows' prior, whose weakness in kc makes se_k large and every step look
-quiet). The loop stops after `patience` quiet iterations in a row, or at
-`max_iterations` (then the result is flagged not converged).
-
-**Estimate and uncertainty.** Each iteration's estimate of the optimum is ẑ_k = z_k + δ_k
-(before clipping). The result is the mean of ẑ over the last `patience` iterations; its standard
-error per parameter is the larger of (a) the Gauss–Newton error of the pooled iterations,
-σ² (Σ A)⁻¹ with σ² as above, pooled, and (b) the spread of the ẑ_k, sd/√K. Both are mapped to
-kc/k2 and μ by the delta method (dkc = kc dz₀, dμ = μ(1 − μ) dz₁); the kc–μ correlation is that
-of (a). Neither sees the noise of the target itself where it has no standard deviations (a
-synthetic target is an average over a finite run of the same noisy cell).
+The stopping rule, the estimate and its errors, and the joint iteration over several targets are
+`calibration.loop`'s.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Callable, NamedTuple
 
@@ -95,16 +79,15 @@ import numpy as np
 import optax
 from jax import Array
 
-from jdem.analysis.coarse_graining import BinSums, Kernel, combine, combine_all
+from jdem.analysis.coarse_graining import BinSums, Kernel, combine
 from jdem.analysis.locus import fit_parabolic_locus_weighted, locus_bins
 from jdem.contact.law import ContactLaw
-from jdem.errors import ConfigError
 from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits, window_fields
 from jdem.simulate.engine import SimulationState, System
 from jdem.simulate.particles import Particles
 
-from calibration.objective import TargetCurve, bin_weights, from_unconstrained, residuals, target_curve, to_unconstrained
-from calibration.settings import PARAMETERS, CalibrationSettings
+from calibration.objective import TargetCurve, bin_weights, from_unconstrained, residuals, target_curve
+from calibration.settings import CalibrationSettings
 from calibration.targets import Target
 
 # --------------------------------------------------------------------------- the optax step
@@ -251,93 +234,6 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
 # --------------------------------------------------------------------------- one iteration
 
 
-@dataclasses.dataclass(frozen=True)
-class IterationRecord:
-    """One iteration (a row of history.csv).
-
-    Attributes:
-        iteration: 1, 2, ...
-        kc_over_k2, mu: the parameters the iteration ran at.
-        loss: Σ r² / bins over the bins of the average of its windows (the misfit of
-            `calibration.objective.locus_misfit`).
-        chi_squared: Σ r² over those bins.
-        bins: their number.
-        curvature_z: A = Σ_g n_g (J + C)_gᵀ(J + C)_g, (P, P) flattened row by row.
-        estimate_kc_over_k2, estimate_mu: the parameters at ẑ = z + δ (module doc).
-        step_z, standard_error_z: δ and se of the free parameters in z (lists, in `free_parameters` order).
-        quiet: whether |δ| <= tolerance × se for every free parameter (never in the first P iterations).
-        friction, cohesion_Pa: μ* and c2 of Eq. 5 at p_f fitted to the average's locus.
-        time_s: the simulated time at the iteration's end (s).
-        particle_steps: particle-steps it ran (all windows).
-        forward_equivalent_steps: its cost in forward steps (measured windows weighted by their measured
-            cost against a forward window).
-        wall_s: its wall time (s), compilation excluded.
-        group_chi_squared, group_dof: the scatter of its group means about the linear model at ẑ (`group_misfit`).
-    """
-
-    iteration: int
-    kc_over_k2: float
-    mu: float
-    loss: float
-    chi_squared: float
-    bins: float
-    curvature_z: tuple[float, ...]
-    estimate_kc_over_k2: float
-    estimate_mu: float
-    step_z: tuple[float, ...]
-    standard_error_z: tuple[float, ...]
-    quiet: bool
-    friction: float
-    cohesion_Pa: float
-    time_s: float
-    particle_steps: int
-    forward_equivalent_steps: float
-    wall_s: float
-    group_chi_squared: float = 0.0
-    group_dof: float = 0.0
-
-
-@dataclasses.dataclass(frozen=True)
-class Progress:
-    """Where a calibration stands between iterations (what its checkpoint holds).
-
-    Attributes:
-        z: (2,) the current parameters in z (numpy float64).
-        system: the cell's system (its contact-list capacities may have grown).
-        state: the simulation state to continue from.
-        optimizer_state: the optax state.
-        history: the iterations so far.
-        last_locus: (pressure_Pa, shear_stress_Pa), the locus bins of the average of the last iteration's
-            windows (Pa; empty before the first iteration).
-        responses: the iterations' groups for the regressed Jacobian (None before the first).
-        selection_sums: the running sums S_k of the windows that select the locus (module doc, step 3;
-            None before the first iteration).
-    """
-
-    z: np.ndarray
-    system: System
-    state: SimulationState
-    optimizer_state: optax.OptState
-    history: tuple[IterationRecord, ...]
-    last_locus: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-    responses: ResponseHistory | None = None
-    selection_sums: BinSums | None = None
-
-    @property
-    def iteration(self) -> int:
-        return len(self.history)
-
-    @property
-    def quiet_run(self) -> int:
-        """Quiet iterations in a row at the end of the history."""
-        count = 0
-        for record in reversed(self.history):
-            if not record.quiet:
-                break
-            count += 1
-        return count
-
-
 def pressure_groups(target: Target) -> np.ndarray:
     """The edges (G − 1,) between the G = P_target groups of bins: the midpoints of the sorted target pressures (Pa)."""
     pressure = np.sort(target.pressure_Pa)
@@ -437,64 +333,6 @@ def group_misfit(count: np.ndarray, residual: np.ndarray, jacobian: np.ndarray, 
     predicted = residual + jacobian @ step
     chi_squared = float(np.sum(np.where(seen, count * predicted**2, 0.0)))
     return chi_squared, float(max(int(seen.sum()) - jacobian.shape[1], 0))
-
-
-@dataclasses.dataclass(frozen=True)
-class ResponseHistory:
-    """The iterations' responses so far, for the regressed Jacobian: K iterations, G groups, P free parameters.
-
-    Attributes:
-        z_free: (K, P) the free parameters each iteration ran at (z).
-        residual: (K, G) its group mean residuals R_g.
-        count: (K, G) its bins per group n_g (0: the group was not seen).
-    """
-
-    z_free: np.ndarray
-    residual: np.ndarray
-    count: np.ndarray
-
-    @classmethod
-    def first(cls, z_free: np.ndarray, residual: np.ndarray, count: np.ndarray) -> "ResponseHistory":
-        return cls(np.asarray(z_free, np.float64)[None], np.asarray(residual, np.float64)[None], np.asarray(count, np.float64)[None])
-
-    def appended(self, z_free: np.ndarray, residual: np.ndarray, count: np.ndarray) -> "ResponseHistory":
-        """This history with one more iteration."""
-        return ResponseHistory(
-            np.concatenate([self.z_free, np.asarray(z_free, np.float64)[None]]),
-            np.concatenate([self.residual, np.asarray(residual, np.float64)[None]]),
-            np.concatenate([self.count, np.asarray(count, np.float64)[None]]),
-        )
-
-
-def regressed_jacobian(window_jacobian: np.ndarray, history: ResponseHistory, prior_weight: float) -> np.ndarray:
-    """The steady response J (G, P): per group, the ridge regression of the iterations' R_g on their z (module doc).
-
-    For group g, with ω_k = n_gk / mean n_g over the iterations that saw it (each iteration weighs about 1),
-    z̄ and R̄ their ω-weighted means, S_zz = Σ_k ω_k (z_k − z̄)(z_k − z̄)ᵀ and S_zR = Σ_k ω_k (z_k − z̄)(R_gk − R̄):
-
-        J_g = (S_zz + ρ I)⁻¹ (S_zR + ρ J^w_g),
-
-    the least-squares slope pulled towards the measured windows' Jacobian J^w_g with the weight ρ =
-    `prior_weight` (z²: the windows' Jacobian counts as much as one iteration √ρ away in z). With one
-    iteration, or along directions the iterations have not explored, J_g = J^w_g; a group no iteration
-    saw keeps J^w_g. Unlike a secant (Broyden) update, noise in R does not grow as the steps shrink: the
-    slope is that of the whole explored range.
-    """
-    window_jacobian = np.asarray(window_jacobian, np.float64)
-    parameters = window_jacobian.shape[1]
-    jacobian = window_jacobian.copy()
-    for group in range(window_jacobian.shape[0]):
-        seen = history.count[:, group] > 0.0
-        if not seen.any():
-            continue
-        weight = history.count[seen, group] / history.count[seen, group].mean()
-        z, residual = history.z_free[seen], history.residual[seen, group]
-        z_mean = weight @ z / weight.sum()
-        residual_mean = weight @ residual / weight.sum()
-        spread = (z - z_mean) * weight[:, None]
-        scatter = spread.T @ (z - z_mean) + prior_weight * np.eye(parameters)
-        jacobian[group] = np.linalg.solve(scatter, spread.T @ (residual - residual_mean) + prior_weight * window_jacobian[group])
-    return jacobian
 
 
 def residual_variance(
@@ -600,199 +438,3 @@ def selected_sums(settings: CalibrationSettings, previous: BinSums | None, poole
         return pooled
     memory = settings.selection_memory
     return combine(jax.tree.map(lambda leaf: memory * leaf, previous), pooled)
-
-
-def profile_misfit(problem: Problem, windows: Windows, progress: Progress, z: np.ndarray, count: int, variance: float) -> float:
-    """χ² = Σ_g n_g R_g² / σ² of `count` forward windows at the full z (2,) continuing `progress`'s state (which
-    is left as it is: the windows branch off it), the locus selected as the next iteration would
-    (`identifiability.profile`)."""
-    timings = {"forward": 0.0, "measured": 0.0}
-    _, _, sums = forward_windows(windows, progress.system, progress.state, jnp.asarray(z), count, timings)
-    pooled = combine_all(sums)
-    locus = windows.pooled_locus(pooled, selected_sums(problem.settings, progress.selection_sums, pooled))
-    group_count, residual, _ = group_means(pressure_groups(problem.target), locus)
-    return float(np.sum(group_count * residual**2)) / variance
-
-
-def iterate(problem: Problem, windows: Windows, progress: Progress, optimizer: optax.GradientTransformationExtraArgs) -> Progress:
-    """One iteration (module doc) from `progress`; returns the progress after it."""
-    settings = problem.settings
-    particles = problem.particles
-    steps = settings.window_steps
-    z = jnp.asarray(progress.z)
-    system, state = progress.system, progress.state
-    free = list(settings.free_index)
-    started = time.perf_counter()
-
-    timings = {"forward": 0.0, "measured": 0.0}
-    compile_before = windows.compile_s
-    system, state, window_sums = forward_windows(windows, system, state, z, settings.relaxation_windows, timings)
-    measured_windows: list[Measured] = []
-    for _ in range(settings.measured_windows):
-        system, measured = redo_until_fits(system, state, particles, windows.evaluated("measured", z, timings), lambda m: m.result, steps)
-        state = measured.result.state
-        window_sums.append(measured.result.sums)
-        measured_windows.append(measured)
-    pooled = combine_all(window_sums)
-    selection_sums = selected_sums(settings, progress.selection_sums, pooled)
-    locus = windows.pooled_locus(pooled, selection_sums)  # the locus of the iteration's whole average (module doc)
-    groups = grouped(pressure_groups(problem.target), locus, measured_windows)
-
-    count, residual = groups.count, groups.residual
-    z_here = progress.z[free]
-    responses = (
-        ResponseHistory.first(z_here, residual, count) if progress.responses is None else progress.responses.appended(z_here, residual, count)
-    )
-    jacobian = np.where(count[:, None] > 0.0, regressed_jacobian(groups.jacobian, responses, settings.jacobian_prior_weight), 0.0)
-    curvature = jacobian.T @ (count[:, None] * jacobian)
-    gradient = jacobian.T @ (count * residual)
-    z_free = jnp.asarray(z_here)
-    direction, _ = gauss_newton(settings.damping).update(
-        jnp.asarray(gradient), GaussNewtonState(), z_free, curvature=jnp.asarray(curvature)
-    )
-    updates, optimizer_state = optimizer.update(
-        jnp.asarray(gradient), progress.optimizer_state, z_free, curvature=jnp.asarray(curvature)
-    )
-    direction = np.asarray(direction)
-    group_chi_squared, group_dof = group_misfit(count, residual, jacobian, direction)
-    variance = residual_variance(groups.chi_squared, groups.bins, len(free), problem.measured_sd, group_chi_squared, group_dof)
-    standard_error = np.sqrt(np.abs(np.diag(covariance_z(curvature, variance))))
-    estimate = progress.z.copy()
-    estimate[free] += direction
-    new_z = progress.z.copy()
-    new_z[free] = np.asarray(optax.apply_updates(z_free, updates))
-    quiet = is_quiet(direction, standard_error, settings.tolerance, len(responses.z_free))
-    kc_over_k2, mu = (float(value) for value in from_unconstrained(jnp.asarray(progress.z)))
-    estimate_kc, estimate_mu = (float(value) for value in from_unconstrained(jnp.asarray(estimate)))
-    forward_per_window = timings["forward"] / settings.relaxation_windows
-    measured_cost = timings["measured"] / settings.measured_windows / forward_per_window if forward_per_window > 0 else math.nan
-    particle_count = int(particles.radius_m.shape[0])
-    record = IterationRecord(
-        iteration=progress.iteration + 1,
-        kc_over_k2=kc_over_k2,
-        mu=mu,
-        loss=groups.chi_squared / groups.bins if groups.bins > 0 else math.nan,
-        chi_squared=groups.chi_squared,
-        bins=groups.bins,
-        curvature_z=tuple(float(value) for value in curvature.ravel()),
-        estimate_kc_over_k2=estimate_kc,
-        estimate_mu=estimate_mu,
-        step_z=tuple(float(value) for value in direction),
-        standard_error_z=tuple(float(value) for value in standard_error),
-        quiet=quiet,
-        friction=float(locus.friction),
-        cohesion_Pa=float(locus.cohesion_Pa),
-        time_s=float(state.time_s),
-        particle_steps=particle_count * steps * (settings.relaxation_windows + settings.measured_windows),
-        forward_equivalent_steps=steps * (settings.relaxation_windows + settings.measured_windows * measured_cost),
-        wall_s=time.perf_counter() - started - (windows.compile_s - compile_before),
-        group_chi_squared=group_chi_squared,
-        group_dof=group_dof,
-    )
-    selected = np.asarray(locus.selected)
-    last_locus = (np.asarray(locus.pressure_Pa)[selected], np.abs(np.asarray(locus.shear_stress_Pa)[selected]))
-    return Progress(new_z, system, state, optimizer_state, progress.history + (record,), last_locus, responses, selection_sums)
-
-
-def is_quiet(step: np.ndarray, standard_error: np.ndarray, tolerance: float, responses: int) -> bool:
-    """Whether an iteration is quiet (module doc, stopping rule): |δ_i| <= tolerance × se_i for every one of the P free
-    parameters, and the regressed Jacobian has more than P `responses` (iterations) to go by."""
-    return responses > len(step) and bool(np.all(np.abs(step) <= tolerance * standard_error))
-
-
-def finished(settings: CalibrationSettings, progress: Progress) -> bool:
-    """Whether the loop stops: `patience` quiet iterations in a row, or `max_iterations` done."""
-    return progress.quiet_run >= settings.patience or progress.iteration >= settings.max_iterations
-
-
-# --------------------------------------------------------------------------- the result
-
-
-@dataclasses.dataclass(frozen=True)
-class ParameterEstimate:
-    """One fitted parameter: value, standard error and its parts (module doc): the Gauss–Newton error, the
-    spread of the estimates, and the marginal error of the information corrected by the computed misfit
-    profile (`calibration.identifiability.with_profile`; NaN before the profile is computed). The standard
-    error is the largest of them."""
-
-    value: float
-    standard_error: float
-    gauss_newton_error: float
-    spread_error: float
-    profile_error: float = math.nan
-
-
-@dataclasses.dataclass(frozen=True)
-class CalibrationEstimate:
-    """The result of a calibration (module doc: the mean of the last `patience` estimates ẑ).
-
-    Attributes:
-        parameters: {"kc": kc/k2, "mu": μ} for every parameter (a fixed one has zero errors).
-        correlation: the kc–μ correlation of the pooled Gauss–Newton covariance (NaN with one free parameter).
-        iterations_averaged: K.
-        converged: whether the stopping rule was met (else `max_iterations` ended the loop).
-        information_z: F = (Σ A) / σ² (P, P) of the pooled iterations in the free z: the Gauss–Newton error's
-            inverse covariance (`calibration.identifiability`).
-        variance: σ², one bin's residual variance of the pooled iterations (`residual_variance`).
-        centre_z: (2,) the mean ẑ, the estimate in z.
-    """
-
-    parameters: dict[str, ParameterEstimate]
-    correlation: float
-    iterations_averaged: int
-    converged: bool
-    information_z: np.ndarray
-    variance: float
-    centre_z: np.ndarray
-
-
-def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...], has_sd: bool) -> CalibrationEstimate:
-    """The estimate from the last `patience` iterations of `history` (at least one)."""
-    if not history:
-        raise ConfigError("history", "empty", "at least one iteration")
-    last = history[-settings.patience:]
-    free = list(settings.free_index)
-    size = len(free)
-    z_hat = np.array([np.asarray(to_z(record.estimate_kc_over_k2, record.estimate_mu)) for record in last])
-    mean = z_hat.mean(axis=0)
-    curvature = sum(np.reshape(record.curvature_z, (size, size)) for record in last)
-    chi_squared = sum(record.chi_squared for record in last)
-    bins = sum(record.bins for record in last)
-    group_chi_squared = sum(record.group_chi_squared for record in last)
-    group_dof = sum(record.group_dof for record in last)
-    variance = residual_variance(chi_squared, bins, size, has_sd, group_chi_squared, group_dof)
-    covariance = covariance_z(curvature, variance)
-    gauss_newton_z = np.zeros(2)
-    gauss_newton_z[free] = np.sqrt(np.abs(np.diag(covariance)))
-    spread_z = np.zeros(2)  # a fixed parameter's ẑ differs between iterations by round-off only: no error
-    if len(last) > 1:
-        spread_z[free] = z_hat[:, free].std(axis=0, ddof=1) / math.sqrt(len(last))
-    kc_over_k2, mu = (float(value) for value in from_unconstrained(jnp.asarray(mean)))
-    jacobian = np.array([kc_over_k2, mu * (1.0 - mu)])  # d(kc/k2, μ)/dz
-    parameters = {
-        name: ParameterEstimate(
-            value=value,
-            standard_error=float(jacobian[i] * max(gauss_newton_z[i], spread_z[i])),
-            gauss_newton_error=float(jacobian[i] * gauss_newton_z[i]),
-            spread_error=float(jacobian[i] * spread_z[i]),
-        )
-        for i, (name, value) in enumerate(zip(PARAMETERS, (kc_over_k2, mu)))
-    }
-    correlation = float(covariance[0, 1] / math.sqrt(covariance[0, 0] * covariance[1, 1])) if size == 2 else math.nan
-    converged = len(last) >= settings.patience and all(record.quiet for record in last)
-    return CalibrationEstimate(parameters, correlation, len(last), converged, curvature / variance, variance, mean)
-
-
-def with_profile_errors(result: CalibrationEstimate, profile_errors: dict[str, float]) -> CalibrationEstimate:
-    """`result` with each fitted parameter's `profile_error` from `profile_errors` (name -> error; a fixed parameter
-    gets 0) and its standard error the largest of its parts."""
-    parameters = {}
-    for name, parameter in result.parameters.items():
-        error = profile_errors.get(name, 0.0)
-        parameters[name] = dataclasses.replace(parameter, profile_error=error, standard_error=max(parameter.standard_error, error))
-    return dataclasses.replace(result, parameters=parameters)
-
-
-def to_z(kc_over_k2: float, mu: float) -> np.ndarray:
-    """`to_unconstrained` on the host, as a numpy (2,) float64 array."""
-    return np.asarray(to_unconstrained(kc_over_k2, mu), dtype=np.float64)

@@ -41,9 +41,8 @@ from jdem.analysis.locus import parabolic_locus_Pa
 from jdem.atomic_files import write_bytes_atomically
 
 from calibration.identifiability import ProfilePoint
-from calibration.optimizer import CalibrationEstimate, IterationRecord, Progress
+from calibration.loop import CalibrationEstimate, IterationRecord, Parts, Progress
 from calibration.settings import PARAMETER_KEYS, PARAMETERS, CalibrationSettings
-from calibration.targets import Target
 
 RESULT_FILE = "result.json"
 HISTORY_FILE = "history.csv"
@@ -66,22 +65,26 @@ def history_csv(history: tuple[IterationRecord, ...]) -> bytes:
     return stream.getvalue().encode()
 
 
+FORWARD_RUN_SOURCES = ("target", "config", "tester")
+
+
 @dataclasses.dataclass(frozen=True)
 class ForwardRun:
-    """One forward run, the unit of a calibration's cost: what making the target took.
+    """One forward run, the unit of a calibration's cost: what making its targets took.
 
     Attributes:
-        particle_steps: its particle-steps (> 0).
-        source: "target" (the target's `run_particle_steps` column, written by `jdem locus`) or
-            "config" (a target without one, e.g. a measured locus: the calibration cell's config run,
-            its particles × duration_s / dt).
+        particle_steps: its particle-steps (> 0), the sum over the targets' cells.
+        source: "+"-joined, one per cell: "target" (the locus target's `run_particle_steps` column, written by
+            `jdem locus`), "config" (a locus target without one, e.g. a measured locus: the locus cell's config run,
+            its particles × duration_s / dt), "tester" (the tester's targets: a shear test at each pre-shear stress,
+            `calibration.tester_block.TesterProblem.test_particle_steps`).
     """
 
     particle_steps: int
     source: str
 
     def __post_init__(self) -> None:
-        if self.particle_steps <= 0 or self.source not in ("target", "config"):
+        if self.particle_steps <= 0 or not self.source or any(part not in FORWARD_RUN_SOURCES for part in self.source.split("+")):
             raise ValueError(f"a forward run of {self.particle_steps} particle-steps from {self.source!r}")
 
 
@@ -89,11 +92,12 @@ def cost(
     history: tuple[IterationRecord, ...], particle_count: int, start_particle_steps: int, unit: ForwardRun,
     profile_particle_steps: int = 0, profile_wall_s: float = 0.0,
 ) -> dict[str, Any]:
-    """The cost of the iterations `history` on a cell of `particle_count` particles from a start (a pre-shear, or a
-    whole sweep) that took `start_particle_steps`, and of the misfit profile's forward windows
-    (`profile_particle_steps`, `profile_wall_s`), in particle-steps and in forward runs `unit` (module doc), and
-    their wall time."""
+    """The cost of the iterations `history` (the locus cell of `particle_count` particles and the tester), from starts
+    (the locus cell's pre-shear or sweep, the tester's cells) that took `start_particle_steps`, and of the misfit
+    profile's forward runs (`profile_particle_steps`, `profile_wall_s`), in particle-steps and in forward runs `unit`
+    (module doc), and their wall time."""
     windows = float(sum(record.forward_equivalent_steps for record in history)) * particle_count
+    windows += float(sum(record.tester_forward_equivalent_particle_steps for record in history))
     return {
         "particle_steps": int(sum(record.particle_steps for record in history)) + int(profile_particle_steps),
         "forward_equivalent_particle_steps": windows,
@@ -154,43 +158,33 @@ def _json(value: Any) -> Any:
 
 
 def calibration_png(
-    target: Target,
+    parts: Parts,
     progress: Progress,
     result: CalibrationEstimate,
-    settings: CalibrationSettings,
     regions: Sequence[tuple[str, np.ndarray, np.ndarray]],
     profile: Sequence[ProfilePoint],
     verdict: str,
 ) -> bytes:
-    """The five panels of calibration.png (module doc), as PNG bytes.
+    """The panels of calibration.png (module doc), as PNG bytes.
 
     Args:
+        parts: the calibration's parts (their targets are drawn).
         regions: (label, kc/k2 (M,), μ (M,)) the boundary of each target's 68 % confidence region and the joint
             one, last (`calibration.identifiability.region_boundary`).
         profile: the computed misfit profile along the worst-fixed direction.
-        verdict: the identifiability report's verdict (the title's second line).
+        verdict: the identifiability report's verdict.
     """
-    figure = Figure(figsize=(12.0, 8.0), layout="constrained")
+    top = [name for name, present in (("locus", parts.locus is not None), ("tester", parts.tester is not None)) if present]
+    top += ["parameters", "loss"]
+    bottom = ["confidence", "misfit", "note"] + ["."] * (len(top) - 3)
+    figure = Figure(figsize=(4.0 * len(top), 8.0), layout="constrained")
     FigureCanvasAgg(figure)
-    (locus, parameters, loss), (confidence, misfit, note) = figure.subplots(2, 3)
-    last = progress.history[-1]
-    pressure, shear = progress.last_locus
-    locus.scatter(pressure, shear, s=8, color="tab:blue", alpha=0.4, edgecolors="none", label="simulated bins (last iteration)")
-    if target.shear_stress_sd_Pa is not None:
-        locus.errorbar(target.pressure_Pa, np.abs(target.shear_stress_Pa), yerr=target.shear_stress_sd_Pa, fmt="o", color="k", label="target")
-    else:
-        locus.plot(target.pressure_Pa, np.abs(target.shear_stress_Pa), "o", color="k", label="target")
-    highest = float(max(np.max(target.pressure_Pa), np.max(pressure) if pressure.size else 0.0))
-    curve = np.linspace(0.0, highest, 200)
-    if np.isfinite(last.friction) and np.isfinite(last.cohesion_Pa):
-        locus.plot(curve, np.asarray(parabolic_locus_Pa(curve, last.friction, last.cohesion_Pa, settings.pressure_scale_Pa)), "-",
-                   color="tab:red", label=rf"Eq. 5: $\mu^*$ = {last.friction:.3g}, $c_2$ = {last.cohesion_Pa:.3g} N/m²")
-    locus.set_xlabel(r"pressure $p$ (N/m²)")
-    locus.set_ylabel(r"shear stress $|\tau|$ (N/m²)")
-    locus.set_xlim(0.0, 1.05 * highest)
-    locus.set_ylim(0.0, None)
-    locus.legend(fontsize="x-small", loc="upper left")
-    locus.grid(True, linewidth=0.3)
+    axes = figure.subplot_mosaic([top, bottom])
+    if parts.locus is not None:
+        _locus_panel(axes["locus"], parts, progress)
+    if parts.tester is not None:
+        _tester_panel(axes["tester"], parts, progress)
+    parameters, loss = axes["parameters"], axes["loss"]
     iterations = [record.iteration for record in progress.history]
     for name, colour, values in (
         ("kc", "tab:purple", [record.kc_over_k2 for record in progress.history]),
@@ -199,17 +193,19 @@ def calibration_png(
         estimate = result.parameters[name]
         label = r"$k_c/k_2$" if name == "kc" else r"$\mu$"
         parameters.plot(iterations, values, "o-", color=colour, markersize=3, label=f"{label} = {estimate.value:.3g} ± {estimate.standard_error:.2g}")
-        parameters.axhspan(estimate.value - estimate.standard_error, estimate.value + estimate.standard_error, color=colour, alpha=0.15)
+        if np.isfinite(estimate.standard_error):
+            parameters.axhspan(estimate.value - estimate.standard_error, estimate.value + estimate.standard_error, color=colour, alpha=0.15)
     parameters.set_xlabel("iteration")
     parameters.set_ylabel("parameter")
     parameters.legend(fontsize="x-small")
     parameters.grid(True, linewidth=0.3)
     loss.semilogy(iterations, [record.loss for record in progress.history], "o-", color="k", markersize=3)
     loss.set_xlabel("iteration")
-    loss.set_ylabel(r"misfit $\sum r^2$ / bins")
+    loss.set_ylabel(r"misfit: mean squared standardised residual")
     loss.grid(True, linewidth=0.3)
-    _confidence_panel(confidence, progress, result, regions)
-    _profile_panel(misfit, profile)
+    _confidence_panel(axes["confidence"], progress, result, regions)
+    _profile_panel(axes["misfit"], profile)
+    note = axes["note"]
     note.axis("off")
     note.text(0.0, 1.0, textwrap.fill(verdict, 52), va="top", ha="left", fontsize="small", transform=note.transAxes)
     status = "converged" if result.converged else "not converged"
@@ -217,6 +213,53 @@ def calibration_png(
     image = io.BytesIO()
     figure.savefig(image, dpi=120, format="png")
     return image.getvalue()
+
+
+def _locus_panel(axes, parts: Parts, progress: Progress) -> None:
+    """The termination-locus target and the simulated locus of the last iteration with its Eq. 5 fit."""
+    assert parts.locus is not None and progress.locus is not None
+    target, settings = parts.locus.target, parts.settings
+    last = progress.history[-1]
+    pressure, shear = progress.locus.last_locus
+    axes.scatter(pressure, shear, s=8, color="tab:blue", alpha=0.4, edgecolors="none", label="simulated bins (last iteration)")
+    if target.shear_stress_sd_Pa is not None:
+        axes.errorbar(target.pressure_Pa, np.abs(target.shear_stress_Pa), yerr=target.shear_stress_sd_Pa, fmt="o", color="k", label="target")
+    else:
+        axes.plot(target.pressure_Pa, np.abs(target.shear_stress_Pa), "o", color="k", label="target")
+    highest = float(max(np.max(target.pressure_Pa), np.max(pressure) if pressure.size else 0.0))
+    curve = np.linspace(0.0, highest, 200)
+    if np.isfinite(last.friction) and np.isfinite(last.cohesion_Pa):
+        axes.plot(curve, np.asarray(parabolic_locus_Pa(curve, last.friction, last.cohesion_Pa, settings.pressure_scale_Pa)), "-",
+                  color="tab:red", label=rf"Eq. 5: $\mu^*$ = {last.friction:.3g}, $c_2$ = {last.cohesion_Pa:.3g} N/m²")
+    axes.set_xlabel(r"pressure $p$ (N/m²)")
+    axes.set_ylabel(r"shear stress $|\tau|$ (N/m²)")
+    axes.set_xlim(0.0, 1.05 * highest)
+    axes.set_ylim(0.0, None)
+    axes.legend(fontsize="x-small", loc="upper left")
+    axes.grid(True, linewidth=0.3)
+    axes.set_title("termination locus", fontsize="small")
+
+
+def _tester_panel(axes, parts: Parts, progress: Progress) -> None:
+    """The tester's stress targets (pre-shear and yield points, with their errors) and the model's last values;
+    the bulk densities in the legend."""
+    assert parts.tester is not None
+    responses = parts.tester.responses
+    model = np.asarray(progress.history[-1].tester_values) if progress.history[-1].tester_values else np.full(len(responses), np.nan)
+    stresses = [(i, r) for i, r in enumerate(responses) if r.quantity != "bulk_density"]
+    normal = np.array([r.normal_Pa for _, r in stresses])
+    axes.errorbar(normal, [r.value for _, r in stresses], yerr=[r.error for _, r in stresses], fmt="o", color="k", label="target")
+    axes.plot(normal, model[[i for i, _ in stresses]], "s", color="tab:red", markerfacecolor="none", label="model (last iteration)")
+    for index, response in enumerate(responses):
+        if response.quantity == "bulk_density":
+            axes.plot([], [], " ", label=f"{response.label}: {response.value:.4g} ± {response.error:.2g}, model {model[index]:.4g} kg/m³")
+    axes.set_xlabel(r"normal stress $\sigma$ (N/m²)")
+    axes.set_ylabel(r"shear stress $\tau$ (N/m²)")
+    axes.set_xlim(0.0, None)
+    axes.set_ylim(0.0, None)
+    axes.legend(fontsize="x-small", loc="upper left")
+    axes.grid(True, linewidth=0.3)
+    axes.set_title("tester: pre-shear and yield points", fontsize="small")
 
 
 def _confidence_panel(axes, progress: Progress, result: CalibrationEstimate, regions: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> None:

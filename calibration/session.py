@@ -2,25 +2,27 @@
 
 `calibrate(job, ...)`:
 
-1. reads the target (`calibration.targets.read_target`), refuses a normal-stress target unless
-   told to take σ_n as p, converts its units (`calibration.units.scaled`), averages it in pressure
-   bins if it has many points (`calibration.targets.binned`), and prints what it did;
-2. loads the start (`calibration.start`: the cached pre-shear, a given checkpoint, or the best
-   member of a sweep) and sets up the window of the cell (`jdem.forward.ring_window_spec`);
-3. iterates (`calibration.optimizer.iterate`) with a progress bar (iteration, loss, parameters,
-   ETA), writing the checkpoint and history.csv after every iteration, until the stopping rule
-   or the iteration limit;
-4. profiles the misfit along the worst-fixed direction (`calibration.identifiability`: 7 points of
-   `profile_windows` forward windows branching off the last state), corrects the errors by it, and writes
-   result.json with the identifiability report and calibration.png with the confidence regions
-   (`calibration.report`).
+1. reads every target (`calibration.tester_targets.read_any_target`: a termination locus, a yield locus or a
+   bulk density, by its header), refuses a normal-stress locus unless told to take σ_n as p, converts the
+   units (`calibration.units.scaled`: the locus cell's scaling for a locus, the tester's for a tester target),
+   averages a locus of many points in pressure bins (`calibration.targets.binned`), gives a target without
+   errors the stated relative ones, and prints what it did;
+2. sets up the parts (`calibration.loop.Parts`): a termination locus on the locus cell (`--config`), from its
+   start (`calibration.start`: the cached pre-shear, a given checkpoint, or the best member of a sweep), with
+   the cell's window (`jdem.forward.ring_window_spec`); the tester's targets on the tester (`--tester-config`),
+   its pre-shear cells consolidated and pre-sheared at the start parameters (`calibration.tester_block`);
+3. iterates (`calibration.loop.iterate`) with a progress bar (iteration, loss, parameters, ETA), writing
+   the checkpoint and history.csv after every iteration, until the stopping rule or the iteration limit;
+4. profiles the joint misfit along the worst-fixed direction (`calibration.identifiability`: 7 points, the
+   parts run forward from their last state), corrects the errors by it, and writes result.json with the
+   identifiability report (one entry per target and the joint one) and calibration.png with the confidence
+   regions (`calibration.report`).
 
-Resume (`resume=True`): the checkpoint must be of the same calibration (its identity: target
-file digest, scaling, binning, config, start, settings except `max_iterations`, which a resume
-may raise to go on); the loop continues from its iteration
-bit for bit (the iteration depends only on the checkpoint's state, z and capacities). An
-interrupt (Ctrl-C) loses at most the iteration in progress. One writer: the output folder's
-`result.json` holds the writer lock for the whole calibration.
+Resume (`resume=True`): the checkpoint must be of the same calibration (its identity: the targets' file
+digests, scalings, binning, configs, start, settings except `max_iterations`, which a resume may raise to go
+on, and `profile_windows`); the loop continues from its iteration bit for bit (an iteration depends only on
+the checkpoint's states, z and capacities). An interrupt (Ctrl-C) loses at most the iteration in progress.
+One writer: the output folder's `result.json` holds the writer lock for the whole calibration.
 """
 
 from __future__ import annotations
@@ -42,10 +44,9 @@ from jdem.runs.driver import canonical_config_toml, log_growth
 from jdem.runs.file_safety import writer_lock
 from jdem.scenarios import RunnableConfig
 
-from calibration.checkpoint import check_resumable, load_calibration, save_calibration
+from calibration.checkpoint import Templates, check_resumable, load_calibration, save_calibration
 from calibration.identifiability import (
     PROFILE_STEPS,
-    Information,
     corrected_joint,
     from_matrix,
     parameter_errors,
@@ -53,20 +54,21 @@ from calibration.identifiability import (
     region_boundary,
     report,
 )
-from calibration.objective import from_unconstrained, with_relative_uncertainty
-from calibration.optimizer import (
+from calibration.loop import (
     CalibrationEstimate,
-    Problem,
+    LocusProgress,
+    Parts,
     Progress,
-    Windows,
+    TargetEntry,
     estimate,
     finished,
     iterate,
-    make_optimizer,
-    profile_misfit,
+    misfit_at,
     to_z,
     with_profile_errors,
 )
+from calibration.objective import from_unconstrained, with_relative_uncertainty
+from calibration.optimizer import Problem, Windows, make_optimizer
 from calibration.report import (
     CHECKPOINT_FILE,
     HISTORY_FILE,
@@ -81,7 +83,9 @@ from calibration.report import (
 )
 from calibration.settings import CalibrationSettings
 from calibration.start import CalibrationStart, checkpoint_start, file_sha256, presheared_start, sweep_start
-from calibration.targets import Target, binned, read_target
+from calibration.targets import Target, binned
+from calibration.tester_block import TesterWindows, start_cells, tester_problem
+from calibration.tester_targets import KINDS, AnyTarget, read_any_target, with_relative_errors
 from calibration.units import StressScaling, scaled
 
 Log = Callable[[str], None]
@@ -92,25 +96,27 @@ class CalibrationJob:
     """A calibration as the command line states it.
 
     Attributes:
-        target_path: the target CSV.
-        config: the calibration cell's run config (validated; a ring cell).
+        target_paths: the target CSVs (one or more; each one's kind from its header).
+        config: the locus cell's run config (validated; a ring cell), needed with a termination-locus target.
         out: the output folder.
         settings: the loop's settings.
-        start_kc_over_k2, start_mu: the start parameters (None: the config's contact values).
-        scaling: the target's stresses to the model's (`StressScaling.identity()` for model units).
-        normal_stress_as_pressure: take a target's normal stress σ_n as the mean stress p.
-        drop_tensile: leave out the target's rows with a negative pressure (else they are an error).
-        target_bins: average a target of more than 2 × this many points into this many pressure bins
+        start_kc_over_k2, start_mu: the start parameters (None: the configs' contact values, the locus cell's first).
+        scaling: a locus target's stresses to the locus cell's (`StressScaling.identity()` for model units).
+        normal_stress_as_pressure: take a locus target's normal stress σ_n as the mean stress p.
+        drop_tensile: leave out a locus target's rows with a negative pressure (else they are an error).
+        target_bins: average a locus target of more than 2 × this many points into this many pressure bins
             of equal counts (0: never).
-        start_checkpoint: a pre-sheared checkpoint to start from (None: the cached pre-shear of `config`).
+        start_checkpoint: a pre-sheared checkpoint of the locus cell to start from (None: the cached pre-shear of `config`).
         cache_folder: where the pre-shear is cached.
         start_sweep: a `jdem sweep` folder of the cell whose best member is the start (`calibration.start.sweep_start`;
             None: the checkpoint start). Not with `start_checkpoint`.
         sweep_from_s: the members' locus is averaged over t ≥ this (s; None: the second half of their run).
+        tester_config: the tester's config (a shear_tester), needed with a yield-locus or bulk-density target.
+        tester_scaling: a tester target's stresses to the tester's.
     """
 
-    target_path: Path
-    config: RunnableConfig
+    target_paths: tuple[Path, ...]
+    config: RunnableConfig | None
     out: Path
     settings: CalibrationSettings
     start_kc_over_k2: float | None
@@ -123,10 +129,16 @@ class CalibrationJob:
     cache_folder: Path
     start_sweep: Path | None = None
     sweep_from_s: float | None = None
+    tester_config: Any = None
+    tester_scaling: StressScaling = StressScaling.identity()
 
     def __post_init__(self) -> None:
-        if self.config.scenario != "ring_cell":
-            raise ConfigError("--config scenario", self.config.scenario, '"ring_cell" (a calibration needs a locus)')
+        if not self.target_paths:
+            raise ConfigError("--target", "none", "at least one target CSV")
+        if self.config is not None and self.config.scenario != "ring_cell":
+            raise ConfigError("--config scenario", self.config.scenario, '"ring_cell" (the cell of a termination locus)')
+        if self.tester_config is not None and self.tester_config.scenario != "shear_tester":
+            raise ConfigError("--tester-config scenario", self.tester_config.scenario, '"shear_tester" (the cell of a yield locus)')
         if self.start_kc_over_k2 is not None and not (np.isfinite(self.start_kc_over_k2) and self.start_kc_over_k2 >= 0.0):
             raise ConfigError("--start kc_over_k2", self.start_kc_over_k2, "a finite number >= 0")
         if self.start_mu is not None and not (np.isfinite(self.start_mu) and 0.0 < self.start_mu < 1.0):
@@ -141,14 +153,25 @@ class CalibrationJob:
             raise ConfigError("--sweep-from", self.sweep_from_s, "given only with --start-sweep")
 
 
-def prepared_target(job: CalibrationJob, log: Log) -> Target:
-    """The target in the model's units, as the objective compares it (module doc, step 1)."""
-    target = read_target(job.target_path, min_points=len(job.settings.free_parameters) + 1, drop_tensile=job.drop_tensile)
+def prepared_target(job: CalibrationJob, path: Path, log: Log) -> AnyTarget:
+    """The target in `path` in the model's units with its errors, as the objective compares it (module doc, step 1)."""
+    target = read_any_target(path, min_points=len(job.settings.free_parameters) + 1, drop_tensile=job.drop_tensile)
     log(f"target: {target.describe()}")
+    if not isinstance(target, Target):
+        if job.tester_config is None:
+            raise ConfigError("--tester-config", "not given", f"a shear_tester config for the {target.kind.replace('_', ' ')} target {path}")
+        target = scaled(target, job.tester_scaling)
+        if not target.has_errors:
+            target = with_relative_errors(target, job.settings.stress_relative_error, job.settings.density_relative_error)
+        for step in target.scalings:
+            log(f"target: {step}")
+        return target
+    if job.config is None:
+        raise ConfigError("--config", "not given", f"a ring_cell config for the termination locus target {path}")
     if target.pressure_kind == "normal":
         if not job.normal_stress_as_pressure:
             message = (
-                f"{job.target_path} states the normal stress σ_n, and the model's locus is |τ| against the mean stress p: "
+                f"{path} states the normal stress σ_n, and the model's locus is |τ| against the mean stress p: "
                 "give --normal-stress-as-pressure to compare σ_n with p as they stand, or convert the file"
             )
             raise ConfigError("--normal-stress-as-pressure", "not given", "given for a normal-stress target", message)
@@ -156,6 +179,8 @@ def prepared_target(job: CalibrationJob, log: Log) -> Target:
     target = scaled(target, job.scaling)
     if job.target_bins and target.count > 2 * job.target_bins:
         target = binned(target, job.target_bins)
+    if target.shear_stress_sd_Pa is None:
+        target = with_relative_uncertainty(target)
     for step in target.scalings:
         log(f"target: {step}")
     return target
@@ -169,7 +194,8 @@ def forward_run(target: Target, config: RunnableConfig, particle_count: int, tim
 
 
 def calibration_start(job: CalibrationJob, target: Target, show_progress: bool, log: Log) -> CalibrationStart:
-    """The start of `job`: the best member of its sweep, its checkpoint, or the config's cached pre-shear."""
+    """The start of `job`'s locus cell: the best member of its sweep, its checkpoint, or the config's cached pre-shear."""
+    assert job.config is not None
     if job.start_sweep is not None:
         return sweep_start(job.start_sweep, job.config, target, job.sweep_from_s, log)
     return checkpoint_start(job.start_checkpoint or presheared_start(job.config, job.cache_folder, show_progress, log))
@@ -188,80 +214,125 @@ def calibrate(job: CalibrationJob, resume: bool, force: bool, show_progress: boo
         return _calibrate(job, resume, show_progress, log)
 
 
+def _label(kind: str, path: Path) -> str:
+    return f"{kind.replace('_', ' ')} ({path.name})"
+
+
 def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log) -> CalibrationEstimate:
-    target = prepared_target(job, log)
-    measured_sd = target.shear_stress_sd_Pa is not None
-    if not measured_sd:
-        target = with_relative_uncertainty(target)
-        log(f"target: {target.scalings[-1]}")
-    start = calibration_start(job, target, show_progress, log)
-    restart = start.restart
     settings = job.settings
-    spec, kernel = ring_window_spec(
-        restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
-        pressure_scale_Pa=settings.pressure_scale_Pa,
-    )
-    problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, measured_sd)
-    particle_count = int(restart.particles.radius_m.shape[0])
-    contact = restart.config.contact
-    start_kc = contact.adhesive_over_elastic if job.start_kc_over_k2 is None else job.start_kc_over_k2
-    start_mu = contact.friction_coefficient if job.start_mu is None else job.start_mu
-    optimizer = make_optimizer(settings)
-    z0 = to_z(start_kc, start_mu)
+    targets = [prepared_target(job, path, log) for path in job.target_paths]
+    kinds = [target.kind if not isinstance(target, Target) else "termination_locus" for target in targets]
+    entries = tuple(TargetEntry(kind, _label(kind, path), target.count) for kind, path, target in zip(kinds, job.target_paths, targets))
+    locus_indices = [index for index, kind in enumerate(kinds) if kind == "termination_locus"]
+    if len(locus_indices) > 1:
+        raise ConfigError("--target", ", ".join(str(job.target_paths[i]) for i in locus_indices), "at most one termination locus per calibration")
+    tester_targets = [(index, target) for index, target in enumerate(targets) if not isinstance(target, Target)]
     free = list(settings.free_index)
+    optimizer = make_optimizer(settings)
+    context: dict[str, Any] = {"targets": [
+        {"file": str(path), "kind": kind, "description": target.describe(), "scalings": list(target.scalings)}
+        for path, kind, target in zip(job.target_paths, kinds, targets)
+    ]}
     identity: dict[str, Any] = {
-        "target_sha256": file_sha256(job.target_path),
-        "target_scalings": list(target.scalings),
-        "target_points": target.count,
-        "config_toml": canonical_config_toml(job.config),
-        "start_checkpoint_sha256": start.sha256,
-        "start": {"kc_over_k2": start_kc, "mu": start_mu},
+        "targets_sha256": [file_sha256(path) for path in job.target_paths],
+        "target_scalings": [list(target.scalings) for target in targets],
         "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key not in ("max_iterations", "profile_windows")},
     }  # max_iterations may change on a resume (it extends the calibration), and profile_windows (the loop does not use it)
-    if start.ranking:
-        identity["start_sweep"] = {"member": start.ranking[0].label, "from_s": job.sweep_from_s}
-    context = {
-        "target": {"file": str(job.target_path), "description": target.describe(), "scalings": list(target.scalings),
-                   "pressure_kind": target.pressure_kind, "normal_stress_as_pressure": job.normal_stress_as_pressure,
-                   "drop_tensile": job.drop_tensile,
-                   "measured_sd": measured_sd, "run_particle_steps": target.run_particle_steps},
-        "start": {"kc_over_k2": start_kc, "mu": start_mu, "checkpoint": start.source,
-                  "time_s": float(restart.state.time_s), "particle_steps": start.particle_steps,
-                  "sweep_ranking": [dataclasses.asdict(candidate) for candidate in start.ranking]},
-        "cell": {"particles": particle_count, "time_step_s": float(restart.system.time_step_s),
-                 "window": {"steps": spec.steps, "steps_per_frame": spec.steps_per_frame,
-                            "min_strain_rate_per_s": spec.min_strain_rate_per_s,
-                            "radial_bins": spec.grid.radial_bins, "height_bins": spec.grid.height_bins}},
-    }
+    parts = Parts(settings, entries)
+    start_kc = start_mu = None
+    locus_start = None
+    unit_steps = 0
+    start_steps = 0
+    sources: list[str] = []
+    if locus_indices:
+        index = locus_indices[0]
+        target = targets[index]
+        assert isinstance(target, Target) and job.config is not None
+        start = calibration_start(job, target, show_progress, log)
+        restart = start.restart
+        spec, kernel = ring_window_spec(
+            restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
+            pressure_scale_Pa=settings.pressure_scale_Pa,
+        )
+        problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, target.shear_stress_sd_Pa is not None and not any("assumed" in step for step in target.scalings))
+        parts = dataclasses.replace(parts, locus=problem, locus_windows=Windows(problem), locus_target=index)
+        contact = restart.config.contact
+        start_kc, start_mu = contact.adhesive_over_elastic, contact.friction_coefficient
+        particle_count = int(restart.particles.radius_m.shape[0])
+        unit = forward_run(target, restart.config, particle_count, float(restart.system.time_step_s))
+        unit_steps += unit.particle_steps
+        sources.append(unit.source)
+        start_steps += start.particle_steps
+        locus_start = (restart.system, restart.state)
+        identity |= {"config_toml": canonical_config_toml(job.config), "start_checkpoint_sha256": start.sha256}
+        if start.ranking:
+            identity["start_sweep"] = {"member": start.ranking[0].label, "from_s": job.sweep_from_s}
+        context["start"] = {"checkpoint": start.source, "time_s": float(restart.state.time_s), "particle_steps": start.particle_steps,
+                                       "sweep_ranking": [dataclasses.asdict(candidate) for candidate in start.ranking]}
+        context["cell"] = {"particles": particle_count, "time_step_s": float(restart.system.time_step_s),
+                           "window": {"steps": spec.steps, "steps_per_frame": spec.steps_per_frame,
+                                      "min_strain_rate_per_s": spec.min_strain_rate_per_s,
+                                      "radial_bins": spec.grid.radial_bins, "height_bins": spec.grid.height_bins},
+                           "normal_stress_as_pressure": job.normal_stress_as_pressure, "drop_tensile": job.drop_tensile}
+        log(f"cost unit: the termination locus's forward run = {unit.particle_steps:.4g} particle-steps ("
+            + ("the target's run, from its run_particle_steps column" if unit.source == "target" else "the config's run: the target does not say what made it")
+            + f"); its start ({start.source}) took {start.particle_steps:.4g}")
+    if tester_targets:
+        tester_config = job.tester_config
+        assert tester_config is not None
+        problem = tester_problem(tester_config, tester_targets, settings.tester_relaxation_s, settings.tester_window_steps, show_progress)
+        parts = dataclasses.replace(parts, tester=problem, tester_windows=TesterWindows(problem, free))
+        if start_kc is None:
+            start_kc, start_mu = tester_config.contact.adhesive_over_elastic, tester_config.contact.friction_coefficient
+        identity["tester_config_toml"] = canonical_config_toml(tester_config)
+        context["tester"] = {"particles": problem.tester.particles.count, "time_step_s": problem.tester.time_step_s,
+                             "preshear_cells_Pa": list(problem.cells), "relaxation_chunks": problem.relaxation_chunks,
+                             "window_steps": problem.measured_steps,
+                             "responses": [dataclasses.asdict(response) for response in problem.responses]}
+    start_kc = start_kc if job.start_kc_over_k2 is None else job.start_kc_over_k2
+    start_mu = start_mu if job.start_mu is None else job.start_mu
+    z0 = to_z(start_kc, start_mu)
+    identity["start"] = {"kc_over_k2": start_kc, "mu": start_mu}
+    context["start"] = {"kc_over_k2": start_kc, "mu": start_mu, **context.get("start", {})}
     checkpoint_file = job.out / CHECKPOINT_FILE
     if resume:
-        saved = load_calibration(checkpoint_file, identity, restart.system, restart.state, optimizer.init(z0[free]))
-        progress, compile_before = saved.progress, saved.compile_s
+        tester = parts.tester
+        templates = Templates(
+            locus_system=None if locus_start is None else locus_start[0],
+            locus_state=None if locus_start is None else locus_start[1],
+            tester_system=None if tester is None else tester.system_template,
+            tester_state=None if tester is None else tester.state_template(),
+            optimizer_state=optimizer.init(z0[free]),
+        )
+        saved = load_calibration(checkpoint_file, identity, templates)
+        progress, compile_before, tester_start_steps = saved.progress, saved.compile_s, saved.tester_start_particle_steps
         log(f"resuming after iteration {progress.iteration}")
     else:
-        progress = Progress(z0, restart.system, restart.state, optimizer.init(z0[free]), ())
+        locus_progress = None if locus_start is None else LocusProgress(*locus_start)
+        tester_progress, tester_start_steps = (None, ()) if parts.tester is None else start_cells(parts.tester, z0, log)
+        progress = Progress(z0, optimizer.init(z0[free]), (), locus_progress, tester_progress)
         compile_before = 0.0
-    unit = forward_run(target, restart.config, particle_count, float(restart.system.time_step_s))
+    if parts.tester is not None:
+        tester_unit = parts.tester.test_particle_steps(tester_start_steps)
+        unit_steps += tester_unit
+        start_steps += sum(tester_start_steps)
+        log(f"cost unit: the tester's targets' forward run (a shear test at each pre-shear stress) = {tester_unit:.4g} particle-steps; "
+            f"its start took {sum(tester_start_steps):.4g}")
+        sources.append("tester")
+    unit = ForwardRun(unit_steps, "+".join(sources))
     log(
-        f"cost unit: one forward run = {unit.particle_steps:.4g} particle-steps ("
-        + ("the target's run, from its run_particle_steps column" if unit.source == "target" else
-           "the config's run: the target does not say what made it")
-        + f"); the start ({start.source}) took {start.particle_steps:.4g}"
+        f"calibrating {', '.join(settings.free_parameters)} from kc/k2 = {start_kc:g}, mu = {start_mu:g} against "
+        f"{len(targets)} target(s) ({', '.join(entry.label for entry in entries)}), at most {settings.max_iterations} iterations"
     )
-    log(
-        f"calibrating {', '.join(settings.free_parameters)} from kc/k2 = {start_kc:g}, mu = {start_mu:g}: windows of "
-        f"{settings.window_steps} steps ({settings.window_steps * float(restart.system.time_step_s):.3g} s), "
-        f"{settings.relaxation_windows} forward + {settings.measured_windows} differentiated per iteration, "
-        f"at most {settings.max_iterations} iterations"
-    )
-    windows = Windows(problem)
     with tqdm(total=settings.max_iterations, initial=progress.iteration, desc="calibrating", unit="iteration",
               disable=not show_progress, file=sys.stderr) as bar:
         while not finished(settings, progress):
-            before, started_s = progress.system.contact_list, float(progress.state.time_s)
-            progress = iterate(problem, windows, progress, optimizer)
-            log_growth(log, progress.system.contact_list.growth_since(before), started_s, "window that overflowed in the iteration")
-            save_calibration(checkpoint_file, identity, progress, compile_before + windows.compile_s)
+            before = None if progress.locus is None else progress.locus.system.contact_list
+            started_s = 0.0 if progress.locus is None else float(progress.locus.state.time_s)
+            progress = iterate(parts, progress, optimizer)
+            if before is not None and progress.locus is not None:
+                log_growth(log, progress.locus.system.contact_list.growth_since(before), started_s, "window that overflowed in the iteration")
+            save_calibration(checkpoint_file, identity, progress, tester_start_steps, compile_before + parts.compile_s)
             write_bytes_atomically(job.out / HISTORY_FILE, history_csv(progress.history), "the calibration history")
             record = progress.history[-1]
             bar.update(1)
@@ -270,35 +341,36 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
             if not show_progress:
                 log(
                     f"iteration {record.iteration}: kc/k2 = {record.kc_over_k2:.4g}, mu = {record.mu:.4g}, loss = {record.loss:.4g} "
-                    f"over {record.bins:g} bins -> estimate kc/k2 = {record.estimate_kc_over_k2:.4g}, mu = {record.estimate_mu:.4g}"
-                    f"{' (quiet)' if record.quiet else ''}; {record.wall_s:.1f} s"
+                    f"-> estimate kc/k2 = {record.estimate_kc_over_k2:.4g}, mu = {record.estimate_mu:.4g}"
+                    f"{' (design)' if record.design else ''}{' (quiet)' if record.quiet else ''}; {record.wall_s:.1f} s"
                 )
-    result = estimate(settings, progress.history, measured_sd)
-    parts = [information_of(result, f"termination locus ({job.target_path.name})")]
-    log(f"profiling the misfit along the worst-fixed direction: {len(PROFILE_STEPS)} points of {settings.profile_windows} windows")
+    result = estimate(settings, entries, parts.locus_target, progress.history, True if parts.locus is None else parts.locus.measured_sd)
+    information = [from_matrix(entry.label, matrix) for entry, matrix in zip(entries, result.target_information_z)]
+    log(f"profiling the misfit along the worst-fixed direction: {len(PROFILE_STEPS)} points")
+    joint_information = corrected_joint(information, ())
     profile_started = time.perf_counter()
+    profile_steps = [0]
+
+    def misfit(z: np.ndarray) -> float:
+        value, steps = misfit_at(parts, progress, z, result.target_variances)
+        profile_steps[0] += steps
+        return value
+
     points = profile(
-        result.centre_z, free, parts[0].worst_direction, parts[0].worst_error_z,
-        lambda z: profile_misfit(problem, windows, progress, z, settings.profile_windows, result.variance),
+        result.centre_z, free, joint_information.worst_direction, joint_information.worst_error_z, misfit,
         lambda z: tuple(float(value) for value in from_unconstrained(jnp.asarray(z))),
     )
     profile_wall_s = time.perf_counter() - profile_started
-    result = with_profile_errors(result, parameter_errors(
-        corrected_joint(parts, points), settings.free_parameters, result.parameters["kc"].value, result.parameters["mu"].value,
-    ))
-    identifiability = report(parts, settings.free_parameters, result.parameters["mu"].value, profile_points=points)
+    corrected = corrected_joint(information, points)
+    result = with_profile_errors(result, parameter_errors(corrected, settings.free_parameters, result.parameters["kc"].value, result.parameters["mu"].value))
+    missing = [kind.replace("_", " ") for kind in KINDS if kind not in kinds]
+    identifiability = report(information, settings.free_parameters, result.parameters["mu"].value, missing, points)
     log(f"identifiability: {identifiability['verdict']}")
-    profile_steps = len(points) * settings.profile_windows * settings.window_steps * particle_count
-    run_cost = cost(progress.history, particle_count, start.particle_steps, unit, profile_steps, profile_wall_s)
-    document = result_document(result, settings, progress, run_cost, compile_before + windows.compile_s, context)
+    run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s)
+    document = result_document(result, settings, progress, run_cost, compile_before + parts.compile_s, context)
     document["identifiability"] = identifiability
     write_result(job.out / RESULT_FILE, document)
-    regions = [(part.label, *region_boundary(result.centre_z, free, part)) for part in (*parts, corrected_joint(parts, points))]
-    plot = calibration_png(target, progress, result, settings, regions, points, identifiability["verdict"])
+    regions = [(part.label, *region_boundary(result.centre_z, free, part)) for part in (*information, corrected)]
+    plot = calibration_png(parts, progress, result, regions, points, identifiability["verdict"])
     write_bytes_atomically(job.out / PLOT_FILE, plot, "the calibration plot")
     return result
-
-
-def information_of(result: CalibrationEstimate, label: str) -> Information:
-    """The information of a calibration's pooled iterations (`CalibrationEstimate.information_z`), labelled."""
-    return from_matrix(label, result.information_z)

@@ -41,6 +41,13 @@ class CalibrationSettings:
             1/(1 − m) iterations (0: the iteration's own windows only).
         profile_windows: forward windows at each point of the misfit profile along the worst-fixed
             direction (`calibration.identifiability.profile`, 7 points after the loop; >= 1).
+        design_step: h (z, >= 0): iterations 2, …, P + 1 run at the start + h along one free parameter each
+            (`calibration.loop`'s design; 0: none).
+        tester_relaxation_s: pre-shear of each tester cell per iteration before its differentiated window
+            (s, > 0; `calibration.tester_block`).
+        tester_window_steps: the tester's differentiated window (steps, >= 1).
+        stress_relative_error, density_relative_error: the stated relative errors of a tester target that
+            states none (`calibration.tester_targets.with_relative_errors`; > 0).
     """
 
     free_parameters: tuple[str, ...] = PARAMETERS
@@ -58,6 +65,11 @@ class CalibrationSettings:
     jacobian_prior_weight: float = 0.05
     selection_memory: float = 0.75
     profile_windows: int = 20
+    design_step: float = 0.5
+    tester_relaxation_s: float = 0.2
+    tester_window_steps: int = 1000
+    stress_relative_error: float = 0.1
+    density_relative_error: float = 0.01
 
     def __post_init__(self) -> None:
         free = self.free_parameters
@@ -67,7 +79,7 @@ class CalibrationSettings:
             ("window_steps", self.window_steps, 1), ("steps_per_frame", self.steps_per_frame, 1),
             ("relaxation_windows", self.relaxation_windows, 1), ("measured_windows", self.measured_windows, 1),
             ("max_iterations", self.max_iterations, 1), ("patience", self.patience, 1),
-            ("profile_windows", self.profile_windows, 1),
+            ("profile_windows", self.profile_windows, 1), ("tester_window_steps", self.tester_window_steps, 1),
         )
         for name, value, least in integers:
             if not (isinstance(value, int) and value >= least):
@@ -76,11 +88,14 @@ class CalibrationSettings:
             raise ConfigError("steps_per_frame", self.steps_per_frame, f"a divisor of window_steps = {self.window_steps}")
         positive = (
             ("max_step", self.max_step), ("tolerance", self.tolerance), ("pressure_scale_Pa", self.pressure_scale_Pa),
-            ("jacobian_prior_weight", self.jacobian_prior_weight),
+            ("jacobian_prior_weight", self.jacobian_prior_weight), ("tester_relaxation_s", self.tester_relaxation_s),
+            ("stress_relative_error", self.stress_relative_error), ("density_relative_error", self.density_relative_error),
         )
         for name, value in positive:
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(name, value, "a finite number > 0")
+        if not (math.isfinite(self.design_step) and self.design_step >= 0.0):
+            raise ConfigError("design_step", self.design_step, "a finite number >= 0 (z)")
         if not (math.isfinite(self.damping) and self.damping >= 0.0):
             raise ConfigError("damping", self.damping, "a finite number >= 0")
         if not (math.isfinite(self.selection_memory) and 0.0 <= self.selection_memory < 1.0):

@@ -39,6 +39,7 @@ import math
 from jdem.errors import ConfigError
 
 from calibration.targets import Target
+from calibration.tester_targets import AnyTarget
 
 
 def _positive(name: str, value: float, unit: str) -> float:
@@ -117,14 +118,17 @@ class StressScaling:
         return StressScaling(1.0 / self.factor, f"undo: stresses multiplied by {1.0 / self.factor:.6g}", self.inputs)
 
 
-def scaled(target: Target, scaling: StressScaling) -> Target:
-    """`target` with pressures, shear stresses and their standard deviations multiplied by `scaling.factor`.
+def scaled(target: AnyTarget, scaling: StressScaling) -> AnyTarget:
+    """`target` with pressures, shear stresses and their standard deviations multiplied by `scaling.factor` (a tester
+    target's every stress, `calibration.tester_targets`; its bulk density as it is).
 
-    The scaling's description is appended to `Target.scalings` (the identity appends nothing).
+    The scaling's description is appended to the target's `scalings` (the identity appends nothing).
     """
     if scaling.factor == 1.0 and not scaling.inputs:
         return target
     factor = scaling.factor
+    if not isinstance(target, Target):
+        return target.scaled_by(factor, scaling.description)
     return dataclasses.replace(
         target,
         pressure_Pa=target.pressure_Pa * factor,

@@ -33,23 +33,20 @@ from jdem.runs.restart import load_restart
 from jdem.runs.run_file import differing_datasets
 
 from calibration.objective import residuals, target_curve, with_relative_uncertainty
+from calibration.loop import IterationRecord, TargetEntry, is_quiet, to_z
+from calibration.loop import estimate as estimate_of
 from calibration.optimizer import (
-    IterationRecord,
     Measured,
     PooledLocus,
     Problem,
     Windows,
-    estimate,
     gauss_newton,
     group_misfit,
     grouped,
-    is_quiet,
-    ResponseHistory,
     make_optimizer,
     residual_variance,
-    regressed_jacobian,
-    to_z,
 )
+from calibration.regression import ResponseHistory, regressed_jacobian
 from calibration.report import ForwardRun, cost
 from calibration.session import forward_run
 from calibration.settings import CalibrationSettings
@@ -99,8 +96,14 @@ def _record(iteration: int, kc: float, mu: float, curvature: np.ndarray, quiet: 
         iteration=iteration, kc_over_k2=kc, mu=mu, loss=1.0, chi_squared=90.0, bins=100.0,
         curvature_z=tuple(curvature.ravel()), estimate_kc_over_k2=kc, estimate_mu=mu, step_z=(0.0, 0.0),
         standard_error_z=(0.1, 0.1), quiet=quiet, friction=0.2, cohesion_Pa=10.0, time_s=0.0, particle_steps=1,
-        forward_equivalent_steps=1.0, wall_s=1.0,
+        forward_equivalent_steps=1.0, wall_s=1.0, target_curvatures_z=tuple(curvature.ravel()), target_variances=(1.0,),
+        target_chi_squared=(90.0,), target_points=(100.0,),
     )
+
+
+def estimate(settings: CalibrationSettings, history: tuple[IterationRecord, ...], has_sd: bool):
+    """The estimate of a calibration against one termination locus."""
+    return estimate_of(settings, (TargetEntry("termination_locus", "locus", 10),), 0, history, has_sd)
 
 
 def test_the_estimate_is_the_mean_of_the_last_estimates_with_the_larger_error_mapped_to_the_parameters() -> None:

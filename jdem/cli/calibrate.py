@@ -1,4 +1,9 @@
-"""`jdem calibrate --target locus.csv --config CELL.toml --out calib/`: fit kc/k2 and μ to a measured locus.
+"""`jdem calibrate --target A.csv [--target B.csv ...] --config CELL.toml --tester-config TESTER.toml --out calib/`.
+
+Fits kc/k2 and μ to one or more targets, each of the kind its header says (`calibration.tester_targets`): a
+termination locus (simulated on the ring cell of `--config`), a tester's yield locus with its pre-shear
+points, and a bulk density against the consolidation stress (both simulated on the shear tester of
+`--tester-config`). One objective sums the targets' standardised residuals (`calibration.loop`).
 
 The calibration (`calibration.session`, docs/calibration.md) continues a pre-sheared steady state
 of the cell (the config's own run, cached and reused, or `--start-checkpoint`) through windows of
@@ -42,6 +47,7 @@ written), 3 a runtime fault or failed write, 130 interrupted (the last iteration
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -67,8 +73,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "simulation. Writes result.json, history.csv, calibration.png and a checkpoint to --out."
         ),
     )
-    parser.add_argument("--target", type=Path, required=True, help="the target locus (CSV; the CSV of jdem locus is one)")
-    parser.add_argument("--config", type=Path, required=True, help="the calibration cell's TOML config (e.g. experiments/ring_calibration.toml)")
+    parser.add_argument(
+        "--target", type=Path, action="append", required=True,
+        help="a target CSV, its kind from its header: a termination locus (jdem locus), a yield locus (jdem shear-test or a "
+             "tester's export) or a bulk density; repeat for several",
+    )
+    parser.add_argument("--config", type=Path, help="the locus cell's TOML config (e.g. experiments/ring_calibration.toml), for a termination locus")
+    parser.add_argument("--tester-config", type=Path, help="the tester's TOML config (e.g. experiments/shear_tester.toml), for a yield locus or a bulk density")
     parser.add_argument("--out", type=Path, required=True, help="the output folder")
     parser.add_argument("--params", default="kc,mu", help="the parameters to fit: kc (kc/k2), mu, or both (default kc,mu)")
     parser.add_argument("--start", default="", metavar="kc_over_k2=X,mu=Y", help="start values (default the config's [contact])")
@@ -89,6 +100,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--profile-windows", type=int, default=defaults.profile_windows,
         help=f"forward windows at each of the 7 points of the misfit profile along the worst-fixed direction (default {defaults.profile_windows})",
     )
+    parser.add_argument("--design-step", type=float, default=defaults.design_step, help=f"iterations 2..P+1 move one parameter each by this in z (default {defaults.design_step:g}; 0 none)")
+    parser.add_argument("--tester-relaxation", type=float, default=defaults.tester_relaxation_s, help=f"pre-shear of each tester cell per iteration (s, default {defaults.tester_relaxation_s:g})")
+    parser.add_argument("--tester-window-steps", type=int, default=defaults.tester_window_steps, help=f"the tester's differentiated window (steps, default {defaults.tester_window_steps})")
+    parser.add_argument("--relative-error", type=float, default=defaults.stress_relative_error, help=f"a tester target's stated relative error where it states none (default {defaults.stress_relative_error:g})")
+    parser.add_argument("--density-relative-error", type=float, default=defaults.density_relative_error, help=f"a bulk density's stated relative error where it states none (default {defaults.density_relative_error:g})")
     parser.add_argument("--pressure-scale", type=float, default=defaults.pressure_scale_Pa, help=f"p_f of Eq. 5 for the reported fits (Pa, default {defaults.pressure_scale_Pa:g})")
     units = parser.add_mutually_exclusive_group()
     units.add_argument("--stress-factor", type=float, metavar="F", help="multiply the target's stresses by F")
@@ -141,7 +157,7 @@ def _scaling(args: argparse.Namespace, config):
         return StressScaling.from_factor(args.stress_factor)
     if (args.particle_radius is None) != (args.particle_stiffness is None):
         raise ConfigError("--particle-radius/--particle-stiffness", "one of them", "both, or neither")
-    if args.particle_radius is not None:
+    if args.particle_radius is not None and config is not None:
         return StressScaling.from_particles(
             args.particle_radius, args.particle_stiffness, config.particles.mean_radius_m, config.contact.elastic_stiffness_N_per_m
         )
@@ -154,7 +170,8 @@ def handle(args: argparse.Namespace) -> int:
     from calibration.start import default_cache_folder
 
     overrides = [(text, *parse_assignment(text)) for text in args.set]
-    config = parse_config(with_overrides(load_config_table(args.config), overrides))
+    config = None if args.config is None else parse_config(with_overrides(load_config_table(args.config), overrides))
+    tester_config = None if args.tester_config is None else parse_config(load_config_table(args.tester_config))
     start = parse_start(args.start)
     settings = CalibrationSettings(
         free_parameters=parse_params(args.params),
@@ -170,15 +187,22 @@ def handle(args: argparse.Namespace) -> int:
         patience=args.patience,
         pressure_scale_Pa=args.pressure_scale,
         profile_windows=args.profile_windows,
+        design_step=args.design_step,
+        tester_relaxation_s=args.tester_relaxation,
+        tester_window_steps=args.tester_window_steps,
+        stress_relative_error=args.relative_error,
+        density_relative_error=args.density_relative_error,
     )
     job = CalibrationJob(
-        target_path=args.target,
+        target_paths=tuple(args.target),
         config=config,
         out=args.out,
         settings=settings,
         start_kc_over_k2=start.get("kc_over_k2"),
         start_mu=start.get("mu"),
-        scaling=_scaling(args, config),
+        scaling=_scaling(args, config) if config is not None else _scaling(args, tester_config),
+        tester_config=tester_config,
+        tester_scaling=_scaling(args, tester_config) if tester_config is not None else _scaling(args, None),
         normal_stress_as_pressure=args.normal_stress_as_pressure,
         drop_tensile=args.drop_tensile,
         target_bins=args.target_bins,
@@ -197,6 +221,7 @@ def handle(args: argparse.Namespace) -> int:
         fitted = "fitted" if name in settings.free_parameters else "fixed"
         print(f"{label} = {estimate.value:.4g} ± {estimate.standard_error:.2g} ({fitted})")
     status = "converged" if result.converged else "not converged (the iteration limit ended it)"
+    print(f"identifiability: {json.loads((args.out / 'result.json').read_text())['identifiability']['verdict']}")
     print(f"correlation kc-mu {result.correlation:.3g}; {status}; results in {args.out / 'result.json'}")
     note = correlation_note(result.correlation)
     if note:

@@ -1,0 +1,96 @@
+"""calibration.tester_block: a tester's targets simulated on the small tester — the pre-shear cells, their start,
+one iteration's responses (the pre-shear's τ and ρ_b averaged over its chunks and the differentiated window, the
+yield points from branches of the pre-sheared state), its determinism, and the window's tangents as the prior."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calibration.objective import to_unconstrained
+from calibration import tester_block as block  # as a module: pytest would collect its names that start with "test"
+from calibration.tester_targets import DensityTarget, Preshear, YieldLocusTarget
+from jdem.forward import make_lid_window_map
+from jdem.pytree import replace
+from jdem.scenarios import parse_config, shear_tester
+from jdem.simulate.engine import run_chunk
+from small_tester import small_tester_table
+
+YIELD = YieldLocusTarget((Preshear(
+    normal_Pa=300.0, shear_Pa=150.0, shear_error_Pa=10.0, yield_normal_Pa=np.array([100.0, 200.0]),
+    yield_shear_Pa=np.array([80.0, 120.0]), yield_shear_error_Pa=np.array([8.0, 9.0]),
+    bulk_density_kg_per_m3=1200.0, bulk_density_error_kg_per_m3=12.0, rows=(1, 2),
+),))
+DENSITY = DensityTarget(normal_Pa=np.array([150.0, 310.0]), bulk_density_kg_per_m3=np.array([1100.0, 1210.0]),
+                        bulk_density_error_kg_per_m3=np.array([11.0, 12.0]))
+
+
+@pytest.fixture(scope="module")
+def fill_path(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("fill") / "fill.npz"
+    shear_tester.build(parse_config(small_tester_table(path)), show_progress=False)
+    return path
+
+
+def test_the_responses_group_the_stresses_into_preshear_cells() -> None:
+    assert block.preshear_stresses([300.0, 150.0, 310.0, 330.1]) == (150.0, 300.0, 330.1)
+    assert block.cell_of((150.0, 300.0), 310.0) == 1 and block.cell_of((150.0, 300.0), 150.0) == 0
+    cells, responses = block.tester_responses([(0, YIELD), (1, DENSITY)])
+    assert cells == (150.0, 300.0)
+    assert [(r.target, r.cell, r.quantity) for r in responses] == [
+        (0, 1, "preshear_shear"), (0, 1, "yield_shear"), (0, 1, "yield_shear"), (0, 1, "bulk_density"),
+        (1, 0, "bulk_density"), (1, 1, "bulk_density"),
+    ]
+    assert responses[2].label == "τ_sh at 200 Pa after 300 Pa" and responses[2].error == 9.0
+    without = dataclasses.replace(YIELD, preshears=(dataclasses.replace(YIELD.preshears[0], shear_error_Pa=None),))
+    with pytest.raises(ValueError, match="without errors"):
+        block.tester_responses([(0, without)])
+
+
+@pytest.mark.slow
+def test_an_iteration_averages_the_preshear_branches_the_yield_points_and_repeats_bit_for_bit(fill_path: Path) -> None:
+    config = parse_config(small_tester_table(fill_path))
+    problem = block.tester_problem(config, [(0, YIELD), (1, DENSITY)], relaxation_s=0.001, measured_steps=100, show_progress=False)
+    assert problem.relaxation_chunks == math.ceil(0.001 / problem.chunk_s - 1e-9)
+    z = np.asarray(to_unconstrained(0.2, 0.3), np.float64)
+    progress, start_steps = block.start_cells(problem, z, print)
+    assert len(progress.cells) == 2 and start_steps > 0 and np.all(np.isnan(progress.model_values))
+    windows = block.TesterWindows(problem, (0, 1))
+    first, after = block.iterate_tester(problem, windows, progress, z)
+    again, after_again = block.iterate_tester(problem, windows, progress, z)  # the same inputs: the same bits
+    np.testing.assert_array_equal(first.model_values, again.model_values)
+    np.testing.assert_array_equal(first.window_jacobian, again.window_jacobian)
+    assert all(np.array_equal(np.asarray(a.state.motion.position_m), np.asarray(b.state.motion.position_m))
+               for a, b in zip(after.cells, after_again.cells))
+    target = np.array([r.value for r in problem.responses])
+    error = np.array([r.error for r in problem.responses])
+    np.testing.assert_allclose(first.residual, (first.model_values - target) / error, rtol=1e-12)
+    np.testing.assert_array_equal(first.prior_weight, [1, 0, 0, 1, 1, 1])
+    assert np.all(first.window_jacobian[1:3] == 0.0) and np.all(np.abs(first.window_jacobian[[0, 3]]) > 0.0)
+    assert first.particle_steps > 0 and first.forward_equivalent_steps > 0.0
+
+    # the pre-shear's τ is the mean over its chunks and the window, the window weighted by its steps: done by hand
+    tester = problem.tester
+    cell = progress.cells[1]
+    system, state = cell.system, cell.state
+    preshear = problem.program(1)[1]
+    particles = tester.particles_turning(1)
+    law = problem.law_at(jnp.asarray(z))
+    shear = []
+    for _ in range(problem.relaxation_chunks):
+        state = replace(state, lid=tester.lid_state(preshear))
+        system, state, _, diagnostics = run_chunk(system, state, law, particles, problem.steps_per_chunk)
+        shear.append(tester.shear_stress_Pa(float(diagnostics.lid_axial_torque_Nm)))
+    window = jax.jit(make_lid_window_map(dataclasses.replace(system, contact_implementation="jax"), problem.measured_steps))
+    result = window(state, law, particles)
+    weight = problem.measured_steps / problem.steps_per_chunk
+    expected = (sum(shear) + weight * float(result.lid_axial_torque_Nm) / tester.shear_area_moment_m3) / (len(shear) + weight)
+    assert first.model_values[0] == pytest.approx(expected, rel=1e-9)
+    # the cell continues from the differentiated window's end: the plain window's, to round-off (XLA fuses the two apart)
+    np.testing.assert_allclose(np.asarray(after.cells[1].state.motion.position_m), np.asarray(result.state.motion.position_m), rtol=1e-12, atol=1e-15)
