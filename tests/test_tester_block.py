@@ -60,7 +60,7 @@ def test_an_iteration_averages_the_preshear_branches_the_yield_points_and_repeat
     assert problem.relaxation_chunks == math.ceil(0.001 / problem.chunk_s - 1e-9)
     z = np.asarray(to_unconstrained(0.2, 0.3), np.float64)
     progress, start_steps = block.start_cells(problem, z, print)
-    assert len(progress.cells) == 2 and start_steps > 0 and np.all(np.isnan(progress.model_values))
+    assert len(progress.cells) == 2 and len(start_steps) == 2 and min(start_steps) > 0 and np.all(np.isnan(progress.model_values))
     windows = block.TesterWindows(problem, (0, 1))
     first, after = block.iterate_tester(problem, windows, progress, z)
     again, after_again = block.iterate_tester(problem, windows, progress, z)  # the same inputs: the same bits
