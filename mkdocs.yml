@@ -97,6 +97,7 @@ nav:
       - paper_study.md
       - averaging.md
       - calibration.md
+      - calibration_method.md
       - performance.md
       - output_schema.md
   # Every page in docs/notes/, in the order of their file names: a new note needs no edit here.

@@ -27,7 +27,8 @@ from jdem.runs.restart import load_restart
 
 from benchmarks.prepared import load_average, memory_MiB, peak_rss_MiB
 from calibration.objective import with_relative_uncertainty
-from calibration.optimizer import Problem, compile_windows, to_z
+from calibration.loop import to_z
+from calibration.optimizer import Problem, compile_windows
 from calibration.settings import CalibrationSettings
 from calibration.targets import binned, read_target
 

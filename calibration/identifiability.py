@@ -26,7 +26,10 @@ at ẑ + s·se_w·v_w, s over ±3 (`PROFILE_STEPS`), against the quadratic expec
 parabola fitted to the computed points has the curvature c (`profile_curvature_ratio`: c = 1 where the
 Gauss–Newton curvature holds). Where c < 1 the data fix the worst direction less than the curvature says:
 the information along it is scaled by c (`with_profile`, 0 where the profile is flat or falls), so the
-reported errors grow by 1/√c; a steeper profile (c > 1) never shrinks them.
+reported errors grow by 1/√c; a steeper profile (c > 1) never shrinks them. Where the lowest computed point
+lies s_low ≥ 1 standard errors from the estimate (the loop stopped beside the minimum, not at it), the factor
+is at most 1/s_low² (`profile_ratio`): the error along the direction reaches that point, and the verdict
+says so.
 
 This module imports no JAX.
 """
@@ -196,6 +199,25 @@ def profile_curvature_ratio(points: Sequence[ProfilePoint]) -> float:
     return float(np.linalg.lstsq(design, values, rcond=None)[0][2])
 
 
+def profile_lowest_steps(points: Sequence[ProfilePoint]) -> float:
+    """s of the computed profile's lowest point (0 without a profile): where it is not 0 the estimate is not at the
+    misfit's minimum along the direction (by at least that many standard errors where it is an end of the profile)."""
+    if not points:
+        return 0.0
+    return float(min(points, key=lambda point: point.chi_squared).steps)
+
+
+def profile_ratio(points: Sequence[ProfilePoint]) -> float:
+    """The factor on the information along the worst direction that the profile implies (module doc): its parabola's
+    curvature c, and at most 1/s_low² where the lowest computed point lies s_low ≥ 1 standard errors away, so that
+    the error along the direction covers the distance to it. NaN with fewer than 3 points."""
+    ratio = profile_curvature_ratio(points)
+    lowest = abs(profile_lowest_steps(points))
+    if math.isfinite(ratio) and lowest >= 1.0:
+        ratio = min(ratio, 1.0 / lowest**2)
+    return ratio
+
+
 def with_profile(total: Information, ratio: float) -> Information:
     """`total` with the information along its worst direction scaled by min(c, 1) (module doc; c = `ratio`, a
     flat or falling profile, c ≤ 0, leaves none; NaN: no profile, `total` as it is)."""
@@ -207,8 +229,8 @@ def with_profile(total: Information, ratio: float) -> Information:
 
 
 def corrected_joint(parts: Sequence[Information], profile_points: Sequence[ProfilePoint]) -> Information:
-    """The joint information of `parts`, corrected by the computed profile (`with_profile`)."""
-    return with_profile(joint(parts), profile_curvature_ratio(profile_points))
+    """The joint information of `parts`, corrected by the computed profile (`with_profile` by `profile_ratio`)."""
+    return with_profile(joint(parts), profile_ratio(profile_points))
 
 
 def report(
@@ -229,7 +251,7 @@ def report(
             corrects the joint information (`with_profile`) before the errors and the verdict.
     """
     curvature_only = joint(parts)
-    ratio = profile_curvature_ratio(profile_points)
+    ratio = profile_ratio(profile_points)
     total = corrected_joint(parts, profile_points)
     errors_z = marginal_errors_z(total)
     relative = relative_errors(free_parameters, errors_z, mu)
@@ -262,9 +284,26 @@ def report(
         "undetermined_parameters": undetermined,
         "information_along_worst": [{"label": label, "information": float(value)} for value, label in ranking],
         "profile": [dataclasses.asdict(point) for point in profile_points],
-        "verdict": verdict(total, free_parameters, relative, ranking, missing_kinds),
+        "profile_lowest_steps": profile_lowest_steps(profile_points),
+        "verdict": verdict(total, free_parameters, relative, ranking, missing_kinds) + off_minimum(profile_points),
     }
     return document
+
+
+def off_minimum(points: Sequence[ProfilePoint]) -> str:
+    """The verdict's note where the computed profile is lowest away from the estimate ("" where it is lowest there,
+    or lower elsewhere by less than 1: within one standard error's rise)."""
+    lowest = profile_lowest_steps(points)
+    centre = [point.chi_squared for point in points if point.steps == 0.0]
+    if not points or lowest == 0.0 or not centre:
+        return ""
+    drop = min(point.chi_squared for point in points) - centre[0]
+    if drop > -1.0:
+        return ""
+    return (
+        f" The computed misfit is lowest {lowest:+g} standard errors along the worst-fixed combination (Δχ² = {drop:.3g}):"
+        " the estimate is not at the misfit's minimum there, and its errors are widened to reach it."
+    )
 
 
 def verdict(

@@ -1,24 +1,25 @@
 """What a calibration writes: `result.json`, `history.csv` and `calibration.png` (docs/calibration.md).
 
 - `result.json`: `adhesive_over_elastic` and `friction_coefficient`, each `{"value",
-  "standard_error", "gauss_newton_error", "spread_error", "fitted"}`; `correlation` (kc–μ);
-  `converged`, `iterations`, `iterations_averaged`, `loss` (the last iteration's misfit),
-  `particle_steps`, `forward_run_equivalents` (the cost in forward runs, `ForwardRun`: the
-  start's particle-steps (`start_particle_steps`: the pre-shear, or a start sweep's members) plus the windows', forward windows at their particle-steps and
-  differentiated ones at theirs times their measured cost against a forward window, over the
-  particle-steps of the run that made the target), `window_run_equivalents` (the windows'
-  alone), `forward_run` (that unit and where it comes from), `wall_s`, `compile_s`, the
-  target's description and scalings, the settings, the start and the cell.
-- `history.csv`: one row per iteration, the columns of `calibration.optimizer.IterationRecord`
-  (tuples as `;`-separated values).
-- `calibration.png`: the target and the simulated locus of the last iteration (the bins of the
-  average of its windows and their Eq. 5 fit), the parameters' paths with the result's ± 1 standard error,
-  the loss; the 68 % confidence region in (kc/k2, μ) of each target and the joint one
+  "standard_error", "gauss_newton_error", "spread_error", "profile_error", "fitted"}`; `correlation`
+  (kc–μ); `converged`, `iterations`, `iterations_averaged`, `loss` (the last iteration's misfit),
+  `particle_steps`, `forward_run_equivalents` (the cost in forward runs, `ForwardRun`: the starts'
+  particle-steps (`start_particle_steps`: the locus cell's pre-shear or a start sweep's members, the
+  tester's cells) plus the windows' (differentiated ones at their measured cost against a forward
+  window), the tester's iterations' and the profile's, over the particle-steps of the runs that made the
+  targets), `window_run_equivalents`, `profile_run_equivalents`, `forward_run` (that unit and where it
+  comes from), `wall_s`, `compile_s`, the targets' descriptions and scalings, the settings, the start,
+  the locus cell and the tester; `identifiability`: the report of `calibration.identifiability.report`
+  (the information's eigenvalues and eigenvectors per target and joint, the best- and worst-fixed
+  combinations, the profile, whether every parameter is fixed to 10 %, the verdict).
+- `history.csv`: one row per iteration, the columns of `calibration.loop.IterationRecord` (tuples as
+  `;`-separated values).
+- `calibration.png`: the termination-locus target with the simulated locus of the last iteration (the
+  bins of the average of its windows and their Eq. 5 fit), the tester's targets with the last
+  iteration's responses, the parameters' paths with the result's ± 1 standard error, the loss; the
+  68 % confidence region in (kc/k2, μ) of each target and the joint one
   (`calibration.identifiability.region_boundary`), the computed misfit profile along the worst-fixed
   direction against the curvature's parabola, and the report's verdict.
-- result.json's `identifiability`: the report of `calibration.identifiability.report` (the information's
-  eigenvalues and eigenvectors per target and joint, the best- and worst-fixed combinations, the profile,
-  whether every parameter is fixed to 10 %, and the verdict); each parameter's `profile_error`.
 
 All three are written to a temporary and renamed (`jdem.atomic_files.write_bytes_atomically`).
 """

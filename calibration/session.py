@@ -85,7 +85,7 @@ from calibration.settings import CalibrationSettings
 from calibration.start import CalibrationStart, checkpoint_start, file_sha256, presheared_start, sweep_start
 from calibration.targets import Target, binned
 from calibration.tester_block import TesterWindows, start_cells, tester_problem
-from calibration.tester_targets import KINDS, AnyTarget, read_any_target, with_relative_errors
+from calibration.tester_targets import KINDS, AnyTarget, YieldLocusTarget, read_any_target, with_relative_errors
 from calibration.units import StressScaling, scaled
 
 Log = Callable[[str], None]
@@ -363,7 +363,9 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     profile_wall_s = time.perf_counter() - profile_started
     corrected = corrected_joint(information, points)
     result = with_profile_errors(result, parameter_errors(corrected, settings.free_parameters, result.parameters["kc"].value, result.parameters["mu"].value))
-    missing = [kind.replace("_", " ") for kind in KINDS if kind not in kinds]
+    given = set(kinds) | {"bulk_density" for target in targets if isinstance(target, YieldLocusTarget)
+                          and any(preshear.bulk_density_kg_per_m3 is not None for preshear in target.preshears)}
+    missing = [kind.replace("_", " ") for kind in KINDS if kind not in given]
     identifiability = report(information, settings.free_parameters, result.parameters["mu"].value, missing, points)
     log(f"identifiability: {identifiability['verdict']}")
     run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s)

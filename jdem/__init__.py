@@ -27,7 +27,7 @@ And, where the C library is glibc, it fixes malloc's mmap and trim thresholds at
 when freed. glibc's default raises the threshold to the size of each large block freed (up to 32 MiB), so
 that XLA's per-call buffers, freed and allocated again in other sizes, pile up in the heap: on the settled
 bed of 98,000 particles the peak resident memory fell from 876 to 597 MiB with this, and the run was not
-slower (docs/performance.md, sixth pass). It holds for the blocks allocated after jdem's import, so
+slower (docs/performance.md, "The scaling from 10³ to 10⁵ particles"). It holds for the blocks allocated after jdem's import, so
 import jdem before the first large arrays.
 """
 

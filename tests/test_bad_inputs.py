@@ -532,7 +532,7 @@ def test_the_table_holds_distinct_bad_inputs() -> None:
 @pytest.mark.parametrize("bad", ROWS, ids=[r.id for r in ROWS])
 def test_a_bad_input_exits_2_with_a_message_naming_it_and_writes_nothing(
     bad: Row, files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
-    request: pytest.FixtureRequest,
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
 ) -> None:
     placeholders = dict(files.placeholders, tmp=str(tmp_path), config=str(tmp_path / "config.toml"))
     watched = [files.directory]
@@ -550,6 +550,8 @@ def test_a_bad_input_exits_2_with_a_message_naming_it_and_writes_nothing(
         path.write_bytes(f"an existing file {index}, to be kept as it is\n".encode())
     cache = tmp_path / "cache"  # where a ring cell's filling would be cached
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache))
+    # matplotlib's font cache (written where matplotlib is first imported in this process) is not the command's output
+    monkeypatch.setenv("MPLCONFIGDIR", str(tmp_path_factory.mktemp("matplotlib")))
     before = [tree(tmp_path)] + [tree(directory) for directory in watched]
 
     argv = [argument.format(**placeholders) for argument in bad.argv]

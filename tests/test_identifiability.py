@@ -21,6 +21,8 @@ from calibration.identifiability import (
     parameter_errors,
     profile,
     profile_curvature_ratio,
+    profile_lowest_steps,
+    profile_ratio,
     region_boundary,
     report,
     with_profile,
@@ -144,3 +146,15 @@ def test_the_confidence_region_is_the_chi_squared_contour_mapped_to_the_paramete
     flat = from_matrix("valley", np.diag([0.0, 900.0]))
     kc_cut, _ = region_boundary(centre, (0, 1), flat, extent_z=2.0)
     assert np.log(kc_cut).max() - centre[0] == pytest.approx(2.0 * math.sqrt(CONFIDENCE_CHI_SQUARED), rel=1e-3)
+
+
+def test_an_estimate_beside_the_misfits_minimum_widens_its_errors_to_reach_it_and_says_so() -> None:
+    total = from_matrix("locus", np.diag([1.0 / 0.05**2, 1.0 / 0.04**2]))  # worst direction: z0, se 0.05
+    falling = [ProfilePoint(s, 0.1, 0.2, 50.0 - 4.0 * s + 1.0 * s**2) for s in PROFILE_STEPS]  # c = 1, lowest at +2
+    assert profile_lowest_steps(falling) == 2.0 and profile_ratio(falling) == pytest.approx(0.25)
+    document = report([total], FREE, mu=0.2, profile_points=falling)
+    assert document["profile_lowest_steps"] == 2.0
+    assert document["relative_standard_error"]["kc"] == pytest.approx(0.10, rel=1e-9)  # 0.05 widened to 2 × 0.05
+    assert "lowest +2 standard errors" in document["verdict"] and "not at the misfit's minimum" in document["verdict"]
+    centred = [ProfilePoint(s, 0.1, 0.2, 50.0 + 0.3 * s + s**2) for s in PROFILE_STEPS]  # lowest at 0
+    assert profile_lowest_steps(centred) == 0.0 and "minimum" not in report([total], FREE, mu=0.2, profile_points=centred)["verdict"]
