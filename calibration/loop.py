@@ -12,10 +12,11 @@ its groups), and any number of yield loci and bulk densities, simulated on the t
    (`calibration.regression.regressed_jacobian`: the steady response over the iterations, the windows'
    tangents as the prior);
 2. each target t gets its curvature A_t = J_tᵀ diag(n_t) J_t and the variance σ_t² of one of its
-   standardised residuals (`target_variance`: the locus's from its bins, `calibration.optimizer.residual_variance`;
-   a tester target's max(1, Σr²/(n_t − P)), the misfit beyond its stated errors where the model's own
-   scatter exceeds them);
-3. the joint normal equations weigh every target by 1/σ_t², A = Σ_t A_t/σ_t², g = Σ_t J_tᵀ diag(n_t) R_t/σ_t²
+   standardised residuals (`target_variance`: the locus's from its bins and the scatter of its group means,
+   `calibration.optimizer.residual_variance`; a tester target's max(1, Σr²/(n_t − P)), the misfit beyond its
+   stated errors where the model's own scatter exceeds them);
+3. the joint normal equations weigh every target by 1/σ_t² of the previous iteration (the first by its own
+   bins' and points'), A = Σ_t A_t/σ_t², g = Σ_t J_tᵀ diag(n_t) R_t/σ_t²
    (the weighted least squares of all targets; with one target the step is the one-target Gauss–Newton
    step, whatever σ²), and go to the optax step (`calibration.optimizer.make_optimizer`).
 
@@ -336,6 +337,8 @@ def iterate(parts: Parts, progress: Progress, optimizer: optax.GradientTransform
         residual_variance(chi, points, size, measured_sd) if index == parts.locus_target else target_variance(chi, points, size)
         for index, (_, chi, points) in enumerate(statistics)
     ]
+    if progress.history:  # the last iteration's variances, the locus's with its groups' scatter: its bins move together
+        weights = list(progress.history[-1].target_variances)
     row_weight = np.array([1.0 / weights[index] for index in target])
     curvature = jacobian.T @ ((count * row_weight)[:, None] * jacobian)
     gradient = jacobian.T @ (count * row_weight * residual)

@@ -367,6 +367,8 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
                           and any(preshear.bulk_density_kg_per_m3 is not None for preshear in target.preshears)}
     missing = [kind.replace("_", " ") for kind in KINDS if kind not in given]
     identifiability = report(information, settings.free_parameters, result.parameters["mu"].value, missing, points)
+    if not result.converged:
+        identifiability["verdict"] = "NOT CONVERGED (the iteration limit ended the loop: the estimate is where it stopped). " + identifiability["verdict"]
     log(f"identifiability: {identifiability['verdict']}")
     run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s)
     document = result_document(result, settings, progress, run_cost, compile_before + parts.compile_s, context)

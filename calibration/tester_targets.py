@@ -20,8 +20,10 @@ comes from its header (`target_kind`):
   `jdem shear-test` writes (`jdem.runs.csv_files.YIELD_LOCUS_CSV_COLUMNS`) is one as it stands; its other
   columns are ignored. Rows are grouped by σ_pre: rows whose σ_pre lie within `PRESHEAR_GROUPING`
   (10 %) of the group's smallest form one pre-shear (a tester's measured σ_pre scatters about the set
-  value). Each group's σ_pre and τ_pre are the means of its rows (each row of a tester's yield locus has
-  its own pre-shear), their errors √Σe²/n. Each row's σ_sh must be below its σ_pre.
+  value). Each group's σ_pre, τ_pre and ρ_b are the means of its rows (each row of a tester's yield locus
+  has its own pre-shear), their errors the larger of √Σe²/n and the rows' scatter sd/√n; a yield point's
+  error is at least its τ_sh times the relative scatter of the group's τ_pre (`_preshear`). Each row's
+  σ_sh must be below its σ_pre.
 - **bulk density**: a file with a `bulk_density_<d>` column and no yield-locus columns: ρ_b against the
   consolidation stress, named `consolidation_stress_<u>`, `normal_stress_<u>`, `sigma_pre_<u>` or
   `preshear_normal_<u>`, optionally with `bulk_density_error_<d>`.
@@ -321,24 +323,38 @@ def _preshear_groups(normal_Pa: np.ndarray) -> list[np.ndarray]:
     return [np.array(sorted(group)) for group in groups]
 
 
-def _combined_error(errors: np.ndarray) -> float:
-    return float(math.sqrt(float(np.sum(errors**2))) / errors.size)
+def _mean_error(values: np.ndarray, errors: np.ndarray) -> float:
+    """The error of the mean of `values` (n,), each with its stated error (n,): the larger of √Σe²/n and the
+    standard error of their scatter, sd/√n (the repeats of a pre-shear scatter more than one pre-shear's own
+    error says where the sample's history differs between them)."""
+    stated = math.sqrt(float(np.sum(errors**2))) / errors.size
+    scatter = float(np.std(values, ddof=1)) / math.sqrt(values.size) if values.size > 1 else 0.0
+    return max(stated, scatter)
 
 
 def _preshear(arrays: dict[str, np.ndarray], members: np.ndarray, rows: tuple[int, ...]) -> Preshear:
+    """One pre-shear from its rows (module doc). Where the rows' τ_pre scatter relatively more than a yield point's
+    stated error, the yield point's error is that relative scatter times its τ_sh: each yield point follows its own
+    pre-shear, and the repeats of the pre-shear measure how reproducible it is."""
     def error(name: str) -> float | None:
-        return _combined_error(arrays[name][members]) if name in arrays else None
+        return _mean_error(arrays[name][members], arrays[name + "_error"][members]) if name + "_error" in arrays else None
 
+    preshear_shear = arrays["preshear_shear"][members]
+    yield_shear = arrays["shear"][members]
+    yield_error = arrays["shear_error"][members] if "shear_error" in arrays else None
+    if yield_error is not None and members.size > 1:
+        relative = float(np.std(preshear_shear, ddof=1)) / abs(float(np.mean(preshear_shear)))
+        yield_error = np.maximum(yield_error, relative * np.abs(yield_shear))
     density = arrays.get("bulk_density")
     return Preshear(
         normal_Pa=float(arrays["preshear_normal"][members].mean()),
-        shear_Pa=float(arrays["preshear_shear"][members].mean()),
-        shear_error_Pa=error("preshear_shear_error"),
+        shear_Pa=float(preshear_shear.mean()),
+        shear_error_Pa=error("preshear_shear"),
         yield_normal_Pa=arrays["shear_normal"][members],
-        yield_shear_Pa=arrays["shear"][members],
-        yield_shear_error_Pa=arrays["shear_error"][members] if "shear_error" in arrays else None,
+        yield_shear_Pa=yield_shear,
+        yield_shear_error_Pa=yield_error,
         bulk_density_kg_per_m3=None if density is None else float(density[members].mean()),
-        bulk_density_error_kg_per_m3=error("bulk_density_error"),
+        bulk_density_error_kg_per_m3=error("bulk_density"),
         rows=rows,
     )
 

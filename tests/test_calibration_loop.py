@@ -377,7 +377,9 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
     assert len(report["targets"]) == 1 and len(report["joint"]["eigenvalues"]) == 2
     assert [point["steps"] for point in report["profile"]] == [-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0]
     assert len({point["mu"] for point in report["profile"]}) == 7 and all(math.isfinite(point["chi_squared"]) for point in report["profile"])
-    assert report["verdict"].startswith("determined" if report["determined"] else "NOT DETERMINED")
+    verdict = report["verdict"].removeprefix("NOT CONVERGED (the iteration limit ended the loop: the estimate is where it stopped). ")
+    assert (verdict != report["verdict"]) == (not document["converged"])  # 2 iterations: the limit ended it, and it says so
+    assert verdict.startswith("determined" if report["determined"] else "NOT DETERMINED")
     for key in ("adhesive_over_elastic", "friction_coefficient"):
         parts = document[key]
         assert parts["standard_error"] == max(parts["gauss_newton_error"], parts["spread_error"], parts["profile_error"])

@@ -70,7 +70,7 @@ def test_a_locus_a_yield_locus_and_a_density_calibrate_together_and_resume_bit_f
     report = document["identifiability"]
     assert [entry["label"] for entry in report["targets"]] == ["termination locus (locus.csv)", "yield locus (yield.csv)", "bulk density (density.csv)"]
     assert len(report["profile"]) == 7 and all(math.isfinite(point["chi_squared"]) for point in report["profile"])
-    assert report["verdict"].startswith(("determined", "NOT DETERMINED"))
+    assert report["verdict"].startswith("NOT CONVERGED") and not document["converged"]  # 2 iterations: the limit ended it
     tester = document["tester"]
     assert tester["preshear_cells_Pa"] == [150.0, 300.5] and len(tester["responses"]) == 5
     assert [r["quantity"] for r in tester["responses"]] == ["preshear_shear", "yield_shear", "yield_shear", "bulk_density", "bulk_density"]

@@ -45,6 +45,17 @@ def test_a_shear_test_csv_is_a_yield_locus_with_its_density_and_errors(tmp_path:
     np.testing.assert_array_equal(preshear.yield_shear_error_Pa, [4, 4, 5])
     assert preshear.bulk_density_kg_per_m3 == pytest.approx(1500.0) and preshear.rows == (1, 2, 3)
     assert target.count == 1 + 3 + 1 and "yield locus and ρ_b" in target.describe()
+    assert preshear.bulk_density_error_kg_per_m3 == pytest.approx(np.sqrt(3 * 2.0**2) / 3)  # the rows scatter by less
+
+
+def test_repeated_preshears_that_scatter_more_than_their_errors_say_widen_the_errors(tmp_path: Path) -> None:
+    rows = [list(row) for row in SHEAR_TEST_ROWS]
+    for row, tau_pre, density in zip(rows, (120.0, 200.0, 160.0), (1450.0, 1500.0, 1550.0)):
+        row[3], row[9] = tau_pre, density
+    preshear = read_any_target(_write(tmp_path, "scattered.csv", list(YIELD_LOCUS_CSV_COLUMNS), rows), min_points=3).preshears[0]
+    assert preshear.shear_error_Pa == pytest.approx(40.0 / np.sqrt(3))  # sd 40 Pa of three pre-shears, not their 1.7
+    assert preshear.bulk_density_error_kg_per_m3 == pytest.approx(50.0 / np.sqrt(3))
+    np.testing.assert_allclose(preshear.yield_shear_error_Pa, 0.25 * np.array([140.0, 110.0, 70.0]))  # 40/160 of τ_sh
 
 
 def test_a_tester_export_in_kpa_groups_its_rows_by_preshear_and_gets_assumed_errors(tmp_path: Path) -> None:
