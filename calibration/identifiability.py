@@ -26,7 +26,9 @@ at ẑ + s·se_w·v_w, s over ±3 (`PROFILE_STEPS`), against the quadratic expec
 parabola fitted to the computed points has the curvature c (`profile_curvature_ratio`: c = 1 where the
 Gauss–Newton curvature holds). Where c < 1 the data fix the worst direction less than the curvature says:
 the information along it is scaled by c (`with_profile`, 0 where the profile is flat or falls), so the
-reported errors grow by 1/√c; a steeper profile (c > 1) never shrinks them. Where the lowest computed point
+reported errors grow by 1/√c, by at most 3 (`PROFILE_FLOOR`: a profile that does not rise within its reach of
+± 3 standard errors gives a lower bound, and the verdict says so); a steeper profile (c > 1) never shrinks
+them. Where the lowest computed point
 lies s_low ≥ 1 standard errors from the estimate (the loop stopped beside the minimum, not at it), the factor
 is at most 1/s_low² (`profile_ratio`): the error along the direction reaches that point, and the verdict
 says so.
@@ -46,6 +48,7 @@ from calibration.settings import PARAMETERS
 
 DETERMINED_RELATIVE_ERROR = 0.10  # a parameter is fixed when its relative standard error is at most this
 PROFILE_STEPS = (-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0)  # the profile's points, in standard errors along v_w
+PROFILE_FLOOR = 1.0 / max(abs(step) for step in PROFILE_STEPS) ** 2  # the least information factor a profile can show
 CONFIDENCE_CHI_SQUARED = 2.2957  # Δχ² of the 68.3 % region of two parameters (the confidence plot's ellipses)
 Z_NAMES = ("log(kc/k2)", "logit(mu)")
 
@@ -210,12 +213,22 @@ def profile_lowest_steps(points: Sequence[ProfilePoint]) -> float:
 def profile_ratio(points: Sequence[ProfilePoint]) -> float:
     """The factor on the information along the worst direction that the profile implies (module doc): its parabola's
     curvature c, and at most 1/s_low² where the lowest computed point lies s_low ≥ 1 standard errors away, so that
-    the error along the direction covers the distance to it. NaN with fewer than 3 points."""
+    the error along the direction covers the distance to it; at least `PROFILE_FLOOR` = 1/s_max², s_max the
+    profile's reach (3): a profile that does not rise within its reach says that the error along the direction is
+    at least s_max times the curvature's, not how much more. NaN with fewer than 3 points."""
     ratio = profile_curvature_ratio(points)
+    if not math.isfinite(ratio):
+        return ratio
     lowest = abs(profile_lowest_steps(points))
-    if math.isfinite(ratio) and lowest >= 1.0:
+    if lowest >= 1.0:
         ratio = min(ratio, 1.0 / lowest**2)
-    return ratio
+    return max(ratio, PROFILE_FLOOR)
+
+
+def profile_is_flat(points: Sequence[ProfilePoint]) -> bool:
+    """Whether the profile's curvature is below `PROFILE_FLOOR` (it does not rise within its reach)."""
+    ratio = profile_curvature_ratio(points)
+    return math.isfinite(ratio) and ratio < PROFILE_FLOOR
 
 
 def with_profile(total: Information, ratio: float) -> Information:
@@ -291,19 +304,22 @@ def report(
 
 
 def off_minimum(points: Sequence[ProfilePoint]) -> str:
-    """The verdict's note where the computed profile is lowest away from the estimate ("" where it is lowest there,
-    or lower elsewhere by less than 1: within one standard error's rise)."""
-    lowest = profile_lowest_steps(points)
+    """The verdict's notes on the computed profile: where it does not rise within its reach (`profile_is_flat`), and
+    where it is lowest away from the estimate by more than 1 (one standard error's rise); "" otherwise."""
     centre = [point.chi_squared for point in points if point.steps == 0.0]
-    if not points or lowest == 0.0 or not centre:
+    if not centre:
         return ""
+    notes = ""
+    if profile_is_flat(points):
+        notes += (" The computed misfit does not rise along the worst-fixed combination within ± 3 standard errors:"
+                  " its error there is at least 3 times the curvature's (a lower bound).")
+    lowest = profile_lowest_steps(points)
     drop = min(point.chi_squared for point in points) - centre[0]
-    if drop > -1.0:
-        return ""
-    return (
-        f" The computed misfit is lowest {lowest:+g} standard errors along the worst-fixed combination (Δχ² = {drop:.3g}):"
-        " the estimate is not at the misfit's minimum there, and its errors are widened to reach it."
-    )
+    if lowest != 0.0 and drop <= -1.0:
+        notes += (f" The computed misfit is lowest {lowest:+g} standard errors along the worst-fixed combination"
+                  f" (Δχ² = {drop:.3g}): the estimate is not at the misfit's minimum there, and its errors are widened"
+                  " to reach it.")
+    return notes
 
 
 def verdict(

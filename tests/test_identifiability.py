@@ -76,7 +76,7 @@ def test_the_profile_curvature_scales_only_the_worst_direction_and_never_shrinks
     assert softer.best_error_z == pytest.approx(total.best_error_z, rel=1e-10)
     np.testing.assert_allclose(np.abs(softer.worst_direction), np.abs(total.worst_direction), atol=1e-10)
     assert with_profile(total, 3.0) is total and with_profile(total, math.nan) is total
-    assert with_profile(total, -1.0).eigenvalues[0] == pytest.approx(0.0, abs=1e-9)  # a falling profile: no information
+    assert with_profile(total, -1.0).eigenvalues[0] == pytest.approx(0.0, abs=1e-9)  # a factor 0 leaves no information
     assert corrected_joint([total], points).worst_error_z == pytest.approx(1.0, rel=1e-10)
     assert math.isnan(profile_curvature_ratio(points[:2]))
 
@@ -124,12 +124,20 @@ def test_the_verdict_says_not_determined_with_the_combinations_where_a_parameter
 
 def test_the_reported_errors_follow_a_flat_profile() -> None:
     total = from_matrix("locus", np.diag([1.0 / 0.05**2, 1.0 / 0.04**2]))
-    flat = [ProfilePoint(s, 0.1, 0.2, 3.0 + 0.01 * s**2) for s in PROFILE_STEPS]  # curvature 1 % of Gauss–Newton's
+    soft = [ProfilePoint(s, 0.1, 0.2, 3.0 + 0.3 * s**2) for s in PROFILE_STEPS]  # curvature 30 % of Gauss–Newton's
+    document = report([total], FREE, mu=0.2, profile_points=soft)
+    assert document["profile_curvature_ratio"] == pytest.approx(0.3)
+    assert document["determined"] and document["relative_standard_error"]["kc"] == pytest.approx(0.05 / math.sqrt(0.3))
+    errors = parameter_errors(corrected_joint([total], soft), FREE, kc_over_k2=0.3, mu=0.2)
+    assert errors["kc"] == pytest.approx(0.3 * 0.05 / math.sqrt(0.3), rel=1e-9) and errors["mu"] == pytest.approx(0.16 * 0.04, rel=1e-9)
+    # a profile that does not rise within its reach of ±3 errors: the error is at least 3 times the curvature's, a bound
+    flat = [ProfilePoint(s, 0.1, 0.2, 3.0 + 0.01 * s**2 + (0.3 if s == 1.0 else 0.0)) for s in PROFILE_STEPS]
     document = report([total], FREE, mu=0.2, profile_points=flat)
-    assert document["profile_curvature_ratio"] == pytest.approx(0.01)
+    assert document["profile_curvature_ratio"] == pytest.approx(1.0 / 9.0)
     assert not document["determined"] and document["undetermined_parameters"] == ["kc"]  # the worst direction is z0
+    assert "at least 3 times the curvature's" in document["verdict"]
     errors = parameter_errors(corrected_joint([total], flat), FREE, kc_over_k2=0.3, mu=0.2)
-    assert errors["kc"] == pytest.approx(0.3 * 0.05 * 10.0, rel=1e-9) and errors["mu"] == pytest.approx(0.16 * 0.04, rel=1e-9)
+    assert errors["kc"] == pytest.approx(0.3 * 0.05 * 3.0, rel=1e-9)
 
 
 def test_the_confidence_region_is_the_chi_squared_contour_mapped_to_the_parameters() -> None:
