@@ -129,10 +129,9 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     # the calibrations share the locus cell's cached pre-shear: made once here, before they run side by side
     from calibration.start import default_cache_folder, presheared_start
-    from jdem.config import load_toml
-    from jdem.scenarios import parse_config
+    from jdem.scenarios import load_config_table, parse_config
 
-    presheared_start(parse_config(load_toml(LOCUS_CELL)), default_cache_folder(), False, print)
+    presheared_start(parse_config(load_config_table(LOCUS_CELL)), default_cache_folder(), False, print)
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda pair: study(args.out, pair, start, args.iterations), pairs))
     lines = [
