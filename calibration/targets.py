@@ -220,6 +220,20 @@ def _header_columns(path: Path, header: list[str]) -> tuple[Column, str, Column,
     return pressure, PRESSURE_STEMS[stem], shear, sd
 
 
+def cell_number(path: Path, where: str, cells: list[str], index: int, name: str) -> float:
+    """The finite number in cell `index` of a data row (`where`: "row (line)") of `path`, the column `name`;
+    raises `target_error` for an empty or non-numeric cell or one that is not finite."""
+    cell = cells[index].strip() if index < len(cells) else ""
+    try:
+        value = float(cell)
+    except ValueError:
+        shown = "an empty cell" if not cell else f"{cell!r}"
+        raise target_error(path, where, name, cell, "a number", f"{shown} is not a number") from None
+    if not math.isfinite(value):
+        raise target_error(path, where, name, cell, "a finite number", f"{cell!r} is not finite")
+    return value
+
+
 def csv_rows(path: Path) -> list[tuple[int, list[str]]]:
     """(line number, cells) of every non-blank, non-comment line."""
     try:
@@ -287,14 +301,8 @@ def read_target(path: str | Path, min_points: int = DEFAULT_MIN_POINTS, drop_ten
             tensile += 1
             continue
         for column in columns:
-            cell = cells[column.index].strip() if column.index < len(cells) else ""
-            try:
-                value = float(cell)
-            except ValueError:
-                shown = "an empty cell" if not cell else f"{cell!r}"
-                raise target_error(path, where, column.name, cell, "a number", f"{shown} is not a number") from None
-            if not math.isfinite(value):
-                raise target_error(path, where, column.name, cell, "a finite number", f"{cell!r} is not finite")
+            value = cell_number(path, where, cells, column.index, column.name)
+            cell = cells[column.index].strip()
             if column is pressure_column and value < 0.0:
                 raise target_error(
                     path, where, column.name, value, "a pressure >= 0",

@@ -47,7 +47,7 @@ import numpy as np
 
 from jdem.errors import ConfigError
 
-from calibration.targets import STRESS_UNITS, Target, csv_rows, read_target, target_error
+from calibration.targets import STRESS_UNITS, Target, cell_number, csv_rows, read_target, target_error
 
 DENSITY_UNITS: dict[str, float] = {"kg_per_m3": 1.0, "g_per_cm3": 1000.0}
 PRESHEAR_GROUPING = 0.10  # rows whose σ_pre are within this fraction of the group's smallest form one pre-shear
@@ -250,16 +250,9 @@ def target_kind(header: list[str]) -> str:
 
 
 def _number(path: Path, where: str, cells: list[str], column: Column, positive: bool) -> float:
-    cell = cells[column.index].strip() if column.index < len(cells) else ""
-    try:
-        value = float(cell)
-    except ValueError:
-        shown = "an empty cell" if not cell else f"{cell!r}"
-        raise target_error(path, where, column.name, cell, "a number", f"{shown} is not a number") from None
-    if not math.isfinite(value):
-        raise target_error(path, where, column.name, cell, "a finite number", f"{cell!r} is not finite")
+    value = cell_number(path, where, cells, column.index, column.name)
     if positive and value <= 0.0:
-        raise target_error(path, where, column.name, value, "a number > 0", f"{cell} is not positive")
+        raise target_error(path, where, column.name, value, "a number > 0", f"{cells[column.index].strip()} is not positive")
     return value * column.factor
 
 
