@@ -18,7 +18,8 @@ comes from its header (`target_kind`):
   optionally each with its standard error `<stem>_error_<u>` (or `<stem>_sd_<u>`), and the bulk density
   `bulk_density_<d>` (`<d>` = `kg_per_m3` or `g_per_cm3`) with `bulk_density_error_<d>`. The CSV that
   `jdem shear-test` writes (`jdem.runs.csv_files.YIELD_LOCUS_CSV_COLUMNS`) is one as it stands; its other
-  columns are ignored. Rows are grouped by σ_pre: rows whose σ_pre lie within `PRESHEAR_GROUPING`
+  columns are ignored, and an error column with a cell `nan` (a window too short for batch means) counts as
+  not stated, said in the target's scalings. Rows are grouped by σ_pre: rows whose σ_pre lie within `PRESHEAR_GROUPING`
   (10 %) of the group's smallest form one pre-shear (a tester's measured σ_pre scatters about the set
   value). Each group's σ_pre, τ_pre and ρ_b are the means of its rows (each row of a tester's yield locus
   has its own pre-shear), their errors the larger of √Σe²/n and the rows' scatter sd/√n; a yield point's
@@ -271,6 +272,14 @@ def read_yield_locus(path: str | Path) -> YieldLocusTarget:
     density = _find(path, header, (DENSITY_STEM,), DENSITY_UNITS, required=False)
     if not data:
         raise target_error(path, "header", columns["shear"][0].name, 0, f"at least {MIN_YIELD_POINTS} rows", "no data rows")
+    undefined = []  # an error column with a cell `nan` (jdem shear-test writes it for a window too short) is not stated
+    for quantity, (value_column, error_column) in list(columns.items()):
+        if error_column is not None and any(_is_undefined(cells, error_column) for _, cells in data):
+            columns[quantity] = (value_column, None)
+            undefined.append(error_column.name)
+    if density[1] is not None and any(_is_undefined(cells, density[1]) for _, cells in data):
+        undefined.append(density[1].name)
+        density = (density[0], None)
     values: dict[str, list[float]] = {}
     rows = []
     for row, (line, cells) in enumerate(data, start=1):
@@ -301,7 +310,13 @@ def read_yield_locus(path: str | Path) -> YieldLocusTarget:
             )
         preshears.append(_preshear(arrays, members, tuple(rows[int(i)] for i in members)))
     names = tuple(column.name for pair in (*columns.values(), density) for column in pair if column is not None)
-    return YieldLocusTarget(tuple(preshears), source=path, columns=names)
+    scalings = (f"errors not stated where a cell is nan: {', '.join(undefined)} left out",) if undefined else ()
+    return YieldLocusTarget(tuple(preshears), source=path, columns=names, scalings=scalings)
+
+
+def _is_undefined(cells: list[str], column: Column) -> bool:
+    """Whether the row's cell in `column` reads `nan` (case aside)."""
+    return column.index < len(cells) and cells[column.index].strip().lower() == "nan"
 
 
 def _preshear_groups(normal_Pa: np.ndarray) -> list[np.ndarray]:

@@ -111,3 +111,14 @@ def test_a_bad_tester_file_names_its_file_row_and_column(tmp_path: Path, header,
     with pytest.raises(ConfigError, match=expected) as raised:
         read_any_target(path, min_points=3)
     assert str(path) in str(raised.value)
+
+
+def test_an_error_column_with_a_nan_cell_counts_as_not_stated_and_says_so(tmp_path: Path) -> None:
+    rows = [list(row) for row in SHEAR_TEST_ROWS]
+    rows[1][8] = "nan"  # a shear_error_Pa jdem shear-test could not estimate
+    target = read_any_target(_write(tmp_path, "nan.csv", list(YIELD_LOCUS_CSV_COLUMNS), rows), min_points=3)
+    preshear = target.preshears[0]
+    assert preshear.yield_shear_error_Pa is None and preshear.shear_error_Pa is not None
+    assert "shear_error_Pa left out" in target.scalings[0] and not target.has_errors
+    assumed = with_relative_errors(target, 0.1, 0.01)
+    assert assumed.preshears[0].yield_shear_error_Pa is not None and assumed.preshears[0].shear_error_Pa == preshear.shear_error_Pa
