@@ -333,12 +333,12 @@ def iterate(parts: Parts, progress: Progress, optimizer: optax.GradientTransform
 
     statistics = [target_statistics(index) for index in range(len(parts.targets))]
     # the step's weights: each target's own variance (the locus's from its bins; its group scatter needs the step)
-    weights = [
+    own = [
         residual_variance(chi, points, size, measured_sd) if index == parts.locus_target else target_variance(chi, points, size)
         for index, (_, chi, points) in enumerate(statistics)
     ]
-    if progress.history:  # the last iteration's variances, the locus's with its groups' scatter: its bins move together
-        weights = list(progress.history[-1].target_variances)
+    # the last iteration's variances, the locus's with its groups' scatter (its bins move together); the first its own
+    weights = list(progress.history[-1].target_variances) if progress.history else own
     row_weight = np.array([1.0 / weights[index] for index in target])
     curvature = jacobian.T @ ((count * row_weight)[:, None] * jacobian)
     gradient = jacobian.T @ (count * row_weight * residual)
@@ -346,7 +346,7 @@ def iterate(parts: Parts, progress: Progress, optimizer: optax.GradientTransform
     direction, _ = gauss_newton(settings.damping).update(jnp.asarray(gradient), GaussNewtonState(), z_free, curvature=jnp.asarray(curvature))
     updates, optimizer_state = optimizer.update(jnp.asarray(gradient), progress.optimizer_state, z_free, curvature=jnp.asarray(curvature))
     direction = np.asarray(direction)
-    variances = list(weights)
+    variances = list(own)
     group_chi_squared = group_dof = 0.0
     if parts.locus_target is not None:
         rows = target == parts.locus_target

@@ -77,7 +77,14 @@ def test_a_locus_a_yield_locus_and_a_density_calibrate_together_and_resume_bit_f
     assert document["forward_run"]["source"] == "config+tester" and document["forward_run_equivalents"] > 0.0
     history = (straight / "history.csv").read_text().splitlines()
     assert len(history) == 3 and "tester_values" in history[0] and "design" in history[0]
+    first = dict(zip(history[0].split(","), history[1].split(",")))
     second = dict(zip(history[0].split(","), history[2].split(",")))
+    for row in (first, second):  # each iteration records its own variances: a tester target's max(1, Σr²/(n − P))
+        chi = [float(v) for v in row["target_chi_squared"].split(";")]
+        points = [float(v) for v in row["target_points"].split(";")]
+        variance = [float(v) for v in row["target_variances"].split(";")]
+        for index in (1, 2):
+            assert variance[index] == pytest.approx(max(1.0, chi[index] / (points[index] - 2)) if points[index] > 2 else 1.0, rel=1e-7)  # 9 digits in the CSV
     assert second["design"] == "True" and len(second["tester_values"].split(";")) == 5  # iteration 2 is the design's
     assert (straight / "calibration.png").stat().st_size > 10_000
     for key in ("adhesive_over_elastic", "friction_coefficient"):
