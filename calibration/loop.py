@@ -489,7 +489,7 @@ def pooled_variances(targets: tuple[TargetEntry, ...], locus_target: int | None,
         else:
             chi = sum(r.target_chi_squared[index] for r in last)
             points = sum(r.target_points[index] for r in last)
-            variances.append(max(1.0, chi / (points - size * len(last))) if points > size * len(last) else 1.0)
+            variances.append(target_variance(chi, points, size * len(last)))  # P parameters fitted in each iteration
     return variances
 
 

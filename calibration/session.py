@@ -153,19 +153,21 @@ class CalibrationJob:
             raise ConfigError("--sweep-from", self.sweep_from_s, "given only with --start-sweep")
 
 
-def prepared_target(job: CalibrationJob, path: Path, log: Log) -> AnyTarget:
-    """The target in `path` in the model's units with its errors, as the objective compares it (module doc, step 1)."""
+def prepared_target(job: CalibrationJob, path: Path, log: Log) -> tuple[AnyTarget, bool]:
+    """The target in `path` in the model's units with its errors, as the objective compares it (module doc, step 1),
+    and whether its errors were stated in the file (else they are the assumed relative ones)."""
     target = read_any_target(path, min_points=len(job.settings.free_parameters) + 1, drop_tensile=job.drop_tensile)
     log(f"target: {target.describe()}")
     if not isinstance(target, Target):
         if job.tester_config is None:
             raise ConfigError("--tester-config", "not given", f"a shear_tester config for the {target.kind.replace('_', ' ')} target {path}")
         target = scaled(target, job.tester_scaling)
-        if not target.has_errors:
+        stated = target.has_errors
+        if not stated:
             target = with_relative_errors(target, job.settings.stress_relative_error, job.settings.density_relative_error)
         for step in target.scalings:
             log(f"target: {step}")
-        return target
+        return target, stated
     if job.config is None:
         raise ConfigError("--config", "not given", f"a ring_cell config for the termination locus target {path}")
     if target.pressure_kind == "normal":
@@ -179,11 +181,12 @@ def prepared_target(job: CalibrationJob, path: Path, log: Log) -> AnyTarget:
     target = scaled(target, job.scaling)
     if job.target_bins and target.count > 2 * job.target_bins:
         target = binned(target, job.target_bins)
-    if target.shear_stress_sd_Pa is None:
+    stated = target.shear_stress_sd_Pa is not None
+    if not stated:
         target = with_relative_uncertainty(target)
     for step in target.scalings:
         log(f"target: {step}")
-    return target
+    return target, stated
 
 
 def forward_run(target: Target, config: RunnableConfig, particle_count: int, time_step_s: float) -> ForwardRun:
@@ -220,7 +223,7 @@ def _label(kind: str, path: Path) -> str:
 
 def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log) -> CalibrationEstimate:
     settings = job.settings
-    targets = [prepared_target(job, path, log) for path in job.target_paths]
+    targets, stated = zip(*(prepared_target(job, path, log) for path in job.target_paths))
     kinds = [target.kind if not isinstance(target, Target) else "termination_locus" for target in targets]
     entries = tuple(TargetEntry(kind, _label(kind, path), target.count) for kind, path, target in zip(kinds, job.target_paths, targets))
     locus_indices = [index for index, kind in enumerate(kinds) if kind == "termination_locus"]
@@ -254,7 +257,7 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
             restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
             pressure_scale_Pa=settings.pressure_scale_Pa,
         )
-        problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, target.shear_stress_sd_Pa is not None and not any("assumed" in step for step in target.scalings))
+        problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, stated[index])
         parts = dataclasses.replace(parts, locus=problem, locus_windows=Windows(problem), locus_target=index)
         contact = restart.config.contact
         start_kc, start_mu = contact.adhesive_over_elastic, contact.friction_coefficient

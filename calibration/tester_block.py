@@ -33,7 +33,6 @@ towards their window's tangents, the yield points towards nothing (prior weight 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from typing import Callable, Sequence
@@ -48,9 +47,10 @@ from jdem.contact.law import ContactLaw
 from jdem.errors import SimulationError
 from jdem.forward import LidWindowResult, make_lid_window_map, redo_until_fits
 from jdem.pytree import replace
+from jdem.runs.shear_test import initial_state, state_template
 from jdem.scenarios import shear_tester
 from jdem.scenarios.shear_tester import Phase, ShearTester, ShearTesterConfig, chunks_lasting
-from jdem.simulate.engine import SimulationState, System, grow_until_fits, initialize, run_chunk
+from jdem.simulate.engine import SimulationState, System, run_chunk
 
 from calibration.objective import from_unconstrained
 from calibration.tester_targets import PRESHEAR_GROUPING, DensityTarget, YieldLocusTarget
@@ -168,12 +168,8 @@ class TesterProblem:
         return self.tester.system
 
     def state_template(self) -> SimulationState:
-        """The structure and dtypes of a cell's state (`jax.eval_shape`: nothing is computed)."""
-        tester = self.tester
-        position = jnp.asarray(tester.initial_position_m, tester.dtype)
-        lid = tester.lid_state(self.program(0)[0])
-        build = functools.partial(initialize, tester.system, dtype=tester.dtype, lid=lid)
-        return jax.eval_shape(build, tester.law, tester.particles, position)
+        """The structure and dtypes of a cell's state (`jdem.runs.shear_test.state_template`: nothing is computed)."""
+        return state_template(self.tester)
 
     def yield_points(self, cell: int) -> int:
         """The yield points of cell `cell`."""
@@ -258,15 +254,10 @@ def start_cells(problem: TesterProblem, z: np.ndarray, log: Log) -> tuple[Tester
     """Every cell consolidated and pre-sheared at z (module doc), and the particle-steps each took."""
     tester = problem.tester
     law = problem.law_at(jnp.asarray(z))
-    position = jnp.asarray(tester.initial_position_m, tester.dtype)
     cells, steps = [], []
     for index, stress in enumerate(problem.cells):
         consolidate, preshear = problem.program(index)[:2]
-
-        def initialized(system: System) -> SimulationState:
-            return initialize(system, law, tester.particles, position, dtype=tester.dtype, lid=tester.lid_state(consolidate))
-
-        system, state = grow_until_fits(tester.system, initialized)
+        system, state = initial_state(tester, law, consolidate)
         system, state, _ = run_phase(problem, system, state, law, consolidate)
         system, state, rows = run_phase(problem, system, state, law, preshear)
         log(f"tester start: pre-shear at {stress:.4g} Pa for {len(rows.shear_Pa) * problem.chunk_s:.3g} s, τ = {np.mean(rows.shear_Pa[-10:]):.4g} Pa")
