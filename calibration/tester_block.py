@@ -47,10 +47,10 @@ from jdem.contact.law import ContactLaw
 from jdem.errors import SimulationError
 from jdem.forward import LidWindowResult, make_lid_window_map, redo_until_fits
 from jdem.pytree import replace
-from jdem.runs.shear_test import initial_state, state_template
+from jdem.runs.shear_test import state_template
 from jdem.scenarios import shear_tester
 from jdem.scenarios.shear_tester import Phase, ShearTester, ShearTesterConfig, chunks_lasting
-from jdem.simulate.engine import SimulationState, System, run_chunk
+from jdem.simulate.engine import SimulationState, System, grow_until_fits, initialize, run_chunk
 
 from calibration.objective import from_unconstrained
 from calibration.tester_targets import PRESHEAR_GROUPING, DensityTarget, YieldLocusTarget
@@ -255,9 +255,14 @@ def start_cells(problem: TesterProblem, z: np.ndarray, log: Log) -> tuple[Tester
     tester = problem.tester
     law = problem.law_at(jnp.asarray(z))
     cells, steps = [], []
+    position = jnp.asarray(tester.initial_position_m, tester.dtype)
     for index, stress in enumerate(problem.cells):
         consolidate, preshear = problem.program(index)[:2]
-        system, state = initial_state(tester, law, consolidate)
+
+        def initialized(system: System) -> SimulationState:
+            return initialize(system, law, tester.particles, position, dtype=tester.dtype, lid=tester.lid_state(consolidate))
+
+        system, state = grow_until_fits(tester.system, initialized)
         system, state, _ = run_phase(problem, system, state, law, consolidate)
         system, state, rows = run_phase(problem, system, state, law, preshear)
         log(f"tester start: pre-shear at {stress:.4g} Pa for {len(rows.shear_Pa) * problem.chunk_s:.3g} s, τ = {np.mean(rows.shear_Pa[-10:]):.4g} Pa")

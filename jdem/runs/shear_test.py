@@ -44,7 +44,6 @@ import jdem
 from jdem.analysis.tester_record import MeasuredPoint, TesterRecord, measured_point
 from jdem.analysis.yield_locus import yield_locus_report
 from jdem.atomic_files import temporary_path, write_bytes_atomically
-from jdem.contact.law import ContactLaw
 from jdem.errors import ConfigError, SimulationError, describe
 from jdem.pytree import replace
 from jdem.runs.checkpoint import Checkpoint, RunProgress, load_checkpoint, save_checkpoint
@@ -335,15 +334,13 @@ def _escaped(tester: ShearTester) -> Callable[[np.ndarray], tuple[np.ndarray, st
     return escaped
 
 
-def initial_state(tester: ShearTester, law: ContactLaw | None = None, phase: Phase | None = None) -> tuple[System, SimulationState]:
-    """The state at t = 0 with the servo at `phase`'s stress (default the program's first) under `law` (default the
-    tester's), the contact list grown until it fits."""
+def _initial_state(tester: ShearTester) -> tuple[System, SimulationState]:
+    """The state at t = 0 (servo at the first phase's stress), the contact list grown until it fits."""
     position = jnp.asarray(tester.initial_position_m, tester.dtype)
-    lid = tester.lid_state(tester.phases[0] if phase is None else phase)
-    law = tester.law if law is None else law
+    lid = tester.lid_state(tester.phases[0])
 
     def initialized(system: System) -> SimulationState:
-        return jitted_initialize(system, law, tester.particles, position, dtype=tester.dtype, lid=lid)
+        return jitted_initialize(system, tester.law, tester.particles, position, dtype=tester.dtype, lid=lid)
 
     return grow_until_fits(tester.system, initialized)
 
@@ -393,7 +390,7 @@ def start(
             message = f"output exists: {listed} (use --force to overwrite or --resume to continue)"
             raise ConfigError("--out", str(paths.folder), "a folder without a shear test", message)
         tester = _built(config, show_progress, log)
-        system, state = initial_state(tester)
+        system, state = _initial_state(tester)
         with writes_advising(_advice(paths), paths.run):
             for path in existing:
                 path.unlink()
