@@ -33,6 +33,11 @@ lies s_low ≥ 1 standard errors from the estimate (the loop stopped beside the 
 is at most 1/s_low² (`profile_ratio`): the error along the direction reaches that point, and the verdict
 says so.
 
+**Between samples.** Where the calibration ran its between-sample check (`calibration.sample_check`), its
+covariance C_sample is added to that of the corrected joint information before the errors and the verdict:
+the report's joint is then (F⁻¹ + C_sample)⁻¹ (`with_sample_covariance`, `joint_with_samples`), so a pair that
+another sample of the cells would move by more than 10 % is not reported as determined.
+
 This module imports no JAX.
 """
 
@@ -147,9 +152,14 @@ def relative_errors(free_parameters: Sequence[str], errors_z: np.ndarray, mu: fl
 
 
 def parameter_errors(total: Information, free_parameters: Sequence[str], kc_over_k2: float, mu: float) -> dict[str, float]:
-    """The marginal standard errors of the free parameters themselves from `total`: kc/k2 · dz₀ and μ(1 − μ) dz₁."""
+    """The marginal standard errors of the free parameters themselves from `total` (`errors_of_parameters`)."""
+    return errors_of_parameters(free_parameters, marginal_errors_z(total), kc_over_k2, mu)
+
+
+def errors_of_parameters(free_parameters: Sequence[str], errors_z: np.ndarray, kc_over_k2: float, mu: float) -> dict[str, float]:
+    """The standard errors of the free parameters themselves from theirs in z (P,): kc/k2 · dz₀ and μ(1 − μ) dz₁."""
     factor = {"kc": kc_over_k2, "mu": mu * (1.0 - mu)}
-    return {name: float(factor[name] * error) for name, error in zip(free_parameters, marginal_errors_z(total))}
+    return {name: float(factor[name] * error) for name, error in zip(free_parameters, errors_z)}
 
 
 def describe_direction(free_parameters: Sequence[str], direction: np.ndarray) -> str:
@@ -246,12 +256,22 @@ def corrected_joint(parts: Sequence[Information], profile_points: Sequence[Profi
     return with_profile(joint(parts), profile_ratio(profile_points))
 
 
+def with_sample_covariance(total: Information, covariance_z: np.ndarray | None) -> Information:
+    """`total` with the between-sample covariance C (P, P) added to its covariance: F (I + C F)⁻¹, which is
+    (F⁻¹ + C)⁻¹ where F is invertible and keeps a direction without information without any (None: `total`)."""
+    if covariance_z is None:
+        return total
+    matrix = total.matrix @ np.linalg.inv(np.eye(total.matrix.shape[0]) + np.asarray(covariance_z) @ total.matrix)
+    return from_matrix(total.label, 0.5 * (matrix + matrix.T))
+
+
 def report(
     parts: Sequence[Information],
     free_parameters: Sequence[str],
     mu: float,
     missing_kinds: Sequence[str] = (),
     profile_points: Sequence[ProfilePoint] = (),
+    sample_covariance_z: np.ndarray | None = None,
 ) -> dict:
     """The identifiability report (module doc) as a JSON-ready mapping.
 
@@ -262,10 +282,13 @@ def report(
         missing_kinds: the kinds of target the calibration was not given (named where a direction is not fixed).
         profile_points: the computed misfit profile along the worst direction (may be empty); its curvature
             corrects the joint information (`with_profile`) before the errors and the verdict.
+        sample_covariance_z: the between-sample covariance of the estimate (`calibration.sample_check`; None:
+            no check), added to the corrected joint's covariance (`with_sample_covariance`) before the errors
+            and the verdict.
     """
     curvature_only = joint(parts)
     ratio = profile_ratio(profile_points)
-    total = corrected_joint(parts, profile_points)
+    total = with_sample_covariance(corrected_joint(parts, profile_points), sample_covariance_z)
     errors_z = marginal_errors_z(total)
     relative = relative_errors(free_parameters, errors_z, mu)
     undetermined = [name for name, error in relative.items() if not error <= DETERMINED_RELATIVE_ERROR]
@@ -289,7 +312,8 @@ def report(
         "targets": [entry(part) for part in parts],
         "joint": entry(curvature_only),
         "profile_curvature_ratio": None if math.isnan(ratio) else ratio,
-        "joint_with_profile": entry(total),
+        "joint_with_profile": entry(corrected_joint(parts, profile_points)),
+        "joint_with_samples": None if sample_covariance_z is None else entry(total),
         "marginal_standard_error_z": [float(value) for value in errors_z],
         "relative_standard_error": relative,
         "determined_relative_error": DETERMINED_RELATIVE_ERROR,

@@ -36,8 +36,9 @@ result is flagged not converged).
 Gauss–Newton covariance is F⁻¹, F = Σ_t (Σ_k A_t,k)/σ_t² over those iterations, each target's σ_t² pooled
 over them; the standard error per parameter is the larger of that and the spread of the ẑ_k, sd/√K, mapped
 to kc/k2 and μ by the delta method (dkc = kc dz₀, dμ = μ(1 − μ) dz₁). The identifiability report and the
-misfit profile follow (`calibration.identifiability`, `calibration.session`). Neither error sees the noise of a
-target that states no errors (a synthetic target is an average over a finite run of the same noisy cell).
+misfit profile follow (`calibration.identifiability`, `calibration.session`). Neither error sees the difference
+between one sample of a cell and another (a target is one sample, the model another): the between-sample check
+after the loop adds it (`calibration.sample_check`, `with_sample_errors`).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ from calibration.optimizer import (
     selected_sums,
 )
 from calibration.regression import ResponseHistory, regressed_jacobian
+from calibration.sample_check import SampleRows, combined_error, row_weights, steady_jacobian
 from calibration.settings import PARAMETERS, CalibrationSettings
 from calibration.tester_block import TesterProblem, TesterProgress, TesterWindows, iterate_tester
 
@@ -437,14 +439,17 @@ def finished(settings: CalibrationSettings, progress: Progress) -> bool:
 class ParameterEstimate:
     """One fitted parameter: value, standard error and its parts (module doc): the Gauss–Newton error, the
     spread of the estimates, and the marginal error of the information corrected by the computed misfit
-    profile (`calibration.identifiability.with_profile`; NaN before the profile is computed). The standard
-    error is the largest of them."""
+    profile (`calibration.identifiability.with_profile`; NaN before the profile is computed), and the
+    between-sample error (`calibration.sample_check`; NaN before the check, 0 without one). The standard
+    error is the largest of the first three, and once the check is done, that and the between-sample error
+    in quadrature."""
 
     value: float
     standard_error: float
     gauss_newton_error: float
     spread_error: float
     profile_error: float = math.nan
+    sample_error: float = math.nan
 
 
 @dataclasses.dataclass(frozen=True)
@@ -542,12 +547,13 @@ def with_profile_errors(result: CalibrationEstimate, profile_errors: dict[str, f
     return dataclasses.replace(result, parameters=parameters)
 
 
-def misfit_at(parts: Parts, progress: Progress, z: np.ndarray, variances: tuple[float, ...]) -> tuple[float, int]:
-    """(χ², particle-steps): the joint χ² = Σ_t χ_t²/σ_t² of the parts run forward at the full z (2,) from `progress`
-    (which is left as it is: the runs branch off it): the locus cell's `profile_windows` forward windows, the locus
-    selected as the next iteration would, and the tester's iteration without its tangents (`identifiability.profile`)."""
+def residual_rows(parts: Parts, progress: Progress, z: np.ndarray) -> SampleRows:
+    """The standardised residuals of the parts run forward at the full z (2,) from `progress` (which is left as it is:
+    the runs branch off it): the locus cell's `profile_windows` forward windows, the locus selected as the next
+    iteration would, one row per pressure group; and the tester's iteration without its tangents, one row per
+    response (`calibration.sample_check.SampleRows`)."""
     settings = parts.settings
-    total, steps = 0.0, 0
+    counts, residuals, targets, steps = [], [], [], 0
     if parts.locus is not None:
         assert parts.locus_windows is not None and progress.locus is not None and parts.locus_target is not None
         windows, locus_progress = parts.locus_windows, progress.locus
@@ -556,15 +562,43 @@ def misfit_at(parts: Parts, progress: Progress, z: np.ndarray, variances: tuple[
         pooled = combine_all(sums)
         locus = windows.pooled_locus(pooled, selected_sums(settings, locus_progress.selection_sums, pooled))
         group_count, residual, _ = group_means(pressure_groups(parts.locus.target), locus)
-        total += float(np.sum(group_count * residual**2)) / variances[parts.locus_target]
+        counts.append(np.asarray(group_count, np.float64))
+        residuals.append(np.asarray(residual, np.float64))
+        targets.append(np.full(len(group_count), parts.locus_target))
         steps += settings.profile_windows * settings.window_steps * int(parts.locus.particles.radius_m.shape[0])
     if parts.tester is not None:
         assert parts.tester_windows is not None and progress.tester is not None
         iteration, _ = iterate_tester(parts.tester, parts.tester_windows, progress.tester, z, with_tangents=False)
-        for position, response in enumerate(parts.tester.responses):
-            total += float(iteration.residual[position] ** 2) / variances[response.target]
+        counts.append(np.ones(len(parts.tester.responses)))
+        residuals.append(np.asarray(iteration.residual, np.float64))
+        targets.append(np.array([response.target for response in parts.tester.responses]))
         steps += iteration.particle_steps
-    return total, steps
+    return SampleRows(np.concatenate(counts), np.concatenate(residuals), np.concatenate(targets).astype(int), steps)
+
+
+def misfit_at(parts: Parts, progress: Progress, z: np.ndarray, variances: tuple[float, ...]) -> tuple[float, int]:
+    """(χ², particle-steps): the joint χ² = Σ_t χ_t²/σ_t² of the parts run forward at the full z (2,) from `progress`
+    (`residual_rows`; `identifiability.profile`)."""
+    rows = residual_rows(parts, progress, z)
+    return float(np.sum(row_weights(rows.count, rows.target, variances) * rows.residual**2)), rows.particle_steps
+
+
+def steady_response(parts: Parts, progress: Progress) -> np.ndarray:
+    """(G, P) the steady response of `residual_rows`' rows (`calibration.sample_check.steady_jacobian`): the locus's
+    groups, then the tester's responses, each regressed over the loop's iterations."""
+    histories = [history for history in (None if progress.locus is None else progress.locus.responses, progress.tester_responses) if history is not None]
+    return np.concatenate([steady_jacobian(history) for history in histories])
+
+
+def with_sample_errors(result: CalibrationEstimate, errors: dict[str, float]) -> CalibrationEstimate:
+    """`result` with each fitted parameter's `sample_error` from `errors` (name -> error; a fixed parameter gets 0) and
+    its standard error √(e² + e_sample²), e the largest of the loop's parts (`calibration.sample_check`)."""
+    parameters = {}
+    for name, parameter in result.parameters.items():
+        error = errors.get(name, 0.0)
+        loop_error = max(parameter.gauss_newton_error, parameter.spread_error, 0.0 if math.isnan(parameter.profile_error) else parameter.profile_error)
+        parameters[name] = dataclasses.replace(parameter, sample_error=error, standard_error=combined_error(loop_error, error))
+    return dataclasses.replace(result, parameters=parameters)
 
 
 def to_z(kc_over_k2: float, mu: float) -> np.ndarray:

@@ -1,17 +1,20 @@
 """What a calibration writes: `result.json`, `history.csv` and `calibration.png` (docs/calibration.md).
 
 - `result.json`: `adhesive_over_elastic` and `friction_coefficient`, each `{"value",
-  "standard_error", "gauss_newton_error", "spread_error", "profile_error", "fitted"}`; `correlation`
+  "standard_error", "gauss_newton_error", "spread_error", "profile_error", "sample_error", "fitted"}`;
+  `correlation`
   (kc–μ); `converged`, `iterations`, `iterations_averaged`, `loss` (the last iteration's misfit),
   `particle_steps`, `forward_run_equivalents` (the cost in forward runs, `ForwardRun`: the starts'
   particle-steps (`start_particle_steps`: the locus cell's pre-shear or a start sweep's members, the
   tester's cells) plus the windows' (differentiated ones at their measured cost against a forward
-  window), the tester's iterations' and the profile's, over the particle-steps of the runs that made the
-  targets), `window_run_equivalents`, `profile_run_equivalents`, `forward_run` (that unit and where it
+  window), the tester's iterations', the profile's and the between-sample check's, over the particle-steps
+  of the runs that made the targets), `window_run_equivalents`, `profile_run_equivalents`,
+  `sample_run_equivalents`, `forward_run` (that unit and where it
   comes from), `wall_s`, `compile_s`, the targets' descriptions and scalings, the settings, the start,
   the locus cell and the tester; `identifiability`: the report of `calibration.identifiability.report`
   (the information's eigenvalues and eigenvectors per target and joint, the best- and worst-fixed
-  combinations, the profile, whether every parameter is fixed to 10 %, the verdict).
+  combinations, the profile, the between-sample check (`sample_check`), whether every parameter is fixed
+  to 10 %, the verdict).
 - `history.csv`: one row per iteration, the columns of `calibration.loop.IterationRecord` (tuples as
   `;`-separated values).
 - `calibration.png`: the termination-locus target with the simulated locus of the last iteration (the
@@ -91,25 +94,29 @@ class ForwardRun:
 
 def cost(
     history: tuple[IterationRecord, ...], particle_count: int, start_particle_steps: int, unit: ForwardRun,
-    profile_particle_steps: int = 0, profile_wall_s: float = 0.0,
+    profile_particle_steps: int = 0, profile_wall_s: float = 0.0, sample_particle_steps: int = 0, sample_wall_s: float = 0.0,
 ) -> dict[str, Any]:
     """The cost of the iterations `history` (the locus cell of `particle_count` particles and the tester), from starts
-    (the locus cell's pre-shear or sweep, the tester's cells) that took `start_particle_steps`, and of the misfit
-    profile's forward runs (`profile_particle_steps`, `profile_wall_s`), in particle-steps and in forward runs `unit`
-    (module doc), and their wall time."""
+    (the locus cell's pre-shear or sweep, the tester's cells) that took `start_particle_steps`, of the misfit
+    profile's forward runs (`profile_particle_steps`, `profile_wall_s`) and of the between-sample check's
+    (`sample_particle_steps`, `sample_wall_s`: its samples' starts and runs), in particle-steps and in forward runs
+    `unit` (module doc), and their wall time."""
     windows = float(sum(record.forward_equivalent_steps for record in history)) * particle_count
     windows += float(sum(record.tester_forward_equivalent_particle_steps for record in history))
     return {
-        "particle_steps": int(sum(record.particle_steps for record in history)) + int(profile_particle_steps),
+        "particle_steps": int(sum(record.particle_steps for record in history)) + int(profile_particle_steps) + int(sample_particle_steps),
         "forward_equivalent_particle_steps": windows,
         "start_particle_steps": int(start_particle_steps),
         "profile_particle_steps": int(profile_particle_steps),
+        "sample_particle_steps": int(sample_particle_steps),
         "forward_run": dataclasses.asdict(unit),
-        "forward_run_equivalents": (windows + start_particle_steps + profile_particle_steps) / unit.particle_steps,
+        "forward_run_equivalents": (windows + start_particle_steps + profile_particle_steps + sample_particle_steps) / unit.particle_steps,
         "window_run_equivalents": windows / unit.particle_steps,
         "profile_run_equivalents": profile_particle_steps / unit.particle_steps,
-        "wall_s": float(sum(record.wall_s for record in history)) + float(profile_wall_s),
+        "sample_run_equivalents": sample_particle_steps / unit.particle_steps,
+        "wall_s": float(sum(record.wall_s for record in history)) + float(profile_wall_s) + float(sample_wall_s),
         "profile_wall_s": float(profile_wall_s),
+        "sample_wall_s": float(sample_wall_s),
     }
 
 
@@ -132,6 +139,7 @@ def result_document(
             "gauss_newton_error": estimate.gauss_newton_error,
             "spread_error": estimate.spread_error,
             "profile_error": estimate.profile_error,
+            "sample_error": None if np.isnan(estimate.sample_error) else estimate.sample_error,
             "fitted": name in settings.free_parameters,
         }
     document["correlation"] = None if np.isnan(result.correlation) else result.correlation

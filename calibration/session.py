@@ -16,11 +16,13 @@
 4. profiles the joint misfit along the worst-fixed direction (`calibration.identifiability`: 7 points, the
    parts run forward from their last state), corrects the errors by it, and writes result.json with the
    identifiability report (one entry per target and the joint one) and calibration.png with the confidence
-   regions (`calibration.report`).
+   regions (`calibration.report`); before that, the between-sample check (`sample_check`,
+   `calibration.sample_check`) runs the parts at the estimate on their own sample and on `sample_checks`
+   others, and adds the spread of the estimate between samples to its errors and to the report.
 
 Resume (`resume=True`): the checkpoint must be of the same calibration (its identity: the targets' file
 digests, scalings, binning, configs, start, settings except `max_iterations`, which a resume may raise to go
-on, and `profile_windows`); the loop continues from its iteration bit for bit (an iteration depends only on
+on, `profile_windows` and `sample_checks`); the loop continues from its iteration bit for bit (an iteration depends only on
 the checkpoint's states, z and capacities). An interrupt (Ctrl-C) loses at most the iteration in progress.
 One writer: the output folder's `result.json` holds the writer lock for the whole calibration.
 """
@@ -42,17 +44,20 @@ from jdem.errors import ConfigError
 from jdem.forward import ring_window_spec
 from jdem.runs.driver import canonical_config_toml, log_growth
 from jdem.runs.file_safety import writer_lock
-from jdem.scenarios import RunnableConfig
+from jdem.runs.restart import Restart
+from jdem.scenarios import RunnableConfig, shear_tester
 
 from calibration.checkpoint import Templates, check_resumable, load_calibration, save_calibration
 from calibration.identifiability import (
     PROFILE_STEPS,
     corrected_joint,
+    errors_of_parameters,
     from_matrix,
     parameter_errors,
     profile,
     region_boundary,
     report,
+    with_sample_covariance,
 )
 from calibration.loop import (
     CalibrationEstimate,
@@ -64,11 +69,14 @@ from calibration.loop import (
     finished,
     iterate,
     misfit_at,
+    residual_rows,
+    steady_response,
     to_z,
     with_profile_errors,
+    with_sample_errors,
 )
 from calibration.objective import from_unconstrained, with_relative_uncertainty
-from calibration.optimizer import Problem, Windows, make_optimizer
+from calibration.optimizer import Problem, Windows, forward_windows, make_optimizer
 from calibration.report import (
     CHECKPOINT_FILE,
     HISTORY_FILE,
@@ -82,7 +90,8 @@ from calibration.report import (
     write_result,
 )
 from calibration.settings import CalibrationSettings
-from calibration.start import CalibrationStart, checkpoint_start, file_sha256, presheared_start, sweep_start
+from calibration.sample_check import SampleCheck, check, spans_every_parameter
+from calibration.start import CalibrationStart, checkpoint_start, file_sha256, other_fill, presheared_start, sweep_start
 from calibration.targets import Target, binned
 from calibration.tester_block import TesterWindows, start_cells, tester_problem
 from calibration.tester_targets import KINDS, AnyTarget, YieldLocusTarget, read_any_target, with_relative_errors
@@ -204,6 +213,62 @@ def calibration_start(job: CalibrationJob, target: Target, show_progress: bool, 
     return checkpoint_start(job.start_checkpoint or presheared_start(job.config, job.cache_folder, show_progress, log))
 
 
+def locus_problem(restart: Restart, target: Target, settings: CalibrationSettings, stated: bool) -> Problem:
+    """The termination locus's problem on the cell of `restart` (its window: `jdem.forward.ring_window_spec`)."""
+    spec, kernel = ring_window_spec(
+        restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
+        pressure_scale_Pa=settings.pressure_scale_Pa,
+    )
+    return Problem(spec, kernel, target, None, restart.law, restart.particles, settings, stated)
+
+
+def sample_check(job: CalibrationJob, parts: Parts, progress: Progress, result: CalibrationEstimate, show_progress: bool, log: Log) -> SampleCheck | None:
+    """The between-sample check at the estimate of `result` (`calibration.sample_check`): the parts on their own sample (as the
+    loop left them) and on `sample_checks` others. Another sample of the locus cell is the cached pre-shear of its
+    config at the next seed (`other_fill`), sheared at z for as many windows as the loop's cell was; another of the
+    tester, a fresh sample from the fill of the seed after those the loop used. None without a check, and where the
+    loop's iterations did not move every fitted parameter (`spans_every_parameter`: nothing to project on)."""
+    settings = parts.settings
+    if settings.sample_checks == 0:
+        return None
+    jacobian = steady_response(parts, progress)
+    if not spans_every_parameter(jacobian, np.ones(jacobian.shape[0])):
+        log("between-sample check: skipped, the loop's iterations did not move every fitted parameter (no steady response to project on)")
+        return None
+    z = result.centre_z
+    log(f"between-sample check: the cells at the estimate on their own sample and {settings.sample_checks} other(s)")
+    started = time.perf_counter()
+    labels, rows = ["own sample"], [residual_rows(parts, progress, z)]
+    windows_run = progress.iteration * (settings.relaxation_windows + settings.measured_windows)
+    for offset in range(1, settings.sample_checks + 1):
+        sample_parts, sample_progress, names, steps = parts, progress, [], 0
+        if parts.locus is not None:
+            assert job.config is not None
+            seed = job.config.run.seed + offset
+            start = checkpoint_start(presheared_start(other_fill(job.config, seed), job.cache_folder, show_progress, log))
+            problem = locus_problem(start.restart, parts.locus.target, settings, parts.locus.measured_sd)
+            windows = Windows(problem)
+            timings = {"forward": 0.0, "measured": 0.0}
+            system, state, _ = forward_windows(windows, start.restart.system, start.restart.state, jnp.asarray(z), windows_run, timings)
+            sample_parts = dataclasses.replace(sample_parts, locus=problem, locus_windows=windows)
+            sample_progress = dataclasses.replace(sample_progress, locus=LocusProgress(system, state))
+            steps += start.particle_steps + windows_run * settings.window_steps * start.restart.particles.count
+            names.append(f"ring cell seed {seed}")
+        if parts.tester is not None:
+            config = parts.tester.config
+            seed = config.run.seed + settings.tester_samples + offset - 1
+            tester = shear_tester.build(other_fill(config, seed), show_progress)
+            sample_parts = dataclasses.replace(sample_parts, tester=dataclasses.replace(parts.tester, tester=tester, samples=(tester,), history="fresh"))
+            names.append(f"tester seed {seed}")
+        sample = residual_rows(sample_parts, sample_progress, z)
+        labels.append(", ".join(names))
+        rows.append(dataclasses.replace(sample, particle_steps=sample.particle_steps + steps))
+        log(f"sample check {offset}/{settings.sample_checks} ({labels[-1]}) done")
+    tester_factor = 1.0 + 1.0 / settings.tester_samples if settings.tester_history == "fresh" else 2.0
+    factor = np.where(rows[0].target == parts.locus_target, 2.0, tester_factor) if parts.locus_target is not None else np.full(rows[0].count.size, tester_factor)
+    return check(labels, rows, jacobian, result.target_variances, factor, time.perf_counter() - started)
+
+
 def calibrate(job: CalibrationJob, resume: bool, force: bool, show_progress: bool, log: Log) -> CalibrationEstimate:
     """Run the calibration of `job` (module doc); returns its estimate."""
     result_path = job.out / RESULT_FILE
@@ -239,8 +304,8 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     identity: dict[str, Any] = {
         "targets_sha256": [file_sha256(path) for path in job.target_paths],
         "target_scalings": [list(target.scalings) for target in targets],
-        "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key not in ("max_iterations", "profile_windows")},
-    }  # max_iterations may change on a resume (it extends the calibration), and profile_windows (the loop does not use it)
+        "settings": {key: value for key, value in dataclasses.asdict(settings).items() if key not in ("max_iterations", "profile_windows", "sample_checks")},
+    }  # max_iterations may change on a resume (it extends the calibration), and profile_windows and sample_checks (the loop does not use them)
     parts = Parts(settings, entries)
     start_kc = start_mu = None
     locus_start = None
@@ -253,11 +318,8 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
         assert isinstance(target, Target) and job.config is not None
         start = calibration_start(job, target, show_progress, log)
         restart = start.restart
-        spec, kernel = ring_window_spec(
-            restart.config, restart.state, restart.particles, settings.window_steps, settings.steps_per_frame,
-            pressure_scale_Pa=settings.pressure_scale_Pa,
-        )
-        problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, stated[index])
+        problem = locus_problem(restart, target, settings, stated[index])
+        spec = problem.spec
         parts = dataclasses.replace(parts, locus=problem, locus_windows=Windows(problem), locus_target=index)
         contact = restart.config.contact
         start_kc, start_mu = contact.adhesive_over_elastic, contact.friction_coefficient
@@ -366,19 +428,28 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     )
     profile_wall_s = time.perf_counter() - profile_started
     corrected = corrected_joint(information, points)
-    result = with_profile_errors(result, parameter_errors(corrected, settings.free_parameters, result.parameters["kc"].value, result.parameters["mu"].value))
+    kc_over_k2, mu = result.parameters["kc"].value, result.parameters["mu"].value
+    result = with_profile_errors(result, parameter_errors(corrected, settings.free_parameters, kc_over_k2, mu))
+    between = sample_check(job, parts, progress, result, show_progress, log)
+    if between is not None:
+        result = with_sample_errors(result, errors_of_parameters(settings.free_parameters, between.errors_z, kc_over_k2, mu))
+        shown = ", ".join(f"{name} ± {result.parameters[name].sample_error:.3g}" for name in settings.free_parameters)
+        log(f"between-sample errors: {shown} (over {len(between.samples)} samples)")
+    sample_covariance = None if between is None else between.covariance_z
     given = set(kinds) | {"bulk_density" for target in targets if isinstance(target, YieldLocusTarget)
                           and any(preshear.bulk_density_kg_per_m3 is not None for preshear in target.preshears)}
     missing = [kind.replace("_", " ") for kind in KINDS if kind not in given]
-    identifiability = report(information, settings.free_parameters, result.parameters["mu"].value, missing, points)
+    identifiability = report(information, settings.free_parameters, result.parameters["mu"].value, missing, points, sample_covariance)
+    identifiability["sample_check"] = None if between is None else between.as_dict()
     if not result.converged:
         identifiability["verdict"] = "NOT CONVERGED (the iteration limit ended the loop: the estimate is where it stopped). " + identifiability["verdict"]
     log(f"identifiability: {identifiability['verdict']}")
-    run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s)
+    run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s,
+                    0 if between is None else between.particle_steps, 0.0 if between is None else between.wall_s)
     document = result_document(result, settings, progress, run_cost, compile_before + parts.compile_s, context)
     document["identifiability"] = identifiability
     write_result(job.out / RESULT_FILE, document)
-    regions = [(part.label, *region_boundary(result.centre_z, free, part)) for part in (*information, corrected)]
+    regions = [(part.label, *region_boundary(result.centre_z, free, part)) for part in (*information, with_sample_covariance(corrected, sample_covariance))]
     plot = calibration_png(parts, progress, result, regions, points, identifiability["verdict"])
     write_bytes_atomically(job.out / PLOT_FILE, plot, "the calibration plot")
     return result

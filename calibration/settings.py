@@ -42,6 +42,9 @@ class CalibrationSettings:
             1/(1 − m) iterations (0: the iteration's own windows only).
         profile_windows: forward windows at each point of the misfit profile along the worst-fixed
             direction (`calibration.identifiability.profile`, 7 points after the loop; >= 1).
+        sample_checks: other samples of the cells the parts run on at the estimate after the loop, for the
+            between-sample error (`calibration.sample_check`: the ring cell's and the tester's fills of the next
+            seeds; >= 0, 0: no check, 1 or more: the calibration's own sample and these).
         design_step: h (z, >= 0): iterations 2, …, P + 1 run at the start + h along one free parameter each
             (`calibration.loop`'s design; 0: none).
         tester_history: the tester samples' history, "fresh" (a new sample from the fill, consolidated and
@@ -72,6 +75,7 @@ class CalibrationSettings:
     jacobian_prior_weight: float = 0.05
     selection_memory: float = 0.75
     profile_windows: int = 20
+    sample_checks: int = 2
     design_step: float = 0.5
     tester_history: str = "fresh"
     tester_samples: int = 1
@@ -89,7 +93,7 @@ class CalibrationSettings:
             ("relaxation_windows", self.relaxation_windows, 1), ("measured_windows", self.measured_windows, 1),
             ("max_iterations", self.max_iterations, 1), ("patience", self.patience, 1),
             ("profile_windows", self.profile_windows, 1), ("tester_window_steps", self.tester_window_steps, 1),
-            ("tester_samples", self.tester_samples, 1),
+            ("tester_samples", self.tester_samples, 1), ("sample_checks", self.sample_checks, 0),
         )
         for name, value, least in integers:
             if not (isinstance(value, int) and value >= least):

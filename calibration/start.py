@@ -29,7 +29,7 @@ import hashlib
 import math
 import os
 from pathlib import Path
-from typing import Callable
+from typing import Callable, TypeVar
 
 import numpy as np
 
@@ -46,6 +46,8 @@ from jdem.scenarios.run_config import make_schedule, resolve_time_step
 
 from calibration.objective import locus_misfit
 from calibration.targets import Target
+
+ConfigWithFilling = TypeVar("ConfigWithFilling")  # a frozen config dataclass with `run.seed` and `filling.file`
 
 
 def default_cache_folder() -> Path:
@@ -95,6 +97,12 @@ def cached_and_complete(config: RunnableConfig, paths: OutputPaths) -> bool:
     time_step_s, _ = resolve_time_step(config.contact, config.particles, config.run.time_step_s)
     chunk_count = make_schedule(config.run, time_step_s).chunk_count
     return metadata.get("config_toml") == canonical_config_toml(config) and int(metadata.get("chunks_done", -1)) == chunk_count
+
+
+def other_fill(config: ConfigWithFilling, seed: int) -> ConfigWithFilling:
+    """`config` (a ring cell's or a tester's) at `run.seed = seed`, filled into the cache (a `[filling] file` holds
+    the config's own seed's packing)."""
+    return dataclasses.replace(config, run=dataclasses.replace(config.run, seed=seed), filling=dataclasses.replace(config.filling, file=None))
 
 
 def file_sha256(path: Path) -> str:

@@ -65,6 +65,7 @@ from jdem.simulate.engine import SimulationState, System, grow_until_fits, initi
 
 from calibration.objective import from_unconstrained
 from calibration.settings import TESTER_HISTORIES
+from calibration.start import other_fill
 from calibration.tester_targets import PRESHEAR_GROUPING, DensityTarget, YieldLocusTarget
 
 Log = Callable[[str], None]
@@ -231,11 +232,6 @@ def tester_problem(
     cells, responses = tester_responses(targets)
     chunk_s = config.run.steps_per_chunk * tester.time_step_s
     return TesterProblem(tester, config, cells, responses, chunks_lasting(relaxation_s, chunk_s), measured_steps, history, fills)
-
-
-def other_fill(config: ShearTesterConfig, seed: int) -> ShearTesterConfig:
-    """`config` at `run.seed = seed`, filled into the cache (a `[filling] file` holds the config's own seed's packing)."""
-    return dataclasses.replace(config, run=dataclasses.replace(config.run, seed=seed), filling=dataclasses.replace(config.filling, file=None))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -350,7 +350,7 @@ def _calibrate(cell: dict[str, Path], out: Path, *extra: str) -> int:
         "calibrate", "--target", str(cell["target"]), "--config", str(cell["config"]), "--out", str(out),
         "--start-checkpoint", str(cell["checkpoint"]), "--window-steps", str(WINDOW_STEPS), "--steps-per-frame", "50",
         "--relaxation-windows", "1", "--measured-windows", "1", "--start", "kc_over_k2=0.3,mu=0.1", "--no-progress",
-        "--profile-windows", "1", *extra,
+        "--profile-windows", "1", "--sample-checks", "0", *extra,
     ])
 
 
@@ -448,7 +448,7 @@ def test_a_start_sweep_gives_its_member_nearest_the_target_at_that_members_param
     arguments = [
         "calibrate", "--target", str(target), "--config", str(cell["config"]), "--out", str(out), "--drop-tensile",
         "--target-bins", "0", "--window-steps", str(WINDOW_STEPS), "--steps-per-frame", "50", "--relaxation-windows", "1",
-        "--measured-windows", "1", "--iterations", "1", "--no-progress", "--profile-windows", "1",
+        "--measured-windows", "1", "--iterations", "1", "--no-progress", "--profile-windows", "1", "--sample-checks", "0",
     ]
     capsys.readouterr()
     assert main([*arguments, "--start-sweep", str(sweep), "--sweep-from", "0"]) == 0

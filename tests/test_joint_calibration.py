@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -43,12 +44,14 @@ def cells(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     density = folder / "density.csv"
     density.write_text("consolidation_stress_Pa,bulk_density_kg_per_m3\n150,1200\n")
     return {"config": config, "checkpoint": run.with_suffix(".checkpoint.h5"), "tester": tester, "locus": locus,
-            "yield": yield_locus, "density": density}
+            "yield": yield_locus, "density": density, "cache": folder / "starts"}
 
 
-def _calibrate(cells: dict[str, Path], out: Path, targets: tuple[str, ...], *extra: str, ring: bool = True, tester: bool = True) -> int:
+def _calibrate(cells: dict[str, Path], out: Path, targets: tuple[str, ...], *extra: str, ring: bool = True, tester: bool = True,
+               sample_checks: int = 0) -> int:
     arguments = ["calibrate", "--out", str(out), "--no-progress", "--start", "kc_over_k2=0.2,mu=0.3", "--iterations", "2",
-                 "--profile-windows", "1", "--tester-relaxation", "0.001", "--tester-window-steps", "100"]
+                 "--profile-windows", "1", "--tester-relaxation", "0.001", "--tester-window-steps", "100",
+                 "--sample-checks", str(sample_checks), "--cache", str(cells["cache"])]
     for name in targets:
         arguments += ["--target", str(cells[name])]
     if ring:
@@ -64,19 +67,34 @@ def _calibrate(cells: dict[str, Path], out: Path, targets: tuple[str, ...], *ext
 def test_a_locus_a_yield_locus_and_a_density_calibrate_together_and_resume_bit_for_bit(cells: dict[str, Path], tmp_path: Path, capsys) -> None:
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     everything = ("locus", "yield", "density")
-    assert _calibrate(cells, straight, everything) == 0
+    assert _calibrate(cells, straight, everything, "--iterations", "3", sample_checks=1) == 0  # 3: the design moves both parameters
     document = json.loads((straight / "result.json").read_text())
+    between = document["identifiability"]["sample_check"]  # the cells at the estimate on their own sample and on the next seeds' fills
+    ring_seed = parse_config(tomllib.loads(cells["config"].read_text())).run.seed
+    tester_seed = parse_config(tomllib.loads(cells["tester"].read_text())).run.seed
+    assert between["samples"] == ["own sample", f"ring cell seed {ring_seed + 1}, tester seed {tester_seed + 1}"] and between["degrees_of_freedom"] == 1
+    shifts = np.array(between["shifts_z"])
+    np.testing.assert_allclose(shifts.sum(axis=0), 0.0, atol=1e-12)  # about the samples' mean
+    np.testing.assert_allclose(between["covariance_z"], 2.0 * np.outer(shifts[0], shifts[0]), rtol=1e-9, atol=1e-15)
+    assert document["sample_particle_steps"] == between["particle_steps"] > 0 and document["sample_run_equivalents"] > 0.0
+    for key, index in (("adhesive_over_elastic", 0), ("friction_coefficient", 1)):
+        parts = document[key]
+        loop = max(parts["gauss_newton_error"], parts["spread_error"], parts["profile_error"])
+        factor = parts["value"] if index == 0 else parts["value"] * (1.0 - parts["value"])
+        assert parts["sample_error"] == pytest.approx(factor * math.sqrt(between["covariance_z"][index][index]), rel=1e-9)
+        assert parts["standard_error"] == pytest.approx(math.hypot(loop, parts["sample_error"]), rel=1e-12)
+    assert document["identifiability"]["joint_with_samples"] is not None
     assert [target["kind"] for target in document["targets"]] == ["termination_locus", "yield_locus", "bulk_density"]
     report = document["identifiability"]
     assert [entry["label"] for entry in report["targets"]] == ["termination locus (locus.csv)", "yield locus (yield.csv)", "bulk density (density.csv)"]
     assert len(report["profile"]) == 7 and all(math.isfinite(point["chi_squared"]) for point in report["profile"])
-    assert report["verdict"].startswith("NOT CONVERGED") and not document["converged"]  # 2 iterations: the limit ended it
+    assert report["verdict"].startswith("NOT CONVERGED") and not document["converged"]  # 3 iterations: the limit ended it
     tester = document["tester"]
     assert tester["preshear_cells_Pa"] == [150.0, 300.5] and len(tester["responses"]) == 5
     assert [r["quantity"] for r in tester["responses"]] == ["preshear_shear", "yield_shear", "yield_shear", "bulk_density", "bulk_density"]
     assert document["forward_run"]["source"] == "config+tester" and document["forward_run_equivalents"] > 0.0
     history = (straight / "history.csv").read_text().splitlines()
-    assert len(history) == 3 and "tester_values" in history[0] and "design" in history[0]
+    assert len(history) == 4 and "tester_values" in history[0] and "design" in history[0]
     first = dict(zip(history[0].split(","), history[1].split(",")))
     second = dict(zip(history[0].split(","), history[2].split(",")))
     for row in (first, second):  # each iteration records its own variances: a tester target's max(1, Σr²/(n − P))
@@ -91,7 +109,7 @@ def test_a_locus_a_yield_locus_and_a_density_calibrate_together_and_resume_bit_f
         assert math.isfinite(document[key]["value"]) and document[key]["standard_error"] > 0.0
 
     assert _calibrate(cells, resumed, everything, "--iterations", "1") == 0
-    assert _calibrate(cells, resumed, everything, "--resume") == 0
+    assert _calibrate(cells, resumed, everything, "--iterations", "3", "--resume") == 0
     assert differing_datasets(straight / "calibration.checkpoint.h5", resumed / "calibration.checkpoint.h5") == []
     capsys.readouterr()
 

@@ -33,6 +33,10 @@ Options beyond the files:
   eigen decomposition, the best- and worst-fixed combinations of (log kc/k2, logit μ), a misfit
   profile along the worst one computed at 7 points, and a verdict that says NOT DETERMINED where a
   fitted parameter is not fixed to 10 %. It is printed, in result.json and in calibration.png.
+- `--sample-checks N` (default 2): after the loop the cells run at the estimate on their own sample
+  and on N others (the ring cell's and the tester's fills of the next seeds), and the spread of the
+  estimate between samples is added to its errors and to the report (`calibration.sample_check`);
+  0 skips it.
 - `--start-sweep SWEEP` starts from the best member of a `jdem sweep` of the cell over a coarse
   grid of (kc/k2, μ): the member whose locus (over t ≥ `--sweep-from`, default the second half of
   its run) is nearest the target, at its own parameters and with its sheared packing
@@ -99,6 +103,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--profile-windows", type=int, default=defaults.profile_windows,
         help=f"forward windows at each of the 7 points of the misfit profile along the worst-fixed direction (default {defaults.profile_windows})",
+    )
+    parser.add_argument(
+        "--sample-checks", type=int, default=defaults.sample_checks,
+        help=f"other samples (fills of the next seeds) run at the estimate for the between-sample error (default {defaults.sample_checks}; 0 none)",
     )
     parser.add_argument("--design-step", type=float, default=defaults.design_step, help=f"iterations 2..P+1 move one parameter each by this in z (default {defaults.design_step:g}; 0 none)")
     parser.add_argument(
@@ -195,6 +203,7 @@ def handle(args: argparse.Namespace) -> int:
         patience=args.patience,
         pressure_scale_Pa=args.pressure_scale,
         profile_windows=args.profile_windows,
+        sample_checks=args.sample_checks,
         design_step=args.design_step,
         tester_history=args.tester_history,
         tester_samples=args.tester_samples,
