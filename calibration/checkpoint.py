@@ -11,7 +11,8 @@
 - with tester targets, the tester: `/tester/cell_K/state/...` the state of pre-shear cell K,
   `/tester/model_values` the last iteration's responses, `/tester/responses/...` as `/responses/...`;
 - attributes: `format` = "jdem-calibration-checkpoint", `schema_version`, `identity` (the JSON
-  of what the calibration is: targets, settings, start, cells; a resume must match it),
+  of what the calibration is: targets, settings, start, cells; a resume must match it, a setting added
+  to jdem since the checkpoint was written counting as its default, `identity_differences`),
   `history` (the JSON list of the iterations' `IterationRecord`s), the contact-list sizes of the locus
   cell (`contact_list`) and of the tester's cells (`tester_contact_lists`), `tester_start_particle_steps`,
   `compile_s`, and `sha256` over all of it (`jdem.runs.checkpoint.digest`), verified on load.
@@ -41,6 +42,7 @@ from jdem.simulate.engine import SimulationState, System
 
 from calibration.loop import IterationRecord, LocusProgress, Progress
 from calibration.regression import ResponseHistory
+from calibration.settings import CalibrationSettings
 from calibration.tester_block import TesterCell, TesterProgress
 
 FORMAT = "jdem-calibration-checkpoint"
@@ -125,6 +127,19 @@ def _record(row: dict[str, Any]) -> IterationRecord:
     return IterationRecord(**{key: tuple(value) if key in tuples else value for key, value in row.items()})
 
 
+def identity_differences(saved: dict[str, Any], identity: dict[str, Any]) -> str:
+    """What differs between a checkpoint's identity `saved` and the calibration's `identity`, for people ("" where
+    they are the same). A setting that `saved` does not record was added to jdem after the checkpoint was written,
+    and the older jdem ran as its default does: it is compared as that default."""
+    saved, expected = (json.loads(json.dumps(mapping, sort_keys=True)) for mapping in (saved, identity))
+    if "settings" in saved and "settings" in expected:
+        defaults = json.loads(json.dumps(dataclasses.asdict(CalibrationSettings())))
+        later = {key: defaults[key] for key in expected["settings"] if key not in saved["settings"] and key in defaults}
+        saved = {**saved, "settings": {**later, **saved["settings"]}}
+    keys = sorted(key for key in set(saved) | set(expected) if saved.get(key) != expected.get(key))
+    return "; ".join(f"{key}: {saved.get(key)!r} in the checkpoint, {expected.get(key)!r} now" for key in keys)
+
+
 def load_calibration(path: Path, identity: dict[str, Any], templates: Templates) -> SavedCalibration:
     """Read and verify the checkpoint; `ConfigError` if it is of another calibration (listing what differs)."""
     handle, _ = open_h5(path)
@@ -141,11 +156,8 @@ def load_calibration(path: Path, identity: dict[str, Any], templates: Templates)
     stored = metadata.pop("sha256", None)
     if stored != digest(arrays, metadata):
         raise CorruptFileError(path, "checksum mismatch: the calibration checkpoint is corrupt")
-    saved_identity = json.loads(metadata["identity"])
-    expected = json.loads(json.dumps(identity, sort_keys=True))
-    if saved_identity != expected:
-        keys = sorted(key for key in set(saved_identity) | set(expected) if saved_identity.get(key) != expected.get(key))
-        differences = "; ".join(f"{key}: {saved_identity.get(key)!r} in the checkpoint, {expected.get(key)!r} now" for key in keys)
+    differences = identity_differences(json.loads(metadata["identity"]), identity)
+    if differences:
         message = f"{path} is the checkpoint of another calibration ({differences}); use the same options, or --force to start again"
         raise ConfigError("--resume", str(path), "the same targets, configs and options as the checkpoint's", message)
 

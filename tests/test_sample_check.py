@@ -71,3 +71,18 @@ def test_the_covariance_widens_the_reports_joint_and_the_errors_add_in_quadratur
     combined = with_sample_errors(result, {"kc": 0.03, "mu": 0.02})
     assert combined.parameters["kc"].standard_error == pytest.approx(0.05) and combined.parameters["kc"].sample_error == 0.03
     assert combined.parameters["mu"].standard_error == pytest.approx(math.hypot(0.01, 0.02))
+
+
+def test_a_checkpoint_from_before_a_setting_resumes_as_its_default_and_not_as_another_value() -> None:
+    """A calibration checkpoint written before a setting existed (here `tester_samples`) records no value for it: the
+    older jdem ran as the default does, so it resumes with the default and is refused with another value."""
+    from calibration.checkpoint import identity_differences
+    from calibration.settings import CalibrationSettings
+    import dataclasses as dc
+
+    settings = dc.asdict(CalibrationSettings())
+    older = {"start": {"mu": 0.3}, "settings": {key: value for key, value in settings.items() if key != "tester_samples"}}
+    assert identity_differences(older, {"start": {"mu": 0.3}, "settings": settings}) == ""
+    other = identity_differences(older, {"start": {"mu": 0.3}, "settings": {**settings, "tester_samples": 3}})
+    assert "tester_samples" in other and "3" in other
+    assert "start" in identity_differences(older, {"start": {"mu": 0.4}, "settings": settings})
