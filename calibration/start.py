@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 import math
 import os
+import time
 from pathlib import Path
 from typing import Callable, TypeVar
 
@@ -36,6 +37,7 @@ import numpy as np
 from jdem.analysis.locus import locus_bins, scaled_min_strain_rate_per_s
 from jdem.errors import ConfigError, SimulationError
 from jdem.runs.driver import OutputPaths, Outcome, canonical_config_toml, resume, start, toml_differences
+from jdem.runs.file_safety import OutputLockedError
 from jdem.runs.checkpoint import read_checkpoint_file
 from jdem.runs.restart import Restart, load_restart_and_digest
 from jdem.runs.run_averaging import default_window_fields
@@ -47,6 +49,7 @@ from jdem.scenarios.run_config import make_schedule, resolve_time_step
 from calibration.objective import locus_misfit
 from calibration.targets import Target
 
+LOCK_POLL_S = 5.0  # how often a calibration looks whether another process has finished the pre-shear it waits for
 ConfigWithFilling = TypeVar("ConfigWithFilling")  # a frozen config dataclass with `run.seed` and `filling.file`
 
 
@@ -61,15 +64,32 @@ def preshear_paths(config: RunnableConfig, cache_folder: Path) -> OutputPaths:
     return OutputPaths(cache_folder / f"preshear-{key}.h5")
 
 
-def presheared_start(config: RunnableConfig, cache_folder: Path, show_progress: bool, log: Callable[[str], None]) -> Path:
+def presheared_start(
+    config: RunnableConfig, cache_folder: Path, show_progress: bool, log: Callable[[str], None], poll_s: float = LOCK_POLL_S,
+) -> Path:
     """The checkpoint of the pre-sheared start of `config`, running (or finishing) its pre-shear first if needed.
+    Where another process is running that pre-shear (it holds its writer's lock), waits for it, looking every
+    `poll_s` seconds, then takes its start (or finishes it, if that process stopped first).
 
     Raises `SimulationError` if the pre-shear was interrupted (its checkpoint is kept: the next call continues it).
     """
     paths = preshear_paths(config, cache_folder)
-    if cached_and_complete(config, paths):  # read as it is: calibrations side by side share it without the lock
-        log(f"pre-sheared start: {paths.checkpoint} (cached)")
-        return paths.checkpoint
+    waiting = False
+    while True:
+        if cached_and_complete(config, paths):  # read as it is: calibrations side by side share it without the lock
+            log(f"pre-sheared start: {paths.checkpoint} (cached)")
+            return paths.checkpoint
+        try:
+            return _run_preshear(config, paths, show_progress, log)
+        except OutputLockedError as error:
+            if not waiting:
+                log(f"pre-sheared start: waiting for another process to finish it ({error})")
+                waiting = True
+            time.sleep(poll_s)
+
+
+def _run_preshear(config: RunnableConfig, paths: OutputPaths, show_progress: bool, log: Callable[[str], None]) -> Path:
+    """Run (or finish) the pre-shear of `config` into `paths` under its writer's lock; its checkpoint."""
     if paths.checkpoint.exists():
         outcome = resume(config, paths, show_progress, log)
         if outcome is Outcome.ALREADY_COMPLETE:

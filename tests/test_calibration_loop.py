@@ -564,3 +564,36 @@ def test_a_complete_cached_start_is_shared_while_another_process_holds_its_lock(
     assert not cached_and_complete(longer, paths)  # another config (or unfinished): resumed under the lock as before
     paths.checkpoint.write_bytes(b"not a checkpoint")
     assert not cached_and_complete(config, paths)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("calibration")
+def test_a_start_another_process_is_making_is_waited_for_not_refused(cell: dict[str, Path], tmp_path: Path) -> None:
+    """Two calibrations of one cell side by side: the second waits while the first holds the pre-shear's writer lock,
+    then takes (here: makes) the start, instead of stopping with "being written by another process"."""
+    import threading
+
+    from calibration.start import preshear_paths, presheared_start
+    from jdem.runs.file_safety import writer_lock
+    from jdem.scenarios import load_config_table, parse_config
+
+    config = parse_config(load_config_table(cell["config"]))
+    paths = preshear_paths(config, tmp_path)
+    held, release, lines = threading.Event(), threading.Event(), []
+
+    def other_writer() -> None:
+        with writer_lock(paths.run, create_folder=True):
+            held.set()
+            release.wait(30.0)
+
+    thread = threading.Thread(target=other_writer)
+    thread.start()
+    held.wait(30.0)
+    timer = threading.Timer(1.0, release.set)
+    timer.start()
+    try:
+        assert presheared_start(config, tmp_path, show_progress=False, log=lines.append, poll_s=0.2) == paths.checkpoint
+    finally:
+        release.set()
+        thread.join()
+    assert any("waiting for another process" in line for line in lines) and paths.checkpoint.is_file()
