@@ -108,6 +108,7 @@ def calibrate(folder: Path, name: str, target_files: list[Path], start: tuple[fl
             arguments += ["--target", str(target)]
         if any(target.name == "yield.csv" for target in target_files):
             arguments += ["--tester-config", str(TESTER), "--tester-history", args.tester_history, "--tester-samples", str(args.tester_samples)]
+        arguments += ["--sample-checks", str(args.sample_checks)]
         resume = ["--resume"] if (out / "calibration.checkpoint.h5").exists() else ["--force"]
         jdem(*arguments, *resume, log=log)
     return json.loads(result.read_text())
@@ -128,14 +129,16 @@ def study(out: Path, pair: tuple[float, float], args: argparse.Namespace) -> dic
 
 
 def row(pair: tuple[float, float], method: str, document: dict) -> str:
-    cells = []
+    cells, between = [], []
     for key, truth in (("adhesive_over_elastic", pair[0]), ("friction_coefficient", pair[1])):
         value, error = document[key]["value"], document[key]["standard_error"]
         cells.append(f"{value:.3g} ± {error:.2g} ({100 * (value - truth) / truth:+.0f} %, {abs(value - truth) / error if error > 0 else float('inf'):.1f} se)")
+        sample = document[key].get("sample_error")
+        between.append("–" if sample is None else f"{sample:.2g}")
     report = document["identifiability"]
     verdict = "determined" if report["determined"] else "not determined"
     return (
-        f"| {pair[0]:g} | {pair[1]:g} | {method} | {cells[0]} | {cells[1]} | {document['iterations']}"
+        f"| {pair[0]:g} | {pair[1]:g} | {method} | {cells[0]} | {cells[1]} | {', '.join(between)} | {document['iterations']}"
         f"{', conv.' if document['converged'] else ''} | {document['forward_run_equivalents']:.1f} | {document['wall_s'] / 60:.0f} min"
         f" | {report['joint']['condition_number']:.3g} | {verdict} |"
     )
@@ -151,6 +154,7 @@ def main() -> int:
     parser.add_argument("--target-seed", type=int, default=2, help="the targets' fill seed (default 2; the cells' is the configs' 1)")
     parser.add_argument("--tester-history", choices=("fresh", "carried"), default="fresh", help="the joint calibration's tester samples")
     parser.add_argument("--tester-samples", type=int, default=1, help="fresh samples from this many fills in turn (default 1)")
+    parser.add_argument("--sample-checks", type=int, default=2, help="other samples for the between-sample error (default 2)")
     parser.add_argument("--methods", nargs="+", choices=("joint", "locus_alone"), default=["joint", "locus_alone"])
     args = parser.parse_args()
     pairs = [tuple(float(v) for v in text.split(",")) for text in args.only] if args.only else list(PAIRS)
@@ -163,8 +167,8 @@ def main() -> int:
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda pair: study(args.out, pair, args), pairs))
     lines = [
-        "| kc/k2 | μ | targets | kc/k2 found (error) | μ found (error) | iterations | forward runs | wall | condition | report |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| kc/k2 | μ | targets | kc/k2 found (error) | μ found (error) | of which between samples | iterations | forward runs | wall | condition | report |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for entry in done:
         for method, document in entry["results"].items():
