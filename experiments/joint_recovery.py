@@ -16,8 +16,9 @@ the locus alone (`--methods`; the tester's samples fresh from the fill each iter
 `--tester-samples` fills in turn).
 Each step is skipped where its output exists, so an interrupted study continues. The summary
 (`summary.md`, `summary.json` in `--out`) gives per pair and method the values found with their standard errors,
-the errors in % and in standard errors, the iterations, the cost in forward-run equivalents, the wall time, the
-condition number of the joint information and the report's verdict.
+the errors in % and in standard errors, the part of each standard error that is between samples (the
+calibration's check on `--sample-checks` other fills, `calibration.sample_check`), the iterations, the cost in
+forward-run equivalents, the wall time, the condition number of the joint information and the report's verdict.
 
     .venv/bin/python experiments/joint_recovery.py --out recovery/ --only 0.3,0.2 0.6,0.5 1.0,0.15 --jobs 2
     .venv/bin/python experiments/joint_recovery.py --out recovery_carried/ --tester-history carried --target-seed 1

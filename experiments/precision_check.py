@@ -1,0 +1,150 @@
+"""Does a ring cell's termination locus hold in float32? float32 against float64, measured against the seed spread.
+
+    .venv/bin/python experiments/precision_check.py --out precision/ --seeds 1 2 3      # the calibration cell
+    .venv/bin/python experiments/precision_check.py --config experiments/ring_study.toml --duration 1.5 --out study_precision/
+
+For each precision (`run.precision`) and seed (`run.seed`; a seed other than the config's fills the cell anew, as
+`experiments/joint_recovery.py` does), one `jdem run` of the config at `--set` parameters, then `jdem fields
+--from`, `jdem locus` and `jdem profile` (`experiments/paper_study.py`'s steps). Per run: |τ|/p over the locus
+bins (Σ|τ|/Σp), μ* and c2 of Eq. 5 (p_f = 200 Pa), the band's centre R_c at its top slice, the mean |τ| in
+pressure classes (equal counts of the first float64 run's locus bins), and the rate in particle-steps per
+second. The summary compares, per quantity, the float32 − float64 difference at each seed with the spread
+between the seeds in float64 (their standard deviation): float32 holds where the differences are within that
+spread. A chaotic run diverges from another of other round-off within a strain of order one, so a seed's two
+precisions are two realisations of one packing, and their difference is compared with the seeds', not with 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper_study import REPOSITORY, analyse, jdem, simulate, top_band_centre  # noqa: E402
+
+from jdem.analysis.locus import scaled_min_strain_rate_per_s, select_locus_points  # noqa: E402
+from jdem.analysis.coarse_graining import ToroidalFields  # noqa: E402
+from jdem.runs.fields_file import read_fields  # noqa: E402
+from jdem.scenarios import load_config_table, parse_config  # noqa: E402
+from jdem.scenarios.ring_cell import geometry_of  # noqa: E402
+
+PRECISIONS = ("float64", "float32")
+PRESSURE_CLASSES = 6
+
+
+def seed_config(config: Path, seed: int, out: Path) -> Path:
+    """`config`, or for a seed other than its own a copy without its `[filling] file` (filled anew for that seed)."""
+    if seed == parse_config(load_config_table(config)).run.seed:
+        return config
+    table = load_config_table(config)
+    table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
+    path = out / f"{config.stem}_seed{seed}.toml"
+    path.write_text(tomli_w.dumps(table))
+    return path
+
+
+def locus_points(fields_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The locus bins (p, |τ|) of a fields file, selected as `jdem locus` selects them."""
+    stored = read_fields(fields_path)
+    config = parse_config(tomllib.loads(stored.setup.config_toml))
+    rate = scaled_min_strain_rate_per_s(config.ring.rotation_frequency_per_s, geometry_of(config.ring, wall_height_m=0.0).split_radius_m)
+    points = select_locus_points(ToroidalFields(**stored.arrays), rate)
+    return np.asarray(points.pressure_Pa), np.abs(np.asarray(points.shear_stress_Pa))
+
+
+def class_means(pressure: np.ndarray, shear: np.ndarray, edges: np.ndarray) -> list[float]:
+    """The mean |τ| of the points in each pressure class [edges_k, edges_k+1) (NaN where none)."""
+    index = np.clip(np.searchsorted(edges, pressure, side="right") - 1, 0, len(edges) - 2)
+    return [float(shear[index == k].mean()) if np.any(index == k) else math.nan for k in range(len(edges) - 1)]
+
+
+def one_run(config: Path, precision: str, seed: int, settings: list[str], duration_s: float, from_s: float, out: Path) -> dict:
+    stem = out / f"{precision}_seed{seed}"
+    run_path = Path(f"{stem}.h5")
+    began = time.perf_counter()
+    simulate(seed_config(config, seed, out), [f"run.precision={precision}", f"run.seed={seed}", f"run.duration_s={duration_s}", *settings],
+             run_path, duration_s, quiet=True)
+    wall_s = time.perf_counter() - began
+    log = run_path.with_name(run_path.stem + ".log")
+    rate = re.findall(r"\(([0-9.e+]+) particle-steps/s\)", log.read_text()) if log.exists() else []
+    window = ["--from", f"{from_s:g}"]
+    jdem("fields", str(run_path), *window, "--out", f"{stem}.fields.h5", "--force", "--no-progress")
+    jdem("profile", str(run_path), *window, "--out", f"{stem}.profile.csv", "--force")
+    result, _ = analyse(0.0, Path(f"{stem}.fields.h5"), 200.0)
+    pressure, shear = locus_points(Path(f"{stem}.fields.h5"))
+    eq5 = result["eq5"]
+    return {
+        "precision": precision, "seed": seed, "wall_s": wall_s, "particle_steps_per_s": float(rate[-1]) if rate else math.nan,
+        "shear_over_pressure": float(shear.sum() / pressure.sum()), "mu_star": eq5.get("mu_star", math.nan),
+        "c2_Pa": eq5.get("c2_Pa", math.nan), "band_centre_m": top_band_centre(Path(f"{stem}.profile.csv"))["centre_m"],
+        "bins": int(pressure.size), "points": (pressure.tolist(), shear.tolist()),
+    }
+
+
+def summary(runs: list[dict], seeds: list[int]) -> tuple[str, dict]:
+    """The table (module doc) and its numbers."""
+    by = {(run["precision"], run["seed"]): run for run in runs}
+    first = by[("float64", seeds[0])]
+    edges = np.quantile(np.asarray(first["points"][0]), np.linspace(0.0, 1.0, PRESSURE_CLASSES + 1))
+    edges[0], edges[-1] = -math.inf, math.inf
+    for run in runs:
+        run["class_shear_Pa"] = class_means(np.asarray(run["points"][0]), np.asarray(run["points"][1]), edges)
+    quantities = [("|τ|/p", "shear_over_pressure", 1.0), ("μ*", "mu_star", 1.0), ("c2 (Pa)", "c2_Pa", 1.0), ("R_c (mm)", "band_centre_m", 1e3)]
+    quantities += [(f"|τ| in p class {k + 1} (Pa)", ("class_shear_Pa", k), 1.0) for k in range(PRESSURE_CLASSES)]
+
+    def value(run: dict, key) -> float:
+        return run[key[0]][key[1]] if isinstance(key, tuple) else run[key]
+
+    lines = ["| quantity | " + " | ".join(f"seed {s}: float64, float32" for s in seeds) + " | float32 − float64 (mean over seeds) | seed spread (sd, float64) | within |",
+             "|---|" + "---|" * len(seeds) + "---|---|---|"]
+    numbers = {}
+    for label, key, scale in quantities:
+        pairs = [(scale * value(by[("float64", s)], key), scale * value(by[("float32", s)], key)) for s in seeds]
+        differences = [b - a for a, b in pairs]
+        spread = float(np.std([a for a, _ in pairs], ddof=1)) if len(seeds) > 1 else math.nan
+        mean_difference = float(np.mean(differences))
+        within = all(abs(d) <= spread for d in differences) if math.isfinite(spread) else None
+        numbers[label] = {"pairs": pairs, "differences": differences, "seed_spread": spread, "within": within}
+        cells = " | ".join(f"{a:.4g}, {b:.4g}" for a, b in pairs)
+        lines.append(f"| {label} | {cells} | {mean_difference:+.3g} | {spread:.3g} | {'yes' if within else 'no' if within is not None else '–'} |")
+    rates = {p: [by[(p, s)]["particle_steps_per_s"] for s in seeds] for p in PRECISIONS}
+    lines.append("")
+    lines.append("rate (particle-steps/s): " + "; ".join(f"{p} " + ", ".join(f"{r:.3g}" for r in rates[p]) for p in PRECISIONS)
+                 + f"; float32/float64 {np.nanmean(rates['float32']) / np.nanmean(rates['float64']):.3f}")
+    return "\n".join(lines) + "\n", {"quantities": numbers, "rates": rates}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, default=REPOSITORY / "experiments" / "ring_calibration_g5.toml")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--duration", type=float, default=2.0, help="each run's duration (s; default 2.0)")
+    parser.add_argument("--from", dest="from_s", type=float, default=0.4, help="average the fields from this time (s; default 0.4)")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE", help="passed on to every run")
+    args = parser.parse_args(argv)
+    if not 0.0 <= args.from_s < args.duration:
+        parser.error(f"--from: {args.from_s:g} s is outside 0 <= t < --duration = {args.duration:g} s")
+    if len(set(args.seeds)) < 2:
+        parser.error("--seeds: at least two different seeds (the spread is between them)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = [one_run(args.config, precision, seed, args.settings, args.duration, args.from_s, args.out)
+            for seed in args.seeds for precision in PRECISIONS]
+    table, numbers = summary(runs, args.seeds)
+    (args.out / "summary.md").write_text(table)
+    (args.out / "summary.json").write_text(json.dumps({"config": str(args.config), "settings": args.settings, "runs": runs, **numbers}, indent=1, default=float) + "\n")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
