@@ -16,7 +16,9 @@ dearest over the cheapest).
 
 Particle-steps per second are the median of the timed repetitions after a
 compiling (warm-up) run; peak memory is the peak resident set size of the
-case's process (for a peer, of its largest process). Peers: LIGGGHTS
+case's process (for a peer, of its largest process), and "rest" jdem's peak above
+JAX's runtime floor (the process's resident set once the runtime is up, before the
+case's first array), with its ratio to the peer's whole peak. Peers: LIGGGHTS
 (`benchmarks.liggghts`) for the ``linear`` bed with 1 and 2 MPI processes, Yade
 (`benchmarks.yade`) for the ``luding`` bed with 1 and 2 OpenMP threads. Each
 runs from the bed jdem's case exported (same radii and start positions) for
@@ -137,6 +139,11 @@ def case_label(result: dict) -> str:
     return f"bed/{result['model']}" + (f" ({', '.join(notes)})" if notes else "")
 
 
+def rest_MiB(result: dict) -> float:
+    """A jdem case's peak resident memory above JAX's runtime floor (MiB; `benchmarks.settled_bed.runtime_floor_MiB`)."""
+    return result["peak_memory_MiB"] - result.get("runtime_floor_MiB", float("nan"))
+
+
 def table_rows(result: dict, peers: list[dict]) -> list[str]:
     case = case_label(result)
     head = f"{case:<{CASE_WIDTH}}{result['count']:>7}{result['precision']:>10}"
@@ -148,6 +155,7 @@ def table_rows(result: dict, peers: list[dict]) -> list[str]:
         if peer is None:
             peer_cells = f"{'—':>16}{'—':>11}{'—':>7}{'—':>15}{'—':>14}"
             memory, load = f"{result['peak_memory_MiB']:.0f}/—", f"{result['load_average_1min']:.1f}/—"
+            rest = f"{rest_MiB(result):.0f}/—"
         elif "error" in peer:
             rows.append(f"{head}{jdem_rate:>11.3g}  {peer['peer']}: failed: {peer['error']}")
             continue
@@ -160,14 +168,15 @@ def table_rows(result: dict, peers: list[dict]) -> list[str]:
             )
             memory = f"{result['peak_memory_MiB']:.0f}/{peer['peak_memory_MiB']:.0f}"
             load = f"{result['load_average_1min']:.1f}/{peer['load_average_1min']:.1f}"
-        rows.append(f"{head}{jdem_rate:>11.3g}{peer_cells}{memory:>10}{load:>10}")
+            rest = f"{rest_MiB(result):.0f}/{rest_MiB(result) / peer['peak_memory_MiB']:.2f}"
+        rows.append(f"{head}{jdem_rate:>11.3g}{peer_cells}{memory:>10}{rest:>11}{load:>10}")
     return rows
 
 
 def format_table(results: list[dict], peers: dict[tuple[str, int], list[dict]]) -> str:
     header = (
         f"{'case':<{CASE_WIDTH}}{'N':>7}{'precision':>10}{'jdem p-s/s':>11}{'peer':>16}{'peer p-s/s':>11}{'ratio':>7}"
-        f"{'coord. j/p':>15}{'p_wall Pa j/p':>14}{'peak MiB':>10}{'load j/p':>10}"
+        f"{'coord. j/p':>15}{'p_wall Pa j/p':>14}{'peak MiB':>10}{'rest, /peer':>11}{'load j/p':>10}"
     )
     lines = [header, "-" * len(header)]
     for result in results:

@@ -22,7 +22,9 @@ keeps its atoms sorted by space; ``random`` in a seeded random order, the worst 
 in space as far apart in memory as they can be (a long shear run's mixing tends towards it).
 
 One case runs in its own process (`python -m benchmarks.settled_bed ...`), so
-that its peak resident memory is its own. With ``--export BED.npz`` the case
+that its peak resident memory is its own; `runtime_floor_MiB` is that process's resident set once JAX's
+runtime is up and before the case has an array (`runtime_floor_MiB`), so that the
+peak's rest, peak − floor, is what the case itself takes. With ``--export BED.npz`` the case
 writes the bed its timed run starts from (radii, positions; velocities are
 zero and contact histories empty there), for the peers (`benchmarks.liggghts`,
 `benchmarks.yade`) to run the same work; the same-work numbers (coordination
@@ -156,12 +158,28 @@ class BedResult:
     seconds: list[float]
     particle_steps_per_s: float
     peak_memory_MiB: float
+    runtime_floor_MiB: float
     contacts: int
     backend: str
     coordination: float
     wall_pressure_Pa: float
     weight_pressure_Pa: float
     bed: str | None
+
+
+def runtime_floor_MiB() -> float:
+    """The process's resident set once JAX's runtime is up (its backend initialised, one tiny program compiled and
+    run) and before anything of a case exists (MiB, from /proc/self/status; NaN where that is not readable): the
+    floor that no change to jdem removes, reported beside a case's peak so that the rest is jdem's own."""
+    jax.block_until_ready(jax.jit(lambda x: x + 1.0)(jnp.zeros(1)))
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return math.nan
 
 
 def bottom_wall_pressure_Pa(system: System, state, law: ContactLaw, particles, side_m: float) -> float:
@@ -193,6 +211,7 @@ def run_case(
     contact_implementation: ContactImplementation = "native",
     order: str = "tiled",
 ) -> BedResult:
+    floor_MiB = runtime_floor_MiB()  # before the case has an array
     dtype = jnp.float32 if precision == "float32" else jnp.float64
     radius, position, side = tiled_bed(count)
     if order != "tiled":
@@ -233,6 +252,7 @@ def run_case(
         seconds=seconds,
         particle_steps_per_s=count * steps / median,
         peak_memory_MiB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        runtime_floor_MiB=floor_MiB,
         contacts=int(diagnostics.contact_count),
         backend=jax.default_backend(),
         coordination=coordination_number(np.asarray(state.motion.position_m), radius, side),
