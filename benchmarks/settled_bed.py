@@ -24,7 +24,8 @@ in space as far apart in memory as they can be (a long shear run's mixing tends 
 One case runs in its own process (`python -m benchmarks.settled_bed ...`), so
 that its peak resident memory is its own; `runtime_floor_MiB` is that process's resident set once JAX's
 runtime is up and before the case has an array (`runtime_floor_MiB`), so that the
-peak's rest, peak − floor, is what the case itself takes. With ``--export BED.npz`` the case
+peak's rest, peak − floor, is what the case itself takes; `run_peak_memory_MiB` is the high-water mark of
+the timed run alone (its warm-up included), the preparation's (tiling, re-settling) left out. With ``--export BED.npz`` the case
 writes the bed its timed run starts from (radii, positions; velocities are
 zero and contact histories empty there), for the peers (`benchmarks.liggghts`,
 `benchmarks.yade`) to run the same work; the same-work numbers (coordination
@@ -159,6 +160,7 @@ class BedResult:
     particle_steps_per_s: float
     peak_memory_MiB: float
     runtime_floor_MiB: float
+    run_peak_memory_MiB: float
     contacts: int
     backend: str
     coordination: float
@@ -167,19 +169,34 @@ class BedResult:
     bed: str | None
 
 
-def runtime_floor_MiB() -> float:
-    """The process's resident set once JAX's runtime is up (its backend initialised, one tiny program compiled and
-    run) and before anything of a case exists (MiB, from /proc/self/status; NaN where that is not readable): the
-    floor that no change to jdem removes, reported beside a case's peak so that the rest is jdem's own."""
-    jax.block_until_ready(jax.jit(lambda x: x + 1.0)(jnp.zeros(1)))
+def status_MiB(field: str) -> float:
+    """A size of /proc/self/status (`VmRSS`: the resident set now, `VmHWM`: its high-water mark) in MiB; NaN where
+    that file is not readable (not Linux)."""
     try:
         with open("/proc/self/status") as status:
             for line in status:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         pass
     return math.nan
+
+
+def reset_peak_rss() -> None:
+    """Set the high-water mark `VmHWM` to the present resident set (Linux's /proc/self/clear_refs; nothing elsewhere)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as refs:
+            refs.write("5")
+    except OSError:
+        pass
+
+
+def runtime_floor_MiB() -> float:
+    """The process's resident set once JAX's runtime is up (its backend initialised, one tiny program compiled and
+    run) and before anything of a case exists (MiB; NaN where /proc/self/status is not readable): the floor that no
+    change to jdem removes, reported beside a case's peak so that the rest is jdem's own."""
+    jax.block_until_ready(jax.jit(lambda x: x + 1.0)(jnp.zeros(1)))
+    return status_MiB("VmRSS")
 
 
 def bottom_wall_pressure_Pa(system: System, state, law: ContactLaw, particles, side_m: float) -> float:
@@ -232,6 +249,7 @@ def run_case(
     start = time.perf_counter()
     compiled_chunk(system, steps).lower(state, law, particles).compile()  # ahead of time, to time the compilation
     compile_s = time.perf_counter() - start
+    reset_peak_rss()  # from here the high-water mark is the timed run's (its warm-up included), not the preparation's
     system, state, _, diagnostics = run_chunk(system, state, law, particles, steps)  # warm-up (and any growth)
     jax.block_until_ready(state)
     seconds = []
@@ -253,6 +271,7 @@ def run_case(
         particle_steps_per_s=count * steps / median,
         peak_memory_MiB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         runtime_floor_MiB=floor_MiB,
+        run_peak_memory_MiB=status_MiB("VmHWM"),
         contacts=int(diagnostics.contact_count),
         backend=jax.default_backend(),
         coordination=coordination_number(np.asarray(state.motion.position_m), radius, side),
