@@ -8,6 +8,11 @@ differentiated window). It prints, per yield point, the servo's set-point, the m
 (what the servo let σ rise to while the sample failed) and the model's τ_sh against the target's:
 
     .venv/bin/python experiments/tester_servo_check.py recovery/kc1_mu0.15/yield.csv --kc-over-k2 1.0 --mu 0.15 --seed 2
+
+With `--misfit` it runs instead exactly the calibration's misfit of the tester's part at those parameters
+(`calibration.tester_block.iterate_tester` without tangents, as the profile and the between-sample check run it,
+with the calibration's default window of 1,000 steps) and prints every response's model value against the
+target's, its standardised residual r and the total Σ r²: whether two parameter pairs fit the target alike.
 """
 
 from __future__ import annotations
@@ -32,13 +37,26 @@ def main() -> None:
     parser.add_argument("--kc-over-k2", type=float, required=True)
     parser.add_argument("--mu", type=float, required=True)
     parser.add_argument("--seed", type=int, default=1, help="the fill's seed (default the preset's, 1)")
+    parser.add_argument("--misfit", action="store_true", help="the calibration's misfit of every response instead (module doc)")
     args = parser.parse_args()
     table = load_config_table(TESTER)
     table["run"]["seed"] = args.seed
+    if args.seed != 1:
+        table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
     config = parse_config(table)
     target = with_relative_errors(read_any_target(args.target, min_points=3), 0.1, 0.01)
-    problem = tester_block.tester_problem(config, [(0, target)], relaxation_s=0.2, measured_steps=1, show_progress=False)
-    law = problem.law_at(jnp.asarray(to_unconstrained(args.kc_over_k2, args.mu)))
+    problem = tester_block.tester_problem(config, [(0, target)], relaxation_s=0.2, measured_steps=1000 if args.misfit else 1, show_progress=False)
+    z = np.asarray(to_unconstrained(args.kc_over_k2, args.mu))
+    if args.misfit:
+        cells = tuple(tester_block.TesterCell(problem.tester.system, None) for _ in problem.cells)  # fresh samples: templates only
+        progress = tester_block.TesterProgress(cells, np.full(len(problem.responses), np.nan))
+        iteration, _ = tester_block.iterate_tester(problem, tester_block.TesterWindows(problem, (0, 1)), progress, z, with_tangents=False)
+        for response, value, residual in zip(problem.responses, iteration.model_values, iteration.residual):
+            print(f"{response.label:32s} | target {response.value:8.4g} ± {response.error:6.3g} | model {value:8.4g} | r = {residual:+.2f}")
+        print(f"Σ r² = {float(np.sum(iteration.residual ** 2)):.4g} over {len(problem.responses)} responses "
+              f"at kc/k2 = {args.kc_over_k2:g}, μ = {args.mu:g}, fill seed {args.seed}")
+        return
+    law = problem.law_at(jnp.asarray(z))
     print("pre-shear (Pa) | set-point (Pa) | model's σ at the peak (Pa) | model τ_sh (Pa) | target τ_sh (Pa)")
     for cell, stress in enumerate(problem.cells):
         system, state, _ = tester_block.fresh_sample(problem, problem.tester.system, law, cell)
