@@ -8,10 +8,12 @@ For each precision (`run.precision`) and seed (`run.seed`; a seed other than the
 --from`, `jdem locus` and `jdem profile` (`experiments/paper_study.py`'s steps). Per run: |τ|/p over the locus
 bins (Σ|τ|/Σp), μ* and c2 of Eq. 5 (p_f = 200 Pa), the band's centre R_c at its top slice, the mean |τ| in
 pressure classes (equal counts of the first float64 run's locus bins), and the rate in particle-steps per
-second. The summary compares, per quantity, the float32 − float64 difference at each seed with the spread
-between the seeds in float64 (their standard deviation): float32 holds where the differences are within that
-spread. A chaotic run diverges from another of other round-off within a strain of order one, so a seed's two
-precisions are two realisations of one packing, and their difference is compared with the seeds', not with 0.
+second. A chaotic run diverges from another of other round-off within a strain of order one, so a seed's two
+precisions are two realisations of one packing: their difference is compared with that of two independent
+realisations, √2 σ, σ the spread between the seeds in float64 (their standard deviation), not with 0. Per
+quantity the summary gives the mean float32 − float64 difference over the n seeds with its expected error
+√2σ/√n (a bias of float32 beyond 2 of them is flagged), and the rms difference over √2σ (about 1 where
+float32 is one more realisation; above 2 flagged). float32 holds for a quantity where neither is flagged.
 """
 
 from __future__ import annotations
@@ -104,18 +106,22 @@ def summary(runs: list[dict], seeds: list[int]) -> tuple[str, dict]:
     def value(run: dict, key) -> float:
         return run[key[0]][key[1]] if isinstance(key, tuple) else run[key]
 
-    lines = ["| quantity | " + " | ".join(f"seed {s}: float64, float32" for s in seeds) + " | float32 − float64 (mean over seeds) | seed spread (sd, float64) | within |",
-             "|---|" + "---|" * len(seeds) + "---|---|---|"]
+    lines = ["| quantity | " + " | ".join(f"seed {s}: float64, float32" for s in seeds)
+             + " | seed spread σ (sd, float64) | float32 − float64: mean ± √2σ/√n | rms / √2σ | holds |",
+             "|---|" + "---|" * len(seeds) + "---|---|---|---|"]
     numbers = {}
     for label, key, scale in quantities:
         pairs = [(scale * value(by[("float64", s)], key), scale * value(by[("float32", s)], key)) for s in seeds]
-        differences = [b - a for a, b in pairs]
-        spread = float(np.std([a for a, _ in pairs], ddof=1)) if len(seeds) > 1 else math.nan
-        mean_difference = float(np.mean(differences))
-        within = all(abs(d) <= spread for d in differences) if math.isfinite(spread) else None
-        numbers[label] = {"pairs": pairs, "differences": differences, "seed_spread": spread, "within": within}
+        differences = np.array([b - a for a, b in pairs])
+        spread = float(np.std([a for a, _ in pairs], ddof=1))
+        expected = math.sqrt(2.0) * spread  # the sd of the difference of two independent realisations
+        mean_difference, bias_error = float(differences.mean()), expected / math.sqrt(len(seeds))
+        rms_ratio = float(np.sqrt(np.mean(differences**2)) / expected) if expected > 0 else math.inf
+        holds = abs(mean_difference) <= 2.0 * bias_error and rms_ratio <= 2.0
+        numbers[label] = {"pairs": pairs, "differences": differences.tolist(), "seed_spread": spread, "mean_difference": mean_difference,
+                          "mean_difference_error": bias_error, "rms_over_expected": rms_ratio, "holds": holds}
         cells = " | ".join(f"{a:.4g}, {b:.4g}" for a, b in pairs)
-        lines.append(f"| {label} | {cells} | {mean_difference:+.3g} | {spread:.3g} | {'yes' if within else 'no' if within is not None else '–'} |")
+        lines.append(f"| {label} | {cells} | {spread:.3g} | {mean_difference:+.3g} ± {bias_error:.2g} | {rms_ratio:.2f} | {'yes' if holds else 'no'} |")
     rates = {p: [by[(p, s)]["particle_steps_per_s"] for s in seeds] for p in PRECISIONS}
     lines.append("")
     lines.append("rate (particle-steps/s): " + "; ".join(f"{p} " + ", ".join(f"{r:.3g}" for r in rates[p]) for p in PRECISIONS)
