@@ -6,7 +6,8 @@
 For each precision (`run.precision`) and seed (`run.seed`; a seed other than the config's fills the cell anew, as
 `experiments/joint_recovery.py` does), one `jdem run` of the config at `--set` parameters, then `jdem fields
 --from`, `jdem locus` and `jdem profile` (`experiments/paper_study.py`'s steps). Per run: |τ|/p over the locus
-bins (Σ|τ|/Σp), μ* and c2 of Eq. 5 (p_f = 200 Pa), the band's centre R_c at its top slice, the mean |τ| in
+bins (Σ|τ|/Σp), μ* and c2 of Eq. 5 (p_f = 200 Pa), the band's centre R_c (the mean over the height slices
+whose error-function fit succeeded in every run, so that every run's R_c is taken at the same heights), the mean |τ| in
 pressure classes (equal counts of the first float64 run's locus bins), and the rate in particle-steps per
 second. A chaotic run diverges from another of other round-off within a strain of order one, so a seed's two
 precisions are two realisations of one packing: their difference is compared with that of two independent
@@ -19,6 +20,7 @@ float32 is one more realisation; above 2 flagged). float32 holds for a quantity 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import re
@@ -31,7 +33,7 @@ import numpy as np
 import tomli_w
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_study import REPOSITORY, analyse, jdem, simulate, top_band_centre  # noqa: E402
+from paper_study import REPOSITORY, analyse, jdem, simulate  # noqa: E402
 
 from jdem.analysis.locus import scaled_min_strain_rate_per_s, select_locus_points  # noqa: E402
 from jdem.analysis.coarse_graining import ToroidalFields  # noqa: E402
@@ -63,6 +65,15 @@ def locus_points(fields_path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(points.pressure_Pa), np.abs(np.asarray(points.shear_stress_Pa))
 
 
+def slice_centres_m(profile_csv: Path) -> list[float]:
+    """R_c of each height slice of a `jdem profile` CSV, lowest first (NaN where its fit failed)."""
+    with profile_csv.open() as stream:
+        rows = list(csv.DictReader(stream))
+    heights = sorted({float(row["height_m"]) for row in rows})
+    centre = {float(row["height_m"]): float(row["fit_centre_m"]) for row in rows}
+    return [centre[height] for height in heights]
+
+
 def class_means(pressure: np.ndarray, shear: np.ndarray, edges: np.ndarray) -> list[float]:
     """The mean |τ| of the points in each pressure class [edges_k, edges_k+1) (NaN where none)."""
     index = np.clip(np.searchsorted(edges, pressure, side="right") - 1, 0, len(edges) - 2)
@@ -87,7 +98,7 @@ def one_run(config: Path, precision: str, seed: int, settings: list[str], durati
     return {
         "precision": precision, "seed": seed, "wall_s": wall_s, "particle_steps_per_s": float(rate[-1]) if rate else math.nan,
         "shear_over_pressure": float(shear.sum() / pressure.sum()), "mu_star": eq5.get("mu_star", math.nan),
-        "c2_Pa": eq5.get("c2_Pa", math.nan), "band_centre_m": top_band_centre(Path(f"{stem}.profile.csv"))["centre_m"],
+        "c2_Pa": eq5.get("c2_Pa", math.nan), "slice_centres_m": slice_centres_m(Path(f"{stem}.profile.csv")),
         "bins": int(pressure.size), "points": (pressure.tolist(), shear.tolist()),
     }
 
@@ -98,9 +109,11 @@ def summary(runs: list[dict], seeds: list[int]) -> tuple[str, dict]:
     first = by[("float64", seeds[0])]
     edges = np.quantile(np.asarray(first["points"][0]), np.linspace(0.0, 1.0, PRESSURE_CLASSES + 1))
     edges[0], edges[-1] = -math.inf, math.inf
+    fitted = [k for k in range(min(len(run["slice_centres_m"]) for run in runs)) if all(math.isfinite(run["slice_centres_m"][k]) for run in runs)]
     for run in runs:
         run["class_shear_Pa"] = class_means(np.asarray(run["points"][0]), np.asarray(run["points"][1]), edges)
-    quantities = [("|τ|/p", "shear_over_pressure", 1.0), ("μ*", "mu_star", 1.0), ("c2 (Pa)", "c2_Pa", 1.0), ("R_c (mm)", "band_centre_m", 1e3)]
+        run["band_centre_m"] = float(np.mean([run["slice_centres_m"][k] for k in fitted])) if fitted else math.nan
+    quantities = [("|τ|/p", "shear_over_pressure", 1.0), ("μ*", "mu_star", 1.0), ("c2 (Pa)", "c2_Pa", 1.0), ("R_c (mm), slices every run fits", "band_centre_m", 1e3)]
     quantities += [(f"|τ| in p class {k + 1} (Pa)", ("class_shear_Pa", k), 1.0) for k in range(PRESSURE_CLASSES)]
 
     def value(run: dict, key) -> float:
