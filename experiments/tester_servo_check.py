@@ -25,6 +25,7 @@ import numpy as np
 
 from calibration import tester_block
 from calibration.objective import to_unconstrained
+from calibration.start import other_fill
 from calibration.tester_targets import read_any_target, with_relative_errors
 from jdem.scenarios import load_config_table, parse_config
 
@@ -39,11 +40,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1, help="the fill's seed (default the preset's, 1)")
     parser.add_argument("--misfit", action="store_true", help="the calibration's misfit of every response instead (module doc)")
     args = parser.parse_args()
-    table = load_config_table(TESTER)
-    table["run"]["seed"] = args.seed
-    if args.seed != 1:
-        table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
-    config = parse_config(table)
+    config = parse_config(load_config_table(TESTER))
+    if args.seed != config.run.seed:
+        config = other_fill(config, args.seed)
     target = with_relative_errors(read_any_target(args.target, min_points=3), 0.1, 0.01)
     problem = tester_block.tester_problem(config, [(0, target)], relaxation_s=0.2, measured_steps=1000 if args.misfit else 1, show_progress=False)
     z = np.asarray(to_unconstrained(args.kc_over_k2, args.mu))
