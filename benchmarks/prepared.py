@@ -19,6 +19,7 @@ import math
 import os
 import resource
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -96,6 +97,12 @@ def memory_MiB(compiled) -> float:
         return math.nan
     total = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes - stats.alias_size_in_bytes
     return total / 2**20
+
+
+def tree_environment(tree: Path) -> dict[str, str]:
+    """This process's environment with source tree `tree` alone on PYTHONPATH: a subprocess then imports that tree's
+    `jdem`, `calibration` and `benchmarks` (check it: an editable install's import hook could give another's)."""
+    return {**os.environ, "PYTHONPATH": str(tree)}
 
 
 def peak_rss_MiB() -> float:

@@ -83,10 +83,11 @@ def time_implementation(implementation: str | None, steps: int, repetitions: int
 def time_tree(tree: Path, steps: int, repetitions: int, config: Path) -> dict:
     """`time_implementation(None, ...)` in a subprocess whose `jdem` is the one of source tree `tree` (checked:
     an editable install's import hook would otherwise give the installed tree's)."""
+    from benchmarks.prepared import tree_environment  # not at the top: this file also runs under older trees
+
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", "--steps", str(steps),
                "--repetitions", str(repetitions), "--config", str(config)]
-    environment = {**os.environ, "PYTHONPATH": str(tree)}
-    done = subprocess.run(command, cwd=tree, env=environment, capture_output=True, text=True)
+    done = subprocess.run(command, cwd=tree, env=tree_environment(tree), capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the baseline tree {tree} failed:\n{done.stderr[-3000:]}")
     result = json.loads(done.stdout.strip().splitlines()[-1])

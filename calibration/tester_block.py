@@ -25,8 +25,8 @@ tester config's own program rules (`jdem.scenarios.shear_tester.phase_is_done`: 
      a memory of every earlier iteration's parameters, which biases the fixed combination
      (docs/calibration.md);
 2. one differentiated window of `tester_measured_steps` steps of the same pre-shear: `jax.jacfwd` of its
-   mean τ and its end height h (ρ_b = m/(A h)) with respect to the free z, the JAX contact law (the
-   window's tangents at fixed structure: a prior for the regression, not the steady response,
+   mean τ and its end height h (ρ_b = m/(A h)) with respect to the free z, on the native kernels' tangent
+   passes where they apply (`jdem.simulate.pair_pass`; the window's tangents at fixed structure: a prior for the regression, not the steady response,
    docs/shear_tester.md);
 3. τ_pre and ρ_b of the model: the means over the iteration's pre-shear chunks and the window ("fresh":
    over the pre-shears, as in 1.);
@@ -351,7 +351,7 @@ class TesterWindows:
         ahead of time on first use (its time in `compile_s`, not in the iteration's)."""
         if system not in self.compiled:
             problem = self.problem
-            window = make_lid_window_map(dataclasses.replace(system, contact_implementation="jax"), problem.measured_steps)
+            window = make_lid_window_map(system, problem.measured_steps)
             moment = problem.tester.shear_area_moment_m3
             free = self.free
 

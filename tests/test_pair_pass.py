@@ -230,13 +230,17 @@ def random_walls_scene(seed: int, dtype=jnp.float64, count: int = WALL_PARTICLES
     )
 
 
-def walls_outputs(result) -> dict[str, np.ndarray]:
-    fields = {name: np.asarray(getattr(result, name)) for name in (
+def walls_outputs_of(result) -> dict[str, jax.Array]:
+    fields = {name: getattr(result, name) for name in (
         "force_N", "torque_Nm", "force_by_wall_N", "moving_moment_Nm", "resting_moment_Nm", "largest_overlap_m")}
     for wall, history in enumerate(result.history):
-        fields[f"max_overlap_m {wall}"] = np.asarray(history.max_overlap_m)
-        fields[f"tangential_spring_m {wall}"] = np.asarray(history.tangential_spring_m)
+        fields[f"max_overlap_m {wall}"] = history.max_overlap_m
+        fields[f"tangential_spring_m {wall}"] = history.tangential_spring_m
     return fields
+
+
+def walls_outputs(result) -> dict[str, np.ndarray]:
+    return {name: np.asarray(value) for name, value in walls_outputs_of(result).items()}
 
 
 native_walls_pass = jax.jit(lambda law, *arguments: walls_pass(WALLS, law, *arguments, TIME_STEP_S))
@@ -434,6 +438,91 @@ def test_derivatives_are_the_references():
     primals = (jnp.asarray(100.0), jnp.asarray(0.2), scene.position_m)
     tangents = (jnp.asarray(1.0), jnp.asarray(0.5), jnp.ones_like(scene.position_m) * 1e-6)
     assert_derivatives_agree(loss(pair_pass), loss(reference_pair_pass), primals, tangents)
+
+
+def _pair_outputs_of(implementation, space, law, scene):
+    """(kc, μ, a position shift) -> every floating output of the pair pass (the record too)."""
+    def of(parameters):
+        kc, mu, shift = parameters[0], parameters[1], parameters[2]
+        arguments = (scene.radius_m, scene.position_m + shift * 1e-6, *scene.arguments()[2:])
+        result = implementation(space, law.with_adhesion_and_friction(kc, mu), *arguments, TIME_STEP_S)
+        return {
+            "force_N": result.force_N, "torque_Nm": result.torque_Nm, "largest_overlap_m": result.largest_overlap_m,
+            "max_overlap_m": result.history.max_overlap_m, "tangential_spring_m": result.history.tangential_spring_m,
+            "overlap_m": result.record.overlap_m, "normal_force_N": result.record.normal_force_N,
+            "tangential_force_N": result.record.tangential_force_N,
+        }
+
+    return of
+
+
+def assert_jacobians_agree(native_of, reference_of, parameters: jax.Array) -> None:
+    """`jacfwd` of the native path takes the tangent pass (the `pair_pass_tangents` primitive) and equals the
+    reference's to round-off (1e-11 of each output's largest derivative), and is finite."""
+    assert "pair_pass_tangents" in str(jax.make_jaxpr(jax.jacfwd(native_of))(parameters))
+    native = jax.jit(jax.jacfwd(native_of))(parameters)
+    reference = jax.jit(jax.jacfwd(reference_of))(parameters)
+    for name, value in reference.items():
+        value, found = np.asarray(value), np.asarray(native[name])
+        assert np.all(np.isfinite(found)), name
+        scale = np.max(np.abs(value), axis=tuple(range(value.ndim - 1)), initial=0.0)
+        assert np.all(np.abs(found - value) <= 1e-11 * scale + 1e-300), name
+
+
+@pytest.mark.parametrize("law_name", list(LAWS))
+@pytest.mark.parametrize("space_name", list(SPACES))
+def test_tangent_passes_equal_the_references_derivatives(space_name, law_name):
+    """Three tangents (kc, μ and a shift of every position): `jacfwd` carries them in one tangent pass of two and
+    one of one, and gives the reference's derivatives of every output, for every space and law."""
+    space, law = SPACES[space_name], LAWS[law_name]
+    scene = random_scene(space, seed=12, pair_count=800)
+    kc = float(np.asarray(law.adhesion.adhesive_stiffness_N_per_m))
+    mu = float(np.asarray(law.tangential.friction_coefficient))
+    parameters = jnp.asarray([kc if kc > 0 else 50.0, mu, 0.0])
+    assert_jacobians_agree(_pair_outputs_of(pair_pass, space, law, scene), _pair_outputs_of(reference_pair_pass, space, law, scene), parameters)
+
+
+def test_walls_tangent_pass_equals_the_references_derivatives():
+    arguments = random_walls_scene(seed=13, count=2000)
+
+    def outputs_of(implementation):
+        def of(parameters):
+            law = luding_law().with_adhesion_and_friction(parameters[0], parameters[1])
+            result = implementation(WALLS, law, arguments[0], arguments[1] + parameters[2] * 1e-6, *arguments[2:], TIME_STEP_S)
+            return walls_outputs_of(result)
+
+        return of
+
+    assert_jacobians_agree(outputs_of(walls_pass), outputs_of(reference_walls_pass), jnp.asarray([80.0, 0.3, 0.0]))
+
+
+def test_tangents_under_vmap_over_laws_are_each_members():
+    """`vmap` of `jacfwd` over laws (batched primals: each member's tangents) equals the reference member by member."""
+    space = SPACES["periodic box"]
+    scene = random_scene(space, seed=14, pair_count=600)
+    members = jnp.asarray([[0.0, 0.05, 0.0], [40.0, 0.3, 0.0], [200.0, 0.6, 0.0]])
+    native = jax.jit(jax.vmap(jax.jacfwd(_pair_outputs_of(pair_pass, space, luding_law(), scene))))(members)
+    for member, parameters in enumerate(members):
+        reference = jax.jacfwd(_pair_outputs_of(reference_pair_pass, space, luding_law(), scene))(parameters)
+        for name, value in reference.items():
+            np.testing.assert_allclose(native[name][member], value, rtol=0, atol=1e-11 * float(np.max(np.abs(value)) + 1e-300), err_msg=name)
+
+
+def test_float32_derivatives_are_the_references():
+    """The tangent pass is float64 only: a float32 pass's derivatives are `jax.jvp` of the reference."""
+    space = SPACES["free"]
+    scene = random_scene(space, seed=15, dtype=jnp.float32, pair_count=400)
+
+    def of(implementation):
+        def force(mu):
+            law = luding_law().with_adhesion_and_friction(jnp.float32(50.0), mu)
+            return implementation(space, law, *scene.arguments(), TIME_STEP_S).force_N
+
+        return force
+
+    native = jax.jacfwd(of(pair_pass))
+    assert "pair_pass_tangents" not in str(jax.make_jaxpr(native)(jnp.float32(0.3)))
+    np.testing.assert_allclose(jax.jit(native)(jnp.float32(0.3)), jax.jacfwd(of(reference_pair_pass))(jnp.float32(0.3)), rtol=1e-4, atol=1e-4)
 
 
 def test_engine_with_the_kernel_follows_the_jax_law():

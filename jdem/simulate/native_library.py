@@ -1,13 +1,13 @@
 """The native contact kernels' shared library: built on first use, cached, loaded and registered with XLA.
 
 `jdem/simulate/native/*.cc` (`pair_pass.cc`: the fused pair pass and the walls pass of
-`jdem.simulate.pair_pass`; `contact_search.cc`: the candidate search of `jdem.simulate.contact_list`;
-`common.h`: what they share) are compiled with the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers that jaxlib ships
+`jdem.simulate.pair_pass`, and their tangent passes; `contact_search.cc`: the candidate search of
+`jdem.simulate.contact_list`; `common.h`: what they share; `dual.h`: the tangent passes' dual numbers) are compiled with the system's C++ compiler (`$CXX`, default `c++`) against the XLA FFI headers that jaxlib ships
 (`jax.ffi.include_dir()`) into one library, `$XDG_CACHE_HOME/jdem/native/<key>/libjdem_native.so`
 (default `~/.cache/jdem/native`). The key hashes the sources, the compiler's version, the flags and the CPU's
 feature flags (the build uses `-march=native`), so a changed kernel, compiler or machine builds
 anew; a file lock lets parallel processes (pytest workers, a sweep beside a run) build it once.
-The first build takes about 10 s (7 s on the 2-core development machine).
+The first build takes about 30 s on the 2-core development machine.
 
 `kernel_targets()` returns the names of the registered XLA custom-call targets, or None where
 the kernels cannot be had (no compiler, a failed build: the reason is logged once as a warning, and
@@ -40,8 +40,14 @@ from jdem.simulate.walls import CylinderWall, PlaneWall, Wall
 
 SOURCE_DIRECTORY = Path(__file__).with_name("native")
 SOURCES = ("pair_pass.cc", "contact_search.cc")
-HEADERS = ("common.h",)
-HANDLER_SYMBOLS = {"pair": "JdemPairPass", "walls": "JdemWallsPass", "search": "JdemContactSearch"}
+HEADERS = ("common.h", "dual.h")
+HANDLER_SYMBOLS = {
+    "pair": "JdemPairPass",
+    "walls": "JdemWallsPass",
+    "pair_tangents": "JdemPairPassTangents",
+    "walls_tangents": "JdemWallsPassTangents",
+    "search": "JdemContactSearch",
+}
 LIBRARY_NAME = "libjdem_native.so"
 COMPILER_FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-std=c++17", "-fPIC", "-shared")
 DISABLE_VARIABLE = "JDEM_NATIVE_KERNEL"
@@ -110,10 +116,13 @@ def build_library(key: str) -> Path:
 
 @dataclass(frozen=True)
 class KernelTargets:
-    """Names of the registered custom-call targets (CPU): the pair pass, the walls pass and the candidate search."""
+    """Names of the registered custom-call targets (CPU): the pair pass, the walls pass, their tangent passes
+    (forward-mode derivatives on dual numbers) and the candidate search."""
 
     pair: str
     walls: str
+    pair_tangents: str
+    walls_tangents: str
     search: str
 
 

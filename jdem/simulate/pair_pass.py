@@ -30,10 +30,17 @@ every wall of a cell and adds up what a step needs (`WallsPass`); `walls_pass` g
 same library's walls kernel under the same conditions (for `PlaneWall` and `CylinderWall`), the
 walls' geometry evaluated in the kernel too: one pass over the particles instead of some twenty.
 
-Derivatives are the reference's: the native pass is a `jax.custom_jvp` whose rule is `jax.jvp` of
-`reference_pair_pass`, so forward mode (`jax.jvp`, `jacfwd`) and reverse mode (`jax.grad`, through
-the rule's linearisation) see exactly the JAX law with its safe norms, and a differentiated run
-follows the JAX law's trajectory (the walls pass likewise). Under `vmap` the kernel takes the batch axes as leading axes of
+Derivatives are the kernels' own in forward mode and the reference's in reverse mode. The native pass
+is a `jax.custom_jvp`: its rule evaluates the primal with the kernel and the tangents with the kernel's
+tangent pass (`jdem/simulate/native/dual.h`: the same code on dual numbers, a value and one or two
+tangents, float64), so `jax.jvp` and `jax.jacfwd` through a run stay on the native path. Under `vmap`
+over tangents only (what `jacfwd` does) the tangents become the dual numbers' lanes: one tangent pass
+carries them all, in passes of two. The tangents are a primitive (`pair_pass_tangents`) that is
+linear in them, transposed by the reference's linearisation (`jax.vjp` of `jax.jvp` of the
+reference), so reverse mode (`jax.grad`) works too and gives the reference's derivatives. The tangent
+pass agrees with `jax.jvp` of the reference to round-off (tests/test_pair_pass.py). Where the tangent
+pass does not apply (float32 operands, or on other platforms) the rule is `jax.jvp` of the reference.
+Under `vmap` the kernel takes the batch axes as leading axes of
 every operand (one call for all members). On other platforms (GPU: `jax.lax.platform_dependent`),
 for other spaces or laws, without a compiler, or with `implementation="jax"`, `pair_pass` and
 `walls_pass` are the references.
@@ -43,12 +50,16 @@ Shapes: N particles, C pair slots, W walls.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
 from jdem.contact.adhesion import LinearAdhesion
 from jdem.contact.geometry import axial_moment_Nm, contact_torque, sphere_wall_kinematics
@@ -233,10 +244,13 @@ def pair_pass(
     targets = kernel_targets() if law_structure is not None and type(space) in SPACE_KINDS else None
     if targets is None:
         return reference_pair_pass(space, law, *arguments, time_step_s, record, recorded)
-    kernel = functools.partial(_call_pair_kernel, targets.pair, space, law_structure)
-    reference = functools.partial(_reference_pair_from_parameters, space, law_structure)
+    native = NativePass(
+        kernel=functools.partial(_call_pair_kernel, targets.pair, space, law_structure, 0),
+        tangent_kernel=functools.partial(_call_pair_kernel, targets.pair_tangents, space, law_structure),
+        reference=functools.partial(_reference_pair_from_parameters, space, law_structure),
+    )
     parameters = _parameters(law, time_step_s, position_m.dtype)
-    return _native_pass(kernel, reference, parameters, *arguments, jnp.asarray(record, bool), recorded)
+    return _native_pass(native, parameters, *arguments, jnp.asarray(record, bool), recorded)
 
 
 def reference_wall_pass(
@@ -333,9 +347,12 @@ def walls_pass(
     targets = kernel_targets() if law_structure is not None and walls else None
     if targets is None:
         return reference_walls_pass(walls, law, *arguments, time_step_s)
-    kernel = functools.partial(_call_walls_kernel, targets.walls, walls, law_structure)
-    reference = functools.partial(_reference_walls_from_parameters, walls, law_structure)
-    return _native_pass(kernel, reference, _parameters(law, time_step_s, position_m.dtype), *arguments)
+    native = NativePass(
+        kernel=functools.partial(_call_walls_kernel, targets.walls, walls, law_structure, 0),
+        tangent_kernel=functools.partial(_call_walls_kernel, targets.walls_tangents, walls, law_structure),
+        reference=functools.partial(_reference_walls_from_parameters, walls, law_structure),
+    )
+    return _native_pass(native, _parameters(law, time_step_s, position_m.dtype), *arguments)
 
 
 def _native_law_structure(law: ContactLaw, implementation: ContactImplementation) -> tuple[bool, bool] | None:
@@ -402,22 +419,176 @@ def _reference_walls_from_parameters(walls: tuple[Wall, ...], law_structure, par
     return reference_walls_pass(walls, _law_from_parameters(law_structure, parameters), *arguments, parameters[8])
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _native_pass(kernel: Callable, reference: Callable, parameters: Array, *arguments):
-    """`kernel(parameters, *arguments)` on CPU, `reference(...)` elsewhere; derivatives are `reference`'s."""
-    return jax.lax.platform_dependent(parameters, *arguments, cpu=kernel, default=reference)
+@dataclasses.dataclass(frozen=True, eq=False)
+class NativePass:
+    """A native pass's three implementations, each `(parameters, *arguments) -> outputs` (a `PairPass` or a
+    `WallsPass`): `kernel`, the native kernel; `tangent_kernel(K, parameters, *arguments)`, its tangent pass, each
+    floating operand and output with a last axis of 1 + K (its value, then K tangents), K = 1 or 2; `reference`,
+    the JAX reference (the definition, and the derivatives where the tangent pass does not apply)."""
+
+    kernel: Callable
+    tangent_kernel: Callable
+    reference: Callable
+
+
+TANGENTS_PER_PASS = 2
+"""The most tangents one tangent pass carries (`with_dual_type` in pair_pass.cc); more take several passes."""
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _native_pass(native: NativePass, parameters: Array, *arguments):
+    """`native.kernel(parameters, *arguments)` on CPU, `native.reference(...)` elsewhere (module doc)."""
+    return jax.lax.platform_dependent(parameters, *arguments, cpu=native.kernel, default=native.reference)
 
 
 @_native_pass.defjvp
-def _native_pass_jvp(kernel, reference, primals, tangents):
-    del kernel
-    return jax.jvp(reference, primals, tangents)
+def _native_pass_jvp(native: NativePass, primals: tuple, tangents: tuple):
+    leaves, tree = jax.tree_util.tree_flatten(primals)
+    floating = tuple(_is_floating(leaf) for leaf in leaves)
+    if any(floating_leaf and leaf.dtype != jnp.float64 for floating_leaf, leaf in zip(floating, leaves)):
+        return jax.jvp(native.reference, primals, tangents)  # the tangent pass is float64 only
+    outputs = _native_pass(native, *primals)
+    tangent_leaves = [tangent for tangent, is_float in zip(jax.tree_util.tree_leaves(tangents), floating) if is_float]
+    output_tangents = iter(
+        tangent[0]
+        for tangent in _tangents_primitive.bind(
+            *leaves, *(tangent[None] for tangent in tangent_leaves), native=native, tree=tree, floating=floating
+        )
+    )
+    output_leaves, output_tree = jax.tree_util.tree_flatten(outputs)
+    return outputs, output_tree.unflatten(
+        [next(output_tangents) if _is_floating(leaf) else np.zeros(leaf.shape, jax.dtypes.float0) for leaf in output_leaves]
+    )
+
+
+def _is_floating(value) -> bool:
+    return jnp.issubdtype(value.dtype, jnp.floating)
+
+
+# The tangents of a native pass: `bind(*leaves, *tangents, native, tree, floating)`, `leaves` the flattened
+# (parameters, *arguments) (`tree` their structure, `floating` which are floating), `tangents` one (K, ...) array of K
+# tangents per floating leaf; gives one (K, ...) array per floating output of the pass, its K tangents. Linear in the
+# tangents: forward mode evaluates it, reverse mode transposes it.
+_tangents_primitive = Primitive("pair_pass_tangents")
+_tangents_primitive.multiple_results = True
+_UNMAPPED = None  # a batching rule's axis of an operand without the batch axis
+
+
+def _split(arguments: Sequence, floating: tuple[bool, ...]) -> tuple[list, list]:
+    return list(arguments[: len(floating)]), list(arguments[len(floating):])
+
+
+def _reference_tangents(native: NativePass, tree, floating, leaves: list, tangents: list) -> list:
+    """The floating outputs' tangents (K, ...) by `jax.jvp` of the reference, one tangent at a time."""
+    primals = jax.tree_util.tree_unflatten(tree, leaves)
+
+    def one(*tangent: Array) -> list:
+        filled = iter(tangent)
+        full = [next(filled) if is_float else np.zeros(leaf.shape, jax.dtypes.float0) for leaf, is_float in zip(leaves, floating)]
+        _, output_tangents = jax.jvp(native.reference, primals, jax.tree_util.tree_unflatten(tree, full))
+        return [tangent for tangent in jax.tree_util.tree_leaves(output_tangents) if _is_floating(tangent)]
+
+    return jax.vmap(one)(*tangents)
+
+
+def _kernel_tangents(native: NativePass, tree, floating, leaves: list, tangents: list) -> list:
+    """The floating outputs' tangents (K, ...) by the tangent pass, in passes of up to TANGENTS_PER_PASS tangents."""
+    count = tangents[0].shape[0]
+    passes = []
+    for first in range(0, count, TANGENTS_PER_PASS):
+        chunk = [tangent[first: first + TANGENTS_PER_PASS] for tangent in tangents]
+        filled = iter(chunk)
+        dual = [
+            jnp.concatenate([leaf[..., None], jnp.moveaxis(next(filled), 0, -1)], axis=-1) if is_float else leaf
+            for leaf, is_float in zip(leaves, floating)
+        ]
+        outputs = native.tangent_kernel(chunk[0].shape[0], *jax.tree_util.tree_unflatten(tree, dual))
+        passes.append([jnp.moveaxis(leaf[..., 1:], -1, 0) for leaf in jax.tree_util.tree_leaves(outputs) if _is_floating(leaf)])
+    return [jnp.concatenate(parts, axis=0) for parts in zip(*passes)]
+
+
+def _platform_tangents(native: NativePass, tree, floating, leaves: list, tangents: list) -> list:
+    """The tangents by the tangent pass on CPU, by the reference elsewhere."""
+    return jax.lax.platform_dependent(
+        leaves, tangents,
+        cpu=functools.partial(_kernel_tangents, native, tree, floating),
+        default=functools.partial(_reference_tangents, native, tree, floating),
+    )
+
+
+def _tangents_abstract(*arguments, native: NativePass, tree, floating) -> list:
+    leaves, tangents = _split(arguments, floating)
+    shapes = jax.eval_shape(functools.partial(_reference_tangents, native, tree, floating), leaves, tangents)
+    return [jax.core.ShapedArray(shape.shape, shape.dtype) for shape in shapes]
+
+
+def _tangents_lowering(platform_tangents: Callable):
+    def lower(*arguments, native: NativePass, tree, floating):
+        leaves, tangents = _split(arguments, floating)
+        return platform_tangents(native, tree, floating, leaves, tangents)
+
+    return lower
+
+
+def _tangents_batch(arguments: Sequence, axes: Sequence, *, native: NativePass, tree, floating):
+    """Batched tangents only (what `jacfwd` gives): the batch joins the K tangents, one pass carries them; batched
+    primals: the tangents of each member (the kernels take batch axes as leading axes)."""
+    leaves, tangents = _split(arguments, floating)
+    leaf_axes, tangent_axes = _split(axes, floating)
+    size = next(argument.shape[axis] for argument, axis in zip(arguments, axes) if axis is not _UNMAPPED)
+    if all(axis is _UNMAPPED for axis in leaf_axes):
+        merged = []
+        for tangent, axis in zip(tangents, tangent_axes):
+            batched = jnp.broadcast_to(tangent, (size, *tangent.shape)) if axis is _UNMAPPED else jnp.moveaxis(tangent, axis, 0)
+            merged.append(batched.reshape(size * batched.shape[1], *batched.shape[2:]))
+        outputs = _tangents_primitive.bind(*leaves, *merged, native=native, tree=tree, floating=floating)
+        return [output.reshape(size, -1, *output.shape[1:]) for output in outputs], [0] * len(outputs)
+    moved = [
+        jnp.broadcast_to(argument, (size, *argument.shape)) if axis is _UNMAPPED else jnp.moveaxis(argument, axis, 0)
+        for argument, axis in zip(arguments, axes)
+    ]
+    each = jax.vmap(lambda *member: _platform_tangents(native, tree, floating, *_split(member, floating)))
+    outputs = each(*moved)
+    return outputs, [0] * len(outputs)
+
+
+def _tangents_transpose(cotangents: Sequence, *arguments, native: NativePass, tree, floating):
+    """Reverse mode: the transpose of the reference's tangent map at the (known) primals."""
+    leaves, tangents = _split(arguments, floating)
+    zeros = [jnp.zeros(tangent.aval.shape, tangent.aval.dtype) for tangent in tangents]
+    _, transpose = jax.vjp(lambda *tangent: _reference_tangents(native, tree, floating, leaves, list(tangent)), *zeros)
+    tangent_cotangents = transpose([ad.instantiate_zeros(cotangent) for cotangent in cotangents])
+    return [None] * len(leaves) + [
+        cotangent if ad.is_undefined_primal(tangent) else None for cotangent, tangent in zip(tangent_cotangents, tangents)
+    ]
+
+
+_tangents_primitive.def_impl(
+    lambda *arguments, **parameters: jax.jit(functools.partial(_tangents_primitive.bind, **parameters))(*arguments)
+)
+_tangents_primitive.def_abstract_eval(_tangents_abstract)
+mlir.register_lowering(_tangents_primitive, mlir.lower_fun(_tangents_lowering(_platform_tangents), multiple_results=True))
+batching.primitive_batchers[_tangents_primitive] = _tangents_batch
+ad.primitive_transposes[_tangents_primitive] = _tangents_transpose
+
+
+def _with_tangent_axis(shape: jax.ShapeDtypeStruct, tangent_count: int) -> jax.ShapeDtypeStruct:
+    """A floating result's shape in a pass with `tangent_count` tangents: a last axis of 1 + K (none for 0)."""
+    return jax.ShapeDtypeStruct((*shape.shape, 1 + tangent_count), shape.dtype) if tangent_count else shape
+
+
+def _constant_operand(value: Array, tangent_count: int) -> Array:
+    """An operand without tangents in a pass with `tangent_count` of them: zero tangents on a last axis."""
+    if not tangent_count:
+        return value
+    return jnp.concatenate([value[..., None], jnp.zeros((*value.shape, tangent_count), value.dtype)], axis=-1)
 
 
 def _call_pair_kernel(
     target: str,
     space: Space,
     law_structure: tuple[bool, bool],
+    tangent_count: int,
     parameters: Array,
     radius_m: Array,
     position_m: Array,
@@ -428,13 +599,16 @@ def _call_pair_kernel(
     record: Array,
     recorded: SlotRecord,
 ) -> PairPass:
+    """The pair kernel (`tangent_count` 0), or its tangent pass with K = `tangent_count` tangents, each floating
+    operand and result with a last axis of 1 + K."""
     dtype = position_m.dtype
     slots = pairs.shape[:-1]
-    scalar, vector = jax.ShapeDtypeStruct(slots, dtype), jax.ShapeDtypeStruct((*slots, 3), dtype)
-    particle_vector = jax.ShapeDtypeStruct(position_m.shape, dtype)
+    floating = functools.partial(_with_tangent_axis, tangent_count=tangent_count)
+    scalar, vector = floating(jax.ShapeDtypeStruct(slots, dtype)), floating(jax.ShapeDtypeStruct((*slots, 3), dtype))
+    particle_vector = floating(jax.ShapeDtypeStruct(position_m.shape[:2], dtype))
     result_shapes = (
         particle_vector, particle_vector, scalar, scalar, vector, scalar, vector, jax.ShapeDtypeStruct(slots, jnp.int8),
-        jax.ShapeDtypeStruct(slots[:-1], dtype),
+        floating(jax.ShapeDtypeStruct(slots[:-1], dtype)),
     )
     # Written in place: the new history over the old one (operands 8, 9 -> results 5, 6; each tile of
     # slots is read before it is written), so that the step's loop carries it without a copy; the slot
@@ -444,9 +618,10 @@ def _call_pair_kernel(
         input_output_aliases={8: 5, 9: 6, 11: 2, 12: 3, 13: 4, 14: 7},
     )
     linear_spring, absolute_normal = law_structure
+    tangent_attribute = {"tangent_count": tangent_count} if tangent_count else {}
     force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch, largest = call(
         parameters,
-        space_operand(space, dtype),
+        _constant_operand(space_operand(space, dtype), tangent_count),
         pairs.astype(jnp.int32),
         pairs[:, 0] < radius_m.shape[0],
         radius_m.astype(dtype),
@@ -463,6 +638,7 @@ def _call_pair_kernel(
         space_kind=SPACE_KINDS[type(space)],
         linear_spring=int(linear_spring),
         absolute_normal=int(absolute_normal),
+        **tangent_attribute,
     )
     return PairPass(
         force_N=force,
@@ -477,6 +653,7 @@ def _call_walls_kernel(
     target: str,
     walls: tuple[Wall, ...],
     law_structure: tuple[bool, bool],
+    tangent_count: int,
     parameters: Array,
     radius_m: Array,
     position_m: Array,
@@ -485,12 +662,16 @@ def _call_walls_kernel(
     active: Array,
     history: tuple[ContactHistory, ...],
 ) -> WallsPass:
+    """The walls kernel (`tangent_count` 0), or its tangent pass (as `_call_pair_kernel`'s)."""
     dtype = position_m.dtype
     count = len(walls)
-    scalar, vector = jax.ShapeDtypeStruct(radius_m.shape, dtype), jax.ShapeDtypeStruct(position_m.shape, dtype)
-    total = jax.ShapeDtypeStruct((), dtype)
+    floating = functools.partial(_with_tangent_axis, tangent_count=tangent_count)
+    particles = active.shape
+    scalar, vector = floating(jax.ShapeDtypeStruct(particles, dtype)), floating(jax.ShapeDtypeStruct((*particles, 3), dtype))
+    total = floating(jax.ShapeDtypeStruct((), dtype))
     result_shapes = (
-        vector, vector, jax.ShapeDtypeStruct((count, 3), dtype), total, total, total, *[scalar] * count, *[vector] * count
+        vector, vector, floating(jax.ShapeDtypeStruct((count, 3), dtype)), total, total, total, *[scalar] * count,
+        *[vector] * count,
     )
     # The walls' new histories over the old ones (operands 7 .. 7 + 2W − 1 -> results 6 .. 6 + 2W − 1), as in
     # `_call_pair_kernel`: the step's loop carries them without a copy.
@@ -499,9 +680,10 @@ def _call_walls_kernel(
         input_output_aliases={7 + index: 6 + index for index in range(2 * count)},
     )
     linear_spring, absolute_normal = law_structure
+    tangent_attribute = {"tangent_count": tangent_count} if tangent_count else {}
     force, torque, force_by_wall, moving_moment, resting_moment, largest_overlap, *new_history = call(
         parameters,
-        walls_operand(walls, dtype),
+        _constant_operand(walls_operand(walls, dtype), tangent_count),
         active.astype(bool),
         radius_m.astype(dtype),
         position_m,
@@ -511,6 +693,7 @@ def _call_walls_kernel(
         *[wall_history.tangential_spring_m.astype(dtype) for wall_history in history],
         linear_spring=int(linear_spring),
         absolute_normal=int(absolute_normal),
+        **tangent_attribute,
     )
     return WallsPass(
         force_N=force,

@@ -17,6 +17,12 @@ namespace jdem_native {
 
 namespace ffi = xla::ffi;
 
+// Unqualified in the templates below and in the kernels, so that a dual number's own (dual.h) is found for it.
+using std::fabs;
+using std::hypot;
+using std::nearbyint;
+using std::sqrt;
+
 constexpr int kSpaceParameterCount = 8;
 enum SpaceKind : int64_t { kFreeSpace = 0, kPeriodicBox = 1, kPeriodicSector = 2 };
 
@@ -57,7 +63,7 @@ template <typename T>
 inline int nearest_image(const SpaceImage<T>& s, const T* xi, const T* xj, T* image) {
   if (s.kind == kPeriodicBox) {
     for (int k = 0; k < 3; ++k) {
-      image[k] = xj[k] + s.periodic[k] * s.size[k] * std::nearbyint((xi[k] - xj[k]) * s.inverse_size[k]);
+      image[k] = xj[k] + s.periodic[k] * s.size[k] * nearbyint((xi[k] - xj[k]) * s.inverse_size[k]);
     }
     return 0;
   }

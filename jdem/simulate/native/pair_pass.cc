@@ -41,6 +41,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <initializer_list>
 #include <limits>
 #include <mutex>
 #include <type_traits>
@@ -48,6 +49,7 @@
 #include <vector>
 
 #include "common.h"
+#include "dual.h"
 
 namespace ffi = xla::ffi;
 
@@ -109,16 +111,16 @@ template <typename T>
 inline T safe_norm(const T* v) {
   const T squared = dot(v, v);
   const bool is_zero = squared == T(0);
-  const T root = std::sqrt(is_zero ? T(1) : squared);
-  return is_zero ? T(0) : root;
+  const T root = sqrt(select(is_zero, T(1), squared));
+  return select(is_zero, T(0), root);
 }
 
 // jdem.safe_math.safe_divide
 template <typename T>
 inline T safe_divide(T numerator, T denominator, T fallback) {
   const bool is_zero = denominator == T(0);
-  const T quotient = numerator / (is_zero ? T(1) : denominator);
-  return is_zero ? fallback : quotient;
+  const T quotient = numerator / select(is_zero, T(1), denominator);
+  return select(is_zero, fallback, quotient);
 }
 
 
@@ -126,16 +128,18 @@ inline T safe_divide(T numerator, T denominator, T fallback) {
 // arithmetic with selects, which the compiler vectorises across slots (SIMD lanes).
 template <typename T>
 struct Tile {
+  using Values = Lanes<T, kTileSlots>;  // dual numbers as structure of arrays too (dual.h)
+  using Scalars = Lanes<ScalarOf<T>, kTileSlots>;
   // inputs, gathered and seen from i (j's nearest image and frame)
-  T separation[3][kTileSlots], velocity_i[3][kTileSlots], velocity_j[3][kTileSlots];
-  T angular_velocity_i[3][kTileSlots], angular_velocity_j[3][kTileSlots], spring[3][kTileSlots];
-  T radius_i[kTileSlots], radius_j[kTileSlots], active[kTileSlots], max_overlap[kTileSlots];
+  Values separation[3], velocity_i[3], velocity_j[3], angular_velocity_i[3], angular_velocity_j[3], spring[3];
+  Values radius_i, radius_j, max_overlap;
+  Scalars active;
   int64_t first[kTileSlots], second[kTileSlots];
   int turns[kTileSlots];
   // results
-  T force_on_i[3][kTileSlots], torque_on_i[3][kTileSlots], torque_on_j[3][kTileSlots];
-  T tangential_force[3][kTileSlots], new_spring[3][kTileSlots];
-  T overlap[kTileSlots], normal_force[kTileSlots], new_max_overlap[kTileSlots], branch[kTileSlots];
+  Values force_on_i[3], torque_on_i[3], torque_on_j[3], tangential_force[3], new_spring[3];
+  Values overlap, normal_force, new_max_overlap;
+  Scalars branch;
 };
 
 
@@ -168,7 +172,7 @@ void load_tile(const Operands<T>& o, const SpaceImage<T>& space, int64_t member,
     }
     t.radius_i[l] = o.radius[i];
     t.radius_j[l] = o.radius[j];
-    t.active[l] = used && o.active[slot] ? T(1) : T(0);
+    t.active[l] = used && o.active[slot] ? 1 : 0;
     t.max_overlap[l] = used ? o.max_overlap[slot] : T(0);
   }
 }
@@ -197,7 +201,7 @@ T store_tile(const Tile<T>& t, const Operands<T>& o, const SpaceImage<T>& space,
       for (int k = 0; k < 3; ++k) o.tangential_force[3 * slot + k] = t.tangential_force[k][l];
       o.overlap[slot] = t.overlap[l];
       o.normal_force[slot] = t.normal_force[l];
-      o.branch[slot] = static_cast<int8_t>(t.branch[l]);
+      o.branch[slot] = static_cast<int8_t>(value_of(t.branch[l]));
     }
     const int64_t i = t.first[l], j = t.second[l];
     if (i < n) {  // scatter-add with mode="drop": the sentinel N of an empty slot adds nothing
@@ -241,7 +245,8 @@ void store_empty_tile(const Operands<T>& o, int64_t begin, int64_t count, bool r
 template <typename T>
 struct LawResult {
   T force_on_i[3], tangential_force[3], spring[3];
-  T normal_force, max_overlap, branch;
+  T normal_force, max_overlap;
+  ScalarOf<T> branch;  // a NormalBranch code
 };
 
 // ContactLaw.evaluate for one contact from its kinematics (jdem.contact.history.ContactKinematics:
@@ -254,34 +259,36 @@ template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
           mu = p[7], dt = p[8];
   const bool in_contact = overlap > T(0);
   // Normal spring (HystereticSpring.respond or LinearSpring.respond).
-  T force, k_star, max_overlap, branch;
+  using Code = ScalarOf<T>;  // the branch's code, without tangents
+  T force, k_star, max_overlap;
+  Code branch;
   if constexpr (kLinearSpring) {
     k_star = k1;
     force = k1 * overlap;
-    max_overlap = overlap > old_max_overlap ? overlap : old_max_overlap;
-    branch = T(kLimit);
+    max_overlap = select(overlap > old_max_overlap, overlap, old_max_overlap);
+    branch = Code(kLimit);
   } else {
     const T delta_f = phi_f * effective_diameter;
-    const T delta_star = safe_divide(k2 * delta_f, k2 - k1, std::numeric_limits<T>::infinity());
+    const T delta_star = safe_divide(k2 * delta_f, k2 - k1, infinity<T>());
     const bool is_new_maximum = overlap > old_max_overlap;
-    max_overlap = is_new_maximum ? (overlap < delta_star ? overlap : delta_star) : old_max_overlap;
+    max_overlap = select(is_new_maximum, select(overlap < delta_star, overlap, delta_star), old_max_overlap);
     const bool on_limit = max_overlap >= delta_star;
-    k_star = on_limit ? k2 : k1 + (k2 - k1) * (k2 - k1) * max_overlap / (k2 * delta_f);
+    k_star = select(on_limit, k2, k1 + (k2 - k1) * (k2 - k1) * max_overlap / (k2 * delta_f));
     const T force_free_overlap = (k_star - k1) / k_star * max_overlap;
     force = k_star * (overlap - force_free_overlap);
-    branch = on_limit ? T(kLimit) : (is_new_maximum ? T(kLoading) : T(kUnloading));
+    branch = on_limit ? Code(kLimit) : (is_new_maximum ? Code(kLoading) : Code(kUnloading));
   }
   // Adhesive floor (LinearAdhesion.clamp).
   const T floor = -kc * overlap;
   const bool on_floor = force < floor;
-  max_overlap = on_floor ? safe_divide((k_star + kc) * overlap, k_star - k1, max_overlap) : max_overlap;
-  force = on_floor ? floor : force;
-  branch = on_floor ? T(kAdhesive) : branch;
+  max_overlap = select(on_floor, safe_divide((k_star + kc) * overlap, k_star - k1, max_overlap), max_overlap);
+  force = select(on_floor, floor, force);
+  branch = on_floor ? Code(kAdhesive) : branch;
   // Dashpot, then the normal force the Coulomb limit refers to.
   const T normal_force = force + -gamma_n * normal_velocity;
   const T repulsive_part = normal_force - -kc * overlap;
   const T friction_normal_force =
-      kAbsoluteNormal ? std::fabs(normal_force) : (repulsive_part > T(0) ? repulsive_part : T(0));
+      kAbsoluteNormal ? fabs(normal_force) : select(repulsive_part > T(0), repulsive_part, T(0));
 
   // Tangential spring (TangentialSpring.respond): project the old spring onto the tangent plane
   // keeping its length, advance it, and cap the force at the Coulomb limit.
@@ -303,18 +310,18 @@ template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
   const T inverse_kt = safe_divide(T(1), kt, T(0));
 
   // Results, zero where not in contact.
-  r.normal_force = in_contact ? normal_force : T(0);
+  r.normal_force = select(in_contact, normal_force, T(0));
   #pragma GCC unroll 3
   for (int k = 0; k < 3; ++k) {
     const T sliding_force = coulomb_limit * (trial[k] * unit_scale);
-    const T tangential_force = in_contact ? (sliding ? sliding_force : trial[k]) : T(0);
+    const T tangential_force = select(in_contact, select(sliding, sliding_force, trial[k]), T(0));
     const T sliding_spring = -(sliding_force + gamma_t * tangential_velocity[k]) * inverse_kt;
     r.tangential_force[k] = tangential_force;
-    r.spring[k] = in_contact ? (sliding ? sliding_spring : spring[k]) : T(0);
+    r.spring[k] = select(in_contact, select(sliding, sliding_spring, spring[k]), T(0));
     r.force_on_i[k] = r.normal_force * n[k] + tangential_force;
   }
-  r.max_overlap = in_contact ? max_overlap : T(0);
-  r.branch = in_contact ? branch : T(kNoContact);
+  r.max_overlap = select(in_contact, max_overlap, T(0));
+  r.branch = in_contact ? branch : Code(kNoContact);
 }
 
 // Calls body(std::bool_constant<linear_spring>, std::bool_constant<absolute_normal>): the law's two
@@ -349,14 +356,14 @@ void compute_tile(const T* p, Tile<T>& t) {
     T relative[3];
     #pragma GCC unroll 3
     for (int k = 0; k < 3; ++k) {
-      relative[k] = t.velocity_i[k][l] - t.velocity_j[k][l] - lever_i * spin_i[k] - lever_j * spin_j[k];
+      relative[k] = T(t.velocity_i[k][l]) - T(t.velocity_j[k][l]) - lever_i * spin_i[k] - lever_j * spin_j[k];
     }
     const T normal_velocity = dot(relative, n);
     T tangential_velocity[3];
     #pragma GCC unroll 3
     for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
     // ContactKinematics.only_where: an empty slot has no overlap.
-    const T overlap = t.active[l] != T(0) ? touching_overlap : T(-1);
+    const T overlap = select(t.active[l] != 0, touching_overlap, T(-1));
     const T old_spring[3] = {t.spring[0][l], t.spring[1][l], t.spring[2][l]};
     LawResult<T> r;
     contact_law<T, kLinearSpring, kAbsoluteNormal>(p, overlap, n, effective_diameter, normal_velocity,
@@ -543,6 +550,27 @@ void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
   });
 }
 
+// A floating operand as an array of T: kValuesPer<T> values an element (a dual number's value and tangents).
+template <typename T>
+inline T* data_of(const ffi::AnyBuffer& buffer) {
+  return reinterpret_cast<T*>(buffer.untyped_data());
+}
+
+template <typename T>
+inline int64_t count_of(const ffi::AnyBuffer& buffer) {
+  return static_cast<int64_t>(buffer.element_count()) / kValuesPer<T>;
+}
+
+// True if every buffer holds ScalarOf<T> values, a whole number of T.
+template <typename T>
+bool whole_values(std::initializer_list<const ffi::AnyBuffer*> buffers) {
+  constexpr ffi::DataType type = std::is_same_v<ScalarOf<T>, double> ? ffi::DataType::F64 : ffi::DataType::F32;
+  for (const ffi::AnyBuffer* buffer : buffers) {
+    if (buffer->element_type() != type || buffer->element_count() % kValuesPer<T> != 0) return false;
+  }
+  return true;
+}
+
 template <typename T>
 ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
                ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
@@ -553,37 +581,41 @@ ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer 
                ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch,
                ffi::Result<ffi::AnyBuffer> largest_overlap, int64_t space_kind, int64_t linear_spring,
                int64_t absolute_normal) {
-  const int64_t members = parameters.element_count() / kParameterCount;
-  const int64_t slots = active.element_count(), particles = radius.element_count();
-  const bool consistent = parameters.element_count() == members * kParameterCount && members > 0 &&
-                          space.element_count() == members * kSpaceParameterCount && slots % members == 0 &&
+  const int64_t members = count_of<T>(parameters) / kParameterCount;
+  const int64_t slots = active.element_count(), particles = count_of<T>(radius);
+  const bool whole = whole_values<T>({&parameters, &space, &radius, &position, &velocity, &angular_velocity, &max_overlap,
+                                      &spring, &*force, &*torque, &*overlap, &*normal_force, &*tangential_force,
+                                      &*new_max_overlap, &*new_spring, &*largest_overlap});
+  const bool consistent = whole && count_of<T>(parameters) == members * kParameterCount && members > 0 &&
+                          count_of<T>(space) == members * kSpaceParameterCount && slots % members == 0 &&
                           particles % members == 0 && particles > 0 && pairs.element_count() == 2 * slots &&
-                          position.element_count() == 3 * particles && spring.element_count() == 3 * slots &&
+                          count_of<T>(position) == 3 * particles && count_of<T>(spring) == 3 * slots &&
+                          count_of<T>(*force) == 3 * particles && count_of<T>(*new_spring) == 3 * slots &&
                           pairs.element_type() == ffi::DataType::S32 && active.element_type() == ffi::DataType::PRED &&
                           branch->element_type() == ffi::DataType::S8 && record.element_count() == members &&
-                          record.element_type() == ffi::DataType::PRED && largest_overlap->element_count() == members &&
+                          record.element_type() == ffi::DataType::PRED && count_of<T>(*largest_overlap) == members &&
                           space_kind >= 0 && space_kind <= 2;
   if (!consistent) return ffi::Error::InvalidArgument("jdem pair pass: inconsistent operand shapes or types");
-  Operands<T> o{parameters.typed_data<T>(),
-                space.typed_data<T>(),
+  Operands<T> o{data_of<T>(parameters),
+                data_of<T>(space),
                 pairs.typed_data<int32_t>(),
                 active.typed_data<bool>(),
-                radius.typed_data<T>(),
-                position.typed_data<T>(),
-                velocity.typed_data<T>(),
-                angular_velocity.typed_data<T>(),
-                max_overlap.typed_data<T>(),
-                spring.typed_data<T>(),
+                data_of<T>(radius),
+                data_of<T>(position),
+                data_of<T>(velocity),
+                data_of<T>(angular_velocity),
+                data_of<T>(max_overlap),
+                data_of<T>(spring),
                 record.typed_data<bool>(),
-                force->typed_data<T>(),
-                torque->typed_data<T>(),
-                overlap->typed_data<T>(),
-                normal_force->typed_data<T>(),
-                tangential_force->typed_data<T>(),
-                new_max_overlap->typed_data<T>(),
-                new_spring->typed_data<T>(),
+                data_of<T>(*force),
+                data_of<T>(*torque),
+                data_of<T>(*overlap),
+                data_of<T>(*normal_force),
+                data_of<T>(*tangential_force),
+                data_of<T>(*new_max_overlap),
+                data_of<T>(*new_spring),
                 branch->typed_data<int8_t>(),
-                largest_overlap->typed_data<T>(),
+                data_of<T>(*largest_overlap),
                 members,
                 slots / members,
                 particles / members,
@@ -654,7 +686,7 @@ struct WallGeometry {
   T radius, rotation, rotating_beyond;
 
   explicit WallGeometry(const T* w)
-      : kind(static_cast<int64_t>(w[0])), point{w[1], w[2], w[3]}, normal{w[4], w[5], w[6]}, radius(w[7]),
+      : kind(static_cast<int64_t>(value_of(w[0]))), point{w[1], w[2], w[3]}, normal{w[4], w[5], w[6]}, radius(w[7]),
         rotation(w[8]), rotating_beyond(w[9]) {}
 };
 
@@ -667,7 +699,7 @@ inline void wall_contact(const WallGeometry<T>& w, const T* x, T& distance, T* n
     const T offset[3] = {x[0] - w.point[0], x[1] - w.point[1], x[2] - w.point[2]};
     distance = dot(offset, w.normal);
     for (int k = 0; k < 3; ++k) normal[k] = w.normal[k], foot[k] = x[k] - distance * w.normal[k];
-    if (!(std::hypot(foot[0], foot[1]) >= w.rotating_beyond)) {
+    if (!(hypot(foot[0], foot[1]) >= w.rotating_beyond)) {
       surface_velocity[0] = surface_velocity[1] = surface_velocity[2] = T(0);
       return;
     }
@@ -694,7 +726,7 @@ inline void wall_contact(const WallGeometry<T>& w, const T* x, T& distance, T* n
 // particle with a − d > 0 passes it and the test that decides is `wall_contact`'s.
 template <typename T>
 inline bool may_touch(const WallGeometry<T>& w, const T* x, T a, T axis_distance_squared) {
-  constexpr T margin = T(16) * std::numeric_limits<T>::epsilon();
+  const T margin = T(16 * std::numeric_limits<ScalarOf<T>>::epsilon());
   if (w.kind == kPlane) {
     const T offset[3] = {x[0] - w.point[0], x[1] - w.point[1], x[2] - w.point[2]};
     return a - dot(offset, w.normal) > T(0);
@@ -818,37 +850,42 @@ ffi::Error run_walls(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyB
                      ffi::Result<ffi::AnyBuffer> moving_moment, ffi::Result<ffi::AnyBuffer> resting_moment,
                      ffi::Result<ffi::AnyBuffer> largest_overlap, ffi::RemainingRets new_histories,
                      int64_t linear_spring, int64_t absolute_normal) {
-  const int64_t members = parameters.element_count() / kParameterCount;
-  const int64_t particles = radius.element_count();
-  const int64_t wall_values = walls.element_count();
+  const int64_t members = count_of<T>(parameters) / kParameterCount;
+  const int64_t particles = count_of<T>(radius);
+  const int64_t wall_values = count_of<T>(walls);
   const int64_t walls_per_member = members > 0 ? wall_values / (members * kWallParameterCount) : 0;
-  bool consistent = parameters.element_count() == members * kParameterCount && members > 0 && particles % members == 0 &&
-                    particles > 0 && walls_per_member > 0 &&
+  const bool whole = whole_values<T>({&parameters, &walls, &radius, &position, &velocity, &angular_velocity, &*force,
+                                      &*torque, &*force_by_wall, &*moving_moment, &*resting_moment, &*largest_overlap});
+  bool consistent = whole && count_of<T>(parameters) == members * kParameterCount && members > 0 &&
+                    particles % members == 0 && particles > 0 && walls_per_member > 0 &&
                     wall_values == members * walls_per_member * kWallParameterCount &&
                     active.element_count() == particles && active.element_type() == ffi::DataType::PRED &&
-                    position.element_count() == 3 * particles && velocity.element_count() == 3 * particles &&
-                    angular_velocity.element_count() == 3 * particles &&
+                    count_of<T>(position) == 3 * particles && count_of<T>(velocity) == 3 * particles &&
+                    count_of<T>(angular_velocity) == 3 * particles && count_of<T>(*force) == 3 * particles &&
+                    count_of<T>(*torque) == 3 * particles &&
                     histories.size() == static_cast<size_t>(2 * walls_per_member) &&
                     new_histories.size() == static_cast<size_t>(2 * walls_per_member) &&
-                    force_by_wall->element_count() == 3 * members * walls_per_member;
-  WallsOperands<T> o{parameters.typed_data<T>(), walls.typed_data<T>(), active.typed_data<bool>(),
-                     radius.typed_data<T>(), position.typed_data<T>(), velocity.typed_data<T>(),
-                     angular_velocity.typed_data<T>(), {}, {}, force->typed_data<T>(), torque->typed_data<T>(),
-                     force_by_wall->typed_data<T>(), moving_moment->typed_data<T>(), resting_moment->typed_data<T>(),
-                     largest_overlap->typed_data<T>(), {}, {}, members, walls_per_member, particles / members,
+                    count_of<T>(*force_by_wall) == 3 * members * walls_per_member &&
+                    count_of<T>(*moving_moment) == members && count_of<T>(*resting_moment) == members &&
+                    count_of<T>(*largest_overlap) == members;
+  WallsOperands<T> o{data_of<T>(parameters), data_of<T>(walls), active.typed_data<bool>(),
+                     data_of<T>(radius), data_of<T>(position), data_of<T>(velocity),
+                     data_of<T>(angular_velocity), {}, {}, data_of<T>(*force), data_of<T>(*torque),
+                     data_of<T>(*force_by_wall), data_of<T>(*moving_moment), data_of<T>(*resting_moment),
+                     data_of<T>(*largest_overlap), {}, {}, members, walls_per_member, particles / members,
                      linear_spring != 0, absolute_normal != 0};
   for (int64_t h = 0; consistent && h < 2 * walls_per_member; ++h) {
     const auto old_history = histories.get<ffi::AnyBuffer>(h);
     auto new_history = new_histories.get<ffi::AnyBuffer>(h);
     const int64_t width = h < walls_per_member ? 1 : 3;
-    consistent = old_history.has_value() && new_history.has_value() &&
-                 old_history->element_count() == width * particles;
+    consistent = old_history.has_value() && new_history.has_value() && whole_values<T>({&*old_history}) &&
+                 count_of<T>(*old_history) == width * particles;
     if (!consistent) break;
     ffi::Result<ffi::AnyBuffer> result = *new_history;
-    consistent = result->element_count() == width * particles;
+    consistent = whole_values<T>({&*result}) && count_of<T>(*result) == width * particles;
     if (!consistent) break;
-    (h < walls_per_member ? o.max_overlap : o.spring).push_back(old_history->typed_data<T>());
-    (h < walls_per_member ? o.new_max_overlap : o.new_spring).push_back(result->typed_data<T>());
+    (h < walls_per_member ? o.max_overlap : o.spring).push_back(data_of<T>(*old_history));
+    (h < walls_per_member ? o.new_max_overlap : o.new_spring).push_back(data_of<T>(*result));
   }
   if (!consistent) return ffi::Error::InvalidArgument("jdem walls pass: inconsistent operand shapes or types");
   const int64_t per_member = o.particles_per_member;
@@ -893,56 +930,120 @@ ffi::Error dispatch_walls(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::
   });
 }
 
+// ---------------------------------------------------------------------------------------------
+// Tangent passes (JdemPairPassTangents, JdemWallsPassTangents): the same passes on dual numbers
+// (dual.h), each float64 operand and result with a last axis of 1 + K, its value and K tangents
+// (attribute tangent_count = K, 1 or 2): the pass's results and their directional
+// derivatives along the operands' K tangents, in one pass (jdem.simulate.pair_pass's forward mode).
+
+// body(Dual<double, K>{}) for tangent_count = K in {1, 2} (more tangents take several passes); any other count,
+// or float32 (derivatives are taken in float64), is an error.
+template <typename Body>
+ffi::Error with_dual_type(ffi::DataType type, int64_t tangent_count, const char* pass, const Body& body) {
+  if (type != ffi::DataType::F64) return ffi::Error::InvalidArgument(std::string(pass) + ": float64 operands only");
+  switch (tangent_count) {
+    case 1:
+      return body(Dual<double, 1>{});
+    case 2:
+      return body(Dual<double, 2>{});
+    default:
+      return ffi::Error::InvalidArgument(std::string(pass) + ": tangent_count must be 1 or 2");
+  }
+}
+
+ffi::Error dispatch_tangents(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
+                             ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position,
+                             ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap,
+                             ffi::AnyBuffer spring, ffi::AnyBuffer record, ffi::AnyBuffer, ffi::AnyBuffer,
+                             ffi::AnyBuffer, ffi::AnyBuffer, ffi::Result<ffi::AnyBuffer> force,
+                             ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> overlap,
+                             ffi::Result<ffi::AnyBuffer> normal_force, ffi::Result<ffi::AnyBuffer> tangential_force,
+                             ffi::Result<ffi::AnyBuffer> new_max_overlap, ffi::Result<ffi::AnyBuffer> new_spring,
+                             ffi::Result<ffi::AnyBuffer> branch, ffi::Result<ffi::AnyBuffer> largest_overlap,
+                             int64_t space_kind, int64_t linear_spring, int64_t absolute_normal,
+                             int64_t tangent_count) {
+  return with_dual_type(parameters.element_type(), tangent_count, "jdem pair tangent pass", [&](auto zero) {
+    return run<decltype(zero)>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
+                               max_overlap, spring, record, force, torque, overlap, normal_force, tangential_force,
+                               new_max_overlap, new_spring, branch, largest_overlap, space_kind, linear_spring,
+                               absolute_normal);
+  });
+}
+
+ffi::Error dispatch_walls_tangents(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer walls,
+                                   ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position,
+                                   ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity,
+                                   ffi::RemainingArgs histories, ffi::Result<ffi::AnyBuffer> force,
+                                   ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> force_by_wall,
+                                   ffi::Result<ffi::AnyBuffer> moving_moment,
+                                   ffi::Result<ffi::AnyBuffer> resting_moment,
+                                   ffi::Result<ffi::AnyBuffer> largest_overlap, ffi::RemainingRets new_histories,
+                                   int64_t linear_spring, int64_t absolute_normal, int64_t tangent_count) {
+  return with_dual_type(parameters.element_type(), tangent_count, "jdem walls tangent pass", [&](auto zero) {
+    return run_walls<decltype(zero)>(pool, parameters, walls, active, radius, position, velocity, angular_velocity,
+                                     histories, force, torque, force_by_wall, moving_moment, resting_moment,
+                                     largest_overlap, new_histories, linear_spring, absolute_normal);
+  });
+}
+
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::AnyBuffer>()  // parameters
-                                  .Arg<ffi::AnyBuffer>()  // space
-                                  .Arg<ffi::AnyBuffer>()  // pairs
-                                  .Arg<ffi::AnyBuffer>()  // active
-                                  .Arg<ffi::AnyBuffer>()  // radius
-                                  .Arg<ffi::AnyBuffer>()  // position
-                                  .Arg<ffi::AnyBuffer>()  // velocity
-                                  .Arg<ffi::AnyBuffer>()  // angular_velocity
-                                  .Arg<ffi::AnyBuffer>()  // max_overlap
-                                  .Arg<ffi::AnyBuffer>()  // tangential_spring
-                                  .Arg<ffi::AnyBuffer>()  // record
-                                  .Arg<ffi::AnyBuffer>()  // recorded overlap (aliased)
-                                  .Arg<ffi::AnyBuffer>()  // recorded normal_force (aliased)
-                                  .Arg<ffi::AnyBuffer>()  // recorded tangential_force (aliased)
-                                  .Arg<ffi::AnyBuffer>()  // recorded branch (aliased)
-                                  .Ret<ffi::AnyBuffer>()  // force
-                                  .Ret<ffi::AnyBuffer>()  // torque
-                                  .Ret<ffi::AnyBuffer>()  // overlap
-                                  .Ret<ffi::AnyBuffer>()  // normal_force
-                                  .Ret<ffi::AnyBuffer>()  // tangential_force
-                                  .Ret<ffi::AnyBuffer>()  // max_overlap
-                                  .Ret<ffi::AnyBuffer>()  // tangential_spring
-                                  .Ret<ffi::AnyBuffer>()  // branch
-                                  .Ret<ffi::AnyBuffer>()  // largest_overlap
-                                  .Attr<int64_t>("space_kind")
-                                  .Attr<int64_t>("linear_spring")
-                                  .Attr<int64_t>("absolute_normal"));
+// The bindings of the passes (operands, results, attributes; the tangent passes add tangent_count).
+#define JDEM_PAIR_PASS_BINDING \
+  ffi::Ffi::Bind() \
+  .Ctx<ffi::ThreadPool>() \
+  .Arg<ffi::AnyBuffer>()  /* parameters */ \
+  .Arg<ffi::AnyBuffer>()  /* space */ \
+  .Arg<ffi::AnyBuffer>()  /* pairs */ \
+  .Arg<ffi::AnyBuffer>()  /* active */ \
+  .Arg<ffi::AnyBuffer>()  /* radius */ \
+  .Arg<ffi::AnyBuffer>()  /* position */ \
+  .Arg<ffi::AnyBuffer>()  /* velocity */ \
+  .Arg<ffi::AnyBuffer>()  /* angular_velocity */ \
+  .Arg<ffi::AnyBuffer>()  /* max_overlap */ \
+  .Arg<ffi::AnyBuffer>()  /* tangential_spring */ \
+  .Arg<ffi::AnyBuffer>()  /* record */ \
+  .Arg<ffi::AnyBuffer>()  /* recorded overlap (aliased) */ \
+  .Arg<ffi::AnyBuffer>()  /* recorded normal_force (aliased) */ \
+  .Arg<ffi::AnyBuffer>()  /* recorded tangential_force (aliased) */ \
+  .Arg<ffi::AnyBuffer>()  /* recorded branch (aliased) */ \
+  .Ret<ffi::AnyBuffer>()  /* force */ \
+  .Ret<ffi::AnyBuffer>()  /* torque */ \
+  .Ret<ffi::AnyBuffer>()  /* overlap */ \
+  .Ret<ffi::AnyBuffer>()  /* normal_force */ \
+  .Ret<ffi::AnyBuffer>()  /* tangential_force */ \
+  .Ret<ffi::AnyBuffer>()  /* max_overlap */ \
+  .Ret<ffi::AnyBuffer>()  /* tangential_spring */ \
+  .Ret<ffi::AnyBuffer>()  /* branch */ \
+  .Ret<ffi::AnyBuffer>()  /* largest_overlap */ \
+  .Attr<int64_t>("space_kind") \
+  .Attr<int64_t>("linear_spring") \
+  .Attr<int64_t>("absolute_normal")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPass, dispatch_walls,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::AnyBuffer>()  // parameters
-                                  .Arg<ffi::AnyBuffer>()  // walls
-                                  .Arg<ffi::AnyBuffer>()  // active
-                                  .Arg<ffi::AnyBuffer>()  // radius
-                                  .Arg<ffi::AnyBuffer>()  // position
-                                  .Arg<ffi::AnyBuffer>()  // velocity
-                                  .Arg<ffi::AnyBuffer>()  // angular_velocity
-                                  .RemainingArgs()        // W max_overlap, W tangential_spring
-                                  .Ret<ffi::AnyBuffer>()  // force
-                                  .Ret<ffi::AnyBuffer>()  // torque
-                                  .Ret<ffi::AnyBuffer>()  // force_by_wall
-                                  .Ret<ffi::AnyBuffer>()  // moving_moment
-                                  .Ret<ffi::AnyBuffer>()  // resting_moment
-                                  .Ret<ffi::AnyBuffer>()  // largest_overlap
-                                  .RemainingRets()        // W max_overlap, W tangential_spring
-                                  .Attr<int64_t>("linear_spring")
-                                  .Attr<int64_t>("absolute_normal"));
+#define JDEM_WALLS_PASS_BINDING \
+  ffi::Ffi::Bind() \
+  .Ctx<ffi::ThreadPool>() \
+  .Arg<ffi::AnyBuffer>()  /* parameters */ \
+  .Arg<ffi::AnyBuffer>()  /* walls */ \
+  .Arg<ffi::AnyBuffer>()  /* active */ \
+  .Arg<ffi::AnyBuffer>()  /* radius */ \
+  .Arg<ffi::AnyBuffer>()  /* position */ \
+  .Arg<ffi::AnyBuffer>()  /* velocity */ \
+  .Arg<ffi::AnyBuffer>()  /* angular_velocity */ \
+  .RemainingArgs()  /* W max_overlap, W tangential_spring */ \
+  .Ret<ffi::AnyBuffer>()  /* force */ \
+  .Ret<ffi::AnyBuffer>()  /* torque */ \
+  .Ret<ffi::AnyBuffer>()  /* force_by_wall */ \
+  .Ret<ffi::AnyBuffer>()  /* moving_moment */ \
+  .Ret<ffi::AnyBuffer>()  /* resting_moment */ \
+  .Ret<ffi::AnyBuffer>()  /* largest_overlap */ \
+  .RemainingRets()  /* W max_overlap, W tangential_spring */ \
+  .Attr<int64_t>("linear_spring") \
+  .Attr<int64_t>("absolute_normal")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch, JDEM_PAIR_PASS_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPass, dispatch_walls, JDEM_WALLS_PASS_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPassTangents, dispatch_tangents,
+                              JDEM_PAIR_PASS_BINDING.Attr<int64_t>("tangent_count"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPassTangents, dispatch_walls_tangents,
+                              JDEM_WALLS_PASS_BINDING.Attr<int64_t>("tangent_count"));
