@@ -245,7 +245,7 @@ def pair_pass(
     if targets is None:
         return reference_pair_pass(space, law, *arguments, time_step_s, record, recorded)
     native = NativePass(
-        kernel=functools.partial(_call_pair_kernel, targets.pair, space, law_structure, 0),
+        kernel=functools.partial(_call_pair_kernel, targets.pair, space, law_structure),
         tangent_kernel=functools.partial(_call_pair_kernel, targets.pair_tangents, space, law_structure),
         reference=functools.partial(_reference_pair_from_parameters, space, law_structure),
     )
@@ -348,7 +348,7 @@ def walls_pass(
     if targets is None:
         return reference_walls_pass(walls, law, *arguments, time_step_s)
     native = NativePass(
-        kernel=functools.partial(_call_walls_kernel, targets.walls, walls, law_structure, 0),
+        kernel=functools.partial(_call_walls_kernel, targets.walls, walls, law_structure),
         tangent_kernel=functools.partial(_call_walls_kernel, targets.walls_tangents, walls, law_structure),
         reference=functools.partial(_reference_walls_from_parameters, walls, law_structure),
     )
@@ -422,9 +422,10 @@ def _reference_walls_from_parameters(walls: tuple[Wall, ...], law_structure, par
 @dataclasses.dataclass(frozen=True, eq=False)
 class NativePass:
     """A native pass's three implementations, each `(parameters, *arguments) -> outputs` (a `PairPass` or a
-    `WallsPass`): `kernel`, the native kernel; `tangent_kernel(K, parameters, *arguments)`, its tangent pass, each
-    floating operand and output with a last axis of 1 + K (its value, then K tangents), K = 1 or 2; `reference`,
-    the JAX reference (the definition, and the derivatives where the tangent pass does not apply)."""
+    `WallsPass`): `kernel`, the native kernel; `tangent_kernel(parameters, *arguments, tangents=directions)`, its
+    tangent pass, `directions` the arguments' structure with K = 1 or 2 tangents (K, ...) of each floating one (None
+    for the others), giving the pass's structure with the K tangents of each floating output; `reference`, the JAX
+    reference (the definition, and the derivatives where the tangent pass does not apply)."""
 
     kernel: Callable
     tangent_kernel: Callable
@@ -494,17 +495,14 @@ def _reference_tangents(native: NativePass, tree, floating, leaves: list, tangen
 def _kernel_tangents(native: NativePass, tree, floating, leaves: list, tangents: list) -> list:
     """The floating outputs' tangents (K, ...) by the tangent pass, in passes of up to TANGENTS_PER_PASS tangents."""
     count = tangents[0].shape[0]
+    primals = jax.tree_util.tree_unflatten(tree, leaves)
     passes = []
     for first in range(0, count, TANGENTS_PER_PASS):
-        chunk = [tangent[first: first + TANGENTS_PER_PASS] for tangent in tangents]
-        filled = iter(chunk)
-        dual = [
-            jnp.concatenate([leaf[..., None], jnp.moveaxis(next(filled), 0, -1)], axis=-1) if is_float else leaf
-            for leaf, is_float in zip(leaves, floating)
-        ]
-        outputs = native.tangent_kernel(chunk[0].shape[0], *jax.tree_util.tree_unflatten(tree, dual))
-        passes.append([jnp.moveaxis(leaf[..., 1:], -1, 0) for leaf in jax.tree_util.tree_leaves(outputs) if _is_floating(leaf)])
-    return [jnp.concatenate(parts, axis=0) for parts in zip(*passes)]
+        chunk = iter(tangent if count <= TANGENTS_PER_PASS else tangent[first: first + TANGENTS_PER_PASS] for tangent in tangents)
+        directions = jax.tree_util.tree_unflatten(tree, [next(chunk) if is_float else None for is_float in floating])
+        outputs = native.tangent_kernel(*primals, tangents=directions)
+        passes.append([leaf for leaf in jax.tree_util.tree_leaves(outputs) if _is_floating(leaf)])
+    return passes[0] if len(passes) == 1 else [jnp.concatenate(parts, axis=0) for parts in zip(*passes)]
 
 
 def _platform_tangents(native: NativePass, tree, floating, leaves: list, tangents: list) -> list:
@@ -572,23 +570,15 @@ batching.primitive_batchers[_tangents_primitive] = _tangents_batch
 ad.primitive_transposes[_tangents_primitive] = _tangents_transpose
 
 
-def _with_tangent_axis(shape: jax.ShapeDtypeStruct, tangent_count: int) -> jax.ShapeDtypeStruct:
-    """A floating result's shape in a pass with `tangent_count` tangents: a last axis of 1 + K (none for 0)."""
-    return jax.ShapeDtypeStruct((*shape.shape, 1 + tangent_count), shape.dtype) if tangent_count else shape
-
-
-def _constant_operand(value: Array, tangent_count: int) -> Array:
-    """An operand without tangents in a pass with `tangent_count` of them: zero tangents on a last axis."""
-    if not tangent_count:
-        return value
-    return jnp.concatenate([value[..., None], jnp.zeros((*value.shape, tangent_count), value.dtype)], axis=-1)
+def _tangent_shape(shape: jax.ShapeDtypeStruct, tangents: Array) -> jax.ShapeDtypeStruct:
+    """The shape of K tangents of a result of `shape` (K, ...), K that of `tangents` (K, ...)."""
+    return jax.ShapeDtypeStruct((tangents.shape[0], *shape.shape), shape.dtype)
 
 
 def _call_pair_kernel(
     target: str,
     space: Space,
     law_structure: tuple[bool, bool],
-    tangent_count: int,
     parameters: Array,
     radius_m: Array,
     position_m: Array,
@@ -598,30 +588,20 @@ def _call_pair_kernel(
     history: ContactHistory,
     record: Array,
     recorded: SlotRecord,
+    tangents: tuple | None = None,
 ) -> PairPass:
-    """The pair kernel (`tangent_count` 0), or its tangent pass with K = `tangent_count` tangents, each floating
-    operand and result with a last axis of 1 + K."""
+    """The pair kernel, or with `tangents` (the arguments' structure, K tangents (K, ...) of each floating one) its
+    tangent pass: the pass's tangents (a `PairPass` of (K, ...) arrays, its branch the pass's own)."""
     dtype = position_m.dtype
     slots = pairs.shape[:-1]
-    floating = functools.partial(_with_tangent_axis, tangent_count=tangent_count)
-    scalar, vector = floating(jax.ShapeDtypeStruct(slots, dtype)), floating(jax.ShapeDtypeStruct((*slots, 3), dtype))
-    particle_vector = floating(jax.ShapeDtypeStruct(position_m.shape[:2], dtype))
-    result_shapes = (
-        particle_vector, particle_vector, scalar, scalar, vector, scalar, vector, jax.ShapeDtypeStruct(slots, jnp.int8),
-        floating(jax.ShapeDtypeStruct(slots[:-1], dtype)),
-    )
-    # Written in place: the new history over the old one (operands 8, 9 -> results 5, 6; each tile of
-    # slots is read before it is written), so that the step's loop carries it without a copy; the slot
-    # record over the recorded one (operands 11-14 -> results 2, 3, 4, 7), kept where not recording.
-    call = jax.ffi.ffi_call(
-        target, result_shapes, vmap_method="broadcast_all",
-        input_output_aliases={8: 5, 9: 6, 11: 2, 12: 3, 13: 4, 14: 7},
-    )
-    linear_spring, absolute_normal = law_structure
-    tangent_attribute = {"tangent_count": tangent_count} if tangent_count else {}
-    force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch, largest = call(
+    scalar, vector = jax.ShapeDtypeStruct(slots, dtype), jax.ShapeDtypeStruct((*slots, 3), dtype)
+    particle_vector = jax.ShapeDtypeStruct(position_m.shape, dtype)
+    largest_shape = jax.ShapeDtypeStruct(slots[:-1], dtype)
+    result_shapes = [particle_vector, particle_vector, scalar, scalar, vector, scalar, vector,
+                     jax.ShapeDtypeStruct(slots, jnp.int8), largest_shape]
+    operands = [
         parameters,
-        _constant_operand(space_operand(space, dtype), tangent_count),
+        space_operand(space, dtype),
         pairs.astype(jnp.int32),
         pairs[:, 0] < radius_m.shape[0],
         radius_m.astype(dtype),
@@ -635,11 +615,36 @@ def _call_pair_kernel(
         recorded.normal_force_N.astype(dtype),
         recorded.tangential_force_N.astype(dtype),
         recorded.branch.astype(jnp.int8),
+    ]
+    # Written in place: the new history over the old one (operands 8, 9 -> results 5, 6; each tile of
+    # slots is read before it is written), so that the step's loop carries it without a copy; the slot
+    # record over the recorded one (operands 11-14 -> results 2, 3, 4, 7), kept where not recording.
+    aliases = {8: 5, 9: 6, 11: 2, 12: 3, 13: 4, 14: 7}
+    attributes = {}
+    if tangents is not None:  # operands 15-25 and results 9-16 (pair_pass.cc), aliased as their values
+        d_parameters, d_radius, d_position, d_velocity, d_angular_velocity, _, d_history, _, d_recorded = tangents
+        operands += [
+            d_parameters, jnp.zeros((d_parameters.shape[0], *operands[1].shape), dtype), d_radius.astype(dtype),
+            d_position, d_velocity.astype(dtype), d_angular_velocity.astype(dtype),
+            d_history.max_overlap_m.astype(dtype), d_history.tangential_spring_m.astype(dtype),
+            d_recorded.overlap_m.astype(dtype), d_recorded.normal_force_N.astype(dtype),
+            d_recorded.tangential_force_N.astype(dtype),
+        ]
+        result_shapes += [_tangent_shape(shape, d_parameters) for index, shape in enumerate(result_shapes) if index != 7]
+        aliases.update({21: 14, 22: 15, 23: 11, 24: 12, 25: 13})
+        attributes["tangent_count"] = d_parameters.shape[0]
+    call = jax.ffi.ffi_call(target, tuple(result_shapes), vmap_method="broadcast_all", input_output_aliases=aliases)
+    linear_spring, absolute_normal = law_structure
+    results = call(
+        *operands,
         space_kind=SPACE_KINDS[type(space)],
         linear_spring=int(linear_spring),
         absolute_normal=int(absolute_normal),
-        **tangent_attribute,
+        **attributes,
     )
+    force, torque, overlap, normal_force, tangential_force, max_overlap, spring, branch, largest = results[:9]
+    if tangents is not None:
+        force, torque, overlap, normal_force, tangential_force, max_overlap, spring, largest = results[9:]
     return PairPass(
         force_N=force,
         torque_Nm=torque,
@@ -653,7 +658,6 @@ def _call_walls_kernel(
     target: str,
     walls: tuple[Wall, ...],
     law_structure: tuple[bool, bool],
-    tangent_count: int,
     parameters: Array,
     radius_m: Array,
     position_m: Array,
@@ -661,40 +665,49 @@ def _call_walls_kernel(
     angular_velocity_rad_per_s: Array,
     active: Array,
     history: tuple[ContactHistory, ...],
+    tangents: tuple | None = None,
 ) -> WallsPass:
-    """The walls kernel (`tangent_count` 0), or its tangent pass (as `_call_pair_kernel`'s)."""
+    """The walls kernel, or with `tangents` its tangent pass (as `_call_pair_kernel`'s)."""
     dtype = position_m.dtype
     count = len(walls)
-    floating = functools.partial(_with_tangent_axis, tangent_count=tangent_count)
-    particles = active.shape
-    scalar, vector = floating(jax.ShapeDtypeStruct(particles, dtype)), floating(jax.ShapeDtypeStruct((*particles, 3), dtype))
-    total = floating(jax.ShapeDtypeStruct((), dtype))
-    result_shapes = (
-        vector, vector, floating(jax.ShapeDtypeStruct((count, 3), dtype)), total, total, total, *[scalar] * count,
-        *[vector] * count,
-    )
-    # The walls' new histories over the old ones (operands 7 .. 7 + 2W − 1 -> results 6 .. 6 + 2W − 1), as in
-    # `_call_pair_kernel`: the step's loop carries them without a copy.
-    call = jax.ffi.ffi_call(
-        target, result_shapes, vmap_method="broadcast_all",
-        input_output_aliases={7 + index: 6 + index for index in range(2 * count)},
-    )
-    linear_spring, absolute_normal = law_structure
-    tangent_attribute = {"tangent_count": tangent_count} if tangent_count else {}
-    force, torque, force_by_wall, moving_moment, resting_moment, largest_overlap, *new_history = call(
+    scalar, vector = jax.ShapeDtypeStruct(radius_m.shape, dtype), jax.ShapeDtypeStruct(position_m.shape, dtype)
+    total = jax.ShapeDtypeStruct((), dtype)
+    fixed_shapes = [vector, vector, jax.ShapeDtypeStruct((count, 3), dtype), total, total, total]
+    history_shapes = [*[scalar] * count, *[vector] * count]
+    fixed = [
         parameters,
-        _constant_operand(walls_operand(walls, dtype), tangent_count),
+        walls_operand(walls, dtype),
         active.astype(bool),
         radius_m.astype(dtype),
         position_m,
         velocity_m_per_s.astype(dtype),
         angular_velocity_rad_per_s.astype(dtype),
+    ]
+    histories = [
         *[wall_history.max_overlap_m.astype(dtype) for wall_history in history],
         *[wall_history.tangential_spring_m.astype(dtype) for wall_history in history],
-        linear_spring=int(linear_spring),
-        absolute_normal=int(absolute_normal),
-        **tangent_attribute,
-    )
+    ]
+    # The walls' new histories over the old ones (operands 7 .. 7 + 2W − 1 -> results 6 .. 6 + 2W − 1), as in
+    # `_call_pair_kernel`: the step's loop carries them without a copy.
+    aliases = {7 + index: 6 + index for index in range(2 * count)}
+    operands, result_shapes, attributes = [*fixed, *histories], [*fixed_shapes, *history_shapes], {}
+    if tangents is not None:  # the remaining operands and results of the walls tangent pass (pair_pass.cc)
+        d_parameters, d_radius, d_position, d_velocity, d_angular_velocity, _, d_history = tangents
+        operands += [
+            d_parameters, jnp.zeros((d_parameters.shape[0], *fixed[1].shape), dtype), d_radius.astype(dtype), d_position,
+            d_velocity.astype(dtype), d_angular_velocity.astype(dtype),
+            *[wall_history.max_overlap_m.astype(dtype) for wall_history in d_history],
+            *[wall_history.tangential_spring_m.astype(dtype) for wall_history in d_history],
+        ]
+        result_shapes += [_tangent_shape(shape, d_parameters) for shape in (*fixed_shapes, *history_shapes)]
+        aliases.update({13 + 2 * count + index: 12 + 2 * count + index for index in range(2 * count)})
+        attributes["tangent_count"] = d_parameters.shape[0]
+    call = jax.ffi.ffi_call(target, tuple(result_shapes), vmap_method="broadcast_all", input_output_aliases=aliases)
+    linear_spring, absolute_normal = law_structure
+    results = call(*operands, linear_spring=int(linear_spring), absolute_normal=int(absolute_normal), **attributes)
+    if tangents is not None:
+        results = results[6 + 2 * count:]
+    force, torque, force_by_wall, moving_moment, resting_moment, largest_overlap, *new_history = results[: 6 + 2 * count]
     return WallsPass(
         force_N=force,
         torque_Nm=torque,

@@ -148,6 +148,61 @@ struct Lanes<Dual<V, K>, N> {
   }
 };
 
+// An operand or a result of n values as a kernel addresses it: for a float, its array; for a dual number, the
+// array of its values and, apart, its tangents as XLA passes them, a (K, n) array (tangent k of value i at
+// tangent[k n + i]), so that a tangent pass reads and writes them where they are, without interleaving them.
+// `member(m, n)` is member m's n values in a batch of such members (its tangents (K, n) after the m K n of the
+// members before it).
+template <typename T>
+struct Column {
+  T* data = nullptr;
+
+  T get(int64_t i) const { return data[i]; }
+  void set(int64_t i, const T& x) const { data[i] = x; }
+  void add(int64_t i, const T& x) const { data[i] += x; }
+  Column member(int64_t m, int64_t n) const { return {data + m * n}; }
+  bool same_buffers(const Column& other) const { return data == other.data; }  // one aliased to the other
+  // n values in `buffer` (of n kValuesPer<T> scalars): a float's, or a dual number's n values then its tangents
+  static Column over(T* buffer, int64_t) { return {buffer}; }
+};
+
+template <typename V, int K>
+struct Column<Dual<V, K>> {
+  V* value = nullptr;
+  V* tangent = nullptr;
+  int64_t stride = 0;  // n, the values of one tangent
+
+  Dual<V, K> get(int64_t i) const {
+    Dual<V, K> x;
+    x.v = value[i];
+    for (int k = 0; k < K; ++k) x.d[k] = tangent[k * stride + i];
+    return x;
+  }
+  void set(int64_t i, const Dual<V, K>& x) const {
+    value[i] = x.v;
+    for (int k = 0; k < K; ++k) tangent[k * stride + i] = x.d[k];
+  }
+  void add(int64_t i, const Dual<V, K>& x) const {
+    value[i] += x.v;
+    for (int k = 0; k < K; ++k) tangent[k * stride + i] += x.d[k];
+  }
+  Column member(int64_t m, int64_t n) const { return {value + m * n, tangent + m * K * n, n}; }
+  bool same_buffers(const Column& other) const { return value == other.value && tangent == other.tangent; }
+  static Column over(V* buffer, int64_t n) { return {buffer, buffer + n, n}; }
+};
+
+// True if x and (for a dual number) all its tangents are zero.
+template <typename T>
+inline bool all_zero(const T& x) {
+  return x == T(0);
+}
+template <typename V, int K>
+inline bool all_zero(const Dual<V, K>& x) {
+  bool zero = x.v == V(0);
+  for (int k = 0; k < K; ++k) zero = zero && x.d[k] == V(0);
+  return zero;
+}
+
 // The floating type under T (V for Dual<V, K>), and a value's value.
 template <typename T>
 struct ScalarOfType {

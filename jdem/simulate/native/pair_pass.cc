@@ -64,34 +64,64 @@ constexpr int64_t kParticipantSlots = 2048;  // the fewest used slots of a part
 
 enum Branch : int8_t { kNoContact = 0, kLoading = 1, kUnloading = 2, kLimit = 3, kAdhesive = 4 };
 
+// A pass's operands and results (a batch of members), each floating one a Column (dual.h): for a tangent pass
+// with its tangents.
 template <typename T>
 struct Operands {
-  const T* parameters;
-  const T* space;
+  Column<T> parameters;
+  Column<T> space;
   const int32_t* pairs;
   const bool* active;
-  const T* radius;
-  const T* position;
-  const T* velocity;
-  const T* angular_velocity;
-  const T* max_overlap;
-  const T* spring;
+  Column<T> radius;
+  Column<T> position;
+  Column<T> velocity;
+  Column<T> angular_velocity;
+  Column<T> max_overlap;
+  Column<T> spring;
   const bool* record;
-  T* force;
-  T* torque;
-  T* overlap;
-  T* normal_force;
-  T* tangential_force;
-  T* new_max_overlap;
-  T* new_spring;
+  Column<T> force;
+  Column<T> torque;
+  Column<T> overlap;
+  Column<T> normal_force;
+  Column<T> tangential_force;
+  Column<T> new_max_overlap;
+  Column<T> new_spring;
   int8_t* branch;
-  T* largest_overlap;
+  Column<T> largest_overlap;
   int64_t members;
   int64_t slots_per_member;
   int64_t particles_per_member;
   int64_t space_kind;
   bool linear_spring;
   bool absolute_normal;
+
+  // Member m alone (one member): what m's participants read and write, indexed from m's first slot and particle.
+  Operands member(int64_t m) const {
+    const int64_t c = slots_per_member, n = particles_per_member;
+    Operands view = *this;
+    view.parameters = parameters.member(m, kParameterCount);
+    view.space = space.member(m, kSpaceParameterCount);
+    view.pairs = pairs + 2 * m * c;
+    view.active = active + m * c;
+    view.radius = radius.member(m, n);
+    view.position = position.member(m, 3 * n);
+    view.velocity = velocity.member(m, 3 * n);
+    view.angular_velocity = angular_velocity.member(m, 3 * n);
+    view.max_overlap = max_overlap.member(m, c);
+    view.spring = spring.member(m, 3 * c);
+    view.record = record + m;
+    view.force = force.member(m, 3 * n);
+    view.torque = torque.member(m, 3 * n);
+    view.overlap = overlap.member(m, c);
+    view.normal_force = normal_force.member(m, c);
+    view.tangential_force = tangential_force.member(m, 3 * c);
+    view.new_max_overlap = new_max_overlap.member(m, c);
+    view.new_spring = new_spring.member(m, 3 * c);
+    view.branch = branch + m * c;
+    view.largest_overlap = largest_overlap.member(m, 1);
+    view.members = 1;
+    return view;
+  }
 };
 
 template <typename T>
@@ -143,10 +173,11 @@ struct Tile {
 };
 
 
+// The tile's inputs for slots [begin, begin + count) of a member (`o`, one member's operands); the lanes
+// beyond count are empty slots.
 template <typename T>
-void load_tile(const Operands<T>& o, const SpaceImage<T>& space, int64_t member, int64_t begin, int64_t count,
-               Tile<T>& t) {
-  const int64_t n = o.particles_per_member, base = member * n;
+void load_tile(const Operands<T>& o, const SpaceImage<T>& space, int64_t begin, int64_t count, Tile<T>& t) {
+  const int64_t n = o.particles_per_member;
   const T cosine = space.cosine, sine = space.sine;
   for (int64_t l = 0; l < kTileSlots; ++l) {
     const bool used = l < count;
@@ -154,26 +185,30 @@ void load_tile(const Operands<T>& o, const SpaceImage<T>& space, int64_t member,
     const int64_t first = o.pairs[2 * slot], second = o.pairs[2 * slot + 1];
     t.first[l] = used ? first : n;
     t.second[l] = used ? second : n;
-    const int64_t i = base + std::min(first, n - 1), j = base + std::min(second, n - 1);
-    const T* xi = o.position + 3 * i;
+    const int64_t i = std::min(first, n - 1), j = std::min(second, n - 1);
+    T xi[3], xj[3], own_vj[3], own_wj[3];
+    for (int k = 0; k < 3; ++k) {
+      xi[k] = o.position.get(3 * i + k), xj[k] = o.position.get(3 * j + k);
+      own_vj[k] = o.velocity.get(3 * j + k), own_wj[k] = o.angular_velocity.get(3 * j + k);
+    }
     T image[3];
-    const int turns = nearest_image(space, xi, o.position + 3 * j, image);
+    const int turns = nearest_image(space, xi, xj, image);
     t.turns[l] = turns;
     T vj[3], wj[3];
-    rotate(o.velocity + 3 * j, turns, cosine, sine, vj);
-    rotate(o.angular_velocity + 3 * j, turns, cosine, sine, wj);
+    rotate(own_vj, turns, cosine, sine, vj);
+    rotate(own_wj, turns, cosine, sine, wj);
     for (int k = 0; k < 3; ++k) {
       t.separation[k][l] = xi[k] - image[k];
-      t.velocity_i[k][l] = o.velocity[3 * i + k];
+      t.velocity_i[k][l] = o.velocity.get(3 * i + k);
       t.velocity_j[k][l] = vj[k];
-      t.angular_velocity_i[k][l] = o.angular_velocity[3 * i + k];
+      t.angular_velocity_i[k][l] = o.angular_velocity.get(3 * i + k);
       t.angular_velocity_j[k][l] = wj[k];
-      t.spring[k][l] = used ? o.spring[3 * slot + k] : T(0);
+      t.spring[k][l] = used ? o.spring.get(3 * slot + k) : T(0);
     }
-    t.radius_i[l] = o.radius[i];
-    t.radius_j[l] = o.radius[j];
+    t.radius_i[l] = o.radius.get(i);
+    t.radius_j[l] = o.radius.get(j);
     t.active[l] = used && o.active[slot] ? 1 : 0;
-    t.max_overlap[l] = used ? o.max_overlap[slot] : T(0);
+    t.max_overlap[l] = used ? o.max_overlap.get(slot) : T(0);
   }
 }
 
@@ -182,7 +217,7 @@ void load_tile(const Operands<T>& o, const SpaceImage<T>& space, int64_t member,
 // The slot record (overlap, f_n, f_t, branch) only if `record`; returns the tile's largest overlap.
 template <typename T>
 T store_tile(const Tile<T>& t, const Operands<T>& o, const SpaceImage<T>& space, int64_t begin, int64_t count,
-             bool record, T* force, T* torque) {
+             bool record, const Column<T>& force, const Column<T>& torque) {
   const int64_t n = o.particles_per_member;
   const T cosine = space.cosine, sine = space.sine;
   T largest = T(-1);
@@ -190,29 +225,30 @@ T store_tile(const Tile<T>& t, const Operands<T>& o, const SpaceImage<T>& space,
     const int64_t slot = begin + l;
     T force_i[3], torque_i[3], torque_j[3];
     for (int k = 0; k < 3; ++k) {
-      o.new_spring[3 * slot + k] = t.new_spring[k][l];
+      o.new_spring.set(3 * slot + k, t.new_spring[k][l]);
       force_i[k] = t.force_on_i[k][l];
       torque_i[k] = t.torque_on_i[k][l];
       torque_j[k] = t.torque_on_j[k][l];
     }
-    o.new_max_overlap[slot] = t.new_max_overlap[l];
-    largest = t.overlap[l] > largest ? t.overlap[l] : largest;
+    o.new_max_overlap.set(slot, t.new_max_overlap[l]);
+    const T overlap = t.overlap[l];
+    largest = overlap > largest ? overlap : largest;
     if (record) {
-      for (int k = 0; k < 3; ++k) o.tangential_force[3 * slot + k] = t.tangential_force[k][l];
-      o.overlap[slot] = t.overlap[l];
-      o.normal_force[slot] = t.normal_force[l];
-      o.branch[slot] = static_cast<int8_t>(value_of(t.branch[l]));
+      for (int k = 0; k < 3; ++k) o.tangential_force.set(3 * slot + k, t.tangential_force[k][l]);
+      o.overlap.set(slot, overlap);
+      o.normal_force.set(slot, t.normal_force[l]);
+      o.branch[slot] = static_cast<int8_t>(t.branch[l]);
     }
     const int64_t i = t.first[l], j = t.second[l];
     if (i < n) {  // scatter-add with mode="drop": the sentinel N of an empty slot adds nothing
-      for (int k = 0; k < 3; ++k) force[3 * i + k] += force_i[k], torque[3 * i + k] += torque_i[k];
+      for (int k = 0; k < 3; ++k) force.add(3 * i + k, force_i[k]), torque.add(3 * i + k, torque_i[k]);
     }
     if (j < n) {
       const T minus_force[3] = {-force_i[0], -force_i[1], -force_i[2]};
       T force_j[3], torque_j_frame[3];
       rotate(minus_force, -t.turns[l], cosine, sine, force_j);
       rotate(torque_j, -t.turns[l], cosine, sine, torque_j_frame);
-      for (int k = 0; k < 3; ++k) force[3 * j + k] += force_j[k], torque[3 * j + k] += torque_j_frame[k];
+      for (int k = 0; k < 3; ++k) force.add(3 * j + k, force_j[k]), torque.add(3 * j + k, torque_j_frame[k]);
     }
   }
   return largest;
@@ -227,17 +263,23 @@ inline bool none_active(const Operands<T>& o, int64_t begin, int64_t count) {
   return !any;
 }
 
+// values [begin, end) of `column` set to x
+template <typename T>
+inline void fill(const Column<T>& column, int64_t begin, int64_t end, const T& x) {
+  for (int64_t i = begin; i < end; ++i) column.set(i, x);
+}
+
 // The results of inactive slots, what compute_tile gives them (no contact: overlap -1, all else
 // zero), written without gathering or evaluating them (the slot record only if `record`); they add
 // nothing to the particles.
 template <typename T>
 void store_empty_tile(const Operands<T>& o, int64_t begin, int64_t count, bool record) {
-  std::fill(o.new_max_overlap + begin, o.new_max_overlap + begin + count, T(0));
-  std::fill(o.new_spring + 3 * begin, o.new_spring + 3 * (begin + count), T(0));
+  fill(o.new_max_overlap, begin, begin + count, T(0));
+  fill(o.new_spring, 3 * begin, 3 * (begin + count), T(0));
   if (!record) return;
-  std::fill(o.overlap + begin, o.overlap + begin + count, T(-1));
-  std::fill(o.normal_force + begin, o.normal_force + begin + count, T(0));
-  std::fill(o.tangential_force + 3 * begin, o.tangential_force + 3 * (begin + count), T(0));
+  fill(o.overlap, begin, begin + count, T(-1));
+  fill(o.normal_force, begin, begin + count, T(0));
+  fill(o.tangential_force, 3 * begin, 3 * (begin + count), T(0));
   std::fill(o.branch + begin, o.branch + begin + count, int8_t(kNoContact));
 }
 
@@ -394,10 +436,9 @@ struct Partition {
 };
 
 template <typename T>
-Partition partition_of(const Operands<T>& o, int64_t member) {
-  const bool* active = o.active + member * o.slots_per_member;
+Partition partition_of(const Operands<T>& o) {  // o: one member's operands
   int64_t used = o.slots_per_member;
-  while (used > 0 && !active[used - 1]) --used;
+  while (used > 0 && !o.active[used - 1]) --used;
   const int64_t parts = used / kParticipantSlots;  // 1, 2 or 4: as many as a pool of 2 or 4 threads shares evenly
   return {used, parts >= kParticipants ? kParticipants : (parts >= 2 ? 2 : 1)};
 }
@@ -408,41 +449,42 @@ inline std::pair<int64_t, int64_t> part_of(int64_t count, int64_t part, int64_t 
   return {std::min(count, tiles * part / parts * kTileSlots), std::min(count, tiles * (part + 1) / parts * kTileSlots)};
 }
 
-// Participant `participant` of one member: its part of the used slots, then its part of the empty ones.
-// Returns the largest overlap of its slots (-1 if none is active).
+// Participant `participant` of one member (`o`, its operands): its part of the used slots, then its part of the
+// empty ones. Returns the largest overlap of its slots (-1 if none is active).
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
-T run_participant_as(const Operands<T>& o, int64_t member, Partition partition, int64_t participant, T* force,
-                     T* torque) {
-  const int64_t origin = member * o.slots_per_member;
-  const T* parameters = o.parameters + member * kParameterCount;
-  const SpaceImage<T> space(o.space_kind, o.space + member * kSpaceParameterCount);
-  const bool record = o.record[member];
+T run_participant_as(const Operands<T>& o, Partition partition, int64_t participant, const Column<T>& force,
+                     const Column<T>& torque) {
+  T parameters[kParameterCount], space_values[kSpaceParameterCount];
+  for (int q = 0; q < kParameterCount; ++q) parameters[q] = o.parameters.get(q);
+  for (int q = 0; q < kSpaceParameterCount; ++q) space_values[q] = o.space.get(q);
+  const SpaceImage<T> space(o.space_kind, space_values);
+  const bool record = o.record[0];
   T largest = T(-1);
   Tile<T> tile;
   const auto [begin, end] = part_of(partition.used, participant, partition.participants);
-  for (int64_t first = origin + begin; first < origin + end; first += kTileSlots) {
-    const int64_t count = std::min(kTileSlots, origin + end - first);
+  for (int64_t first = begin; first < end; first += kTileSlots) {
+    const int64_t count = std::min(kTileSlots, end - first);
     if (none_active(o, first, count)) {
       store_empty_tile(o, first, count, record);
       continue;
     }
-    load_tile(o, space, member, first, count, tile);
+    load_tile(o, space, first, count, tile);
     compute_tile<T, kLinearSpring, kAbsoluteNormal>(parameters, tile);
     const T tile_largest = store_tile(tile, o, space, first, count, record, force, torque);
     largest = tile_largest > largest ? tile_largest : largest;
   }
   const auto [empty_begin, empty_end] = part_of(o.slots_per_member - partition.used, participant, partition.participants);
-  store_empty_tile(o, origin + partition.used + empty_begin, empty_end - empty_begin, record);
+  store_empty_tile(o, partition.used + empty_begin, empty_end - empty_begin, record);
   return largest;
 }
 
 template <typename T>
-T run_participant(const Operands<T>& o, int64_t member, Partition partition, int64_t participant, T* force,
-                  T* torque) {
+T run_participant(const Operands<T>& o, Partition partition, int64_t participant, const Column<T>& force,
+                  const Column<T>& torque) {
   T largest = T(-1);
   with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
     largest = run_participant_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(
-        o, member, partition, participant, force, torque);
+        o, partition, participant, force, torque);
   });
   return largest;
 }
@@ -503,125 +545,175 @@ constexpr int64_t kSumChunk = 16384;  // accumulator elements per work item of t
 // work items of kSumChunk elements, and left zero for the next call.
 template <typename T>
 void evaluate_all(ffi::ThreadPool& pool, const Operands<T>& o) {
+  using Scalar = ScalarOf<T>;
   const int64_t n3 = 3 * o.particles_per_member;
-  std::vector<Partition> partitions(static_cast<size_t>(o.members));
+  std::vector<Operands<T>> members;
+  std::vector<Partition> partitions;
   int64_t most_participants = 1;
   for (int64_t member = 0; member < o.members; ++member) {
-    partitions[member] = partition_of(o, member);
-    most_participants = std::max(most_participants, partitions[member].participants);
+    members.push_back(o.member(member));
+    partitions.push_back(partition_of(members.back()));
+    most_participants = std::max(most_participants, partitions.back().participants);
   }
-  typename ScratchPool<T>::Lease lease(accumulator_pool<T>(),
-                                       static_cast<size_t>(o.members * (most_participants - 1) * 2 * n3));
-  T* partial = lease.data();
-  auto accumulators = [&o, partial, most_participants, n3](int64_t member, int64_t participant) {
-    if (participant == 0) return std::make_pair(o.force + member * n3, o.torque + member * n3);
-    T* base = partial + ((member * (most_participants - 1) + participant - 1) * 2) * n3;
-    return std::make_pair(base, base + n3);
+  const int64_t accumulator_values = n3 * kValuesPer<T>;  // an accumulator's scalars
+  typename ScratchPool<Scalar>::Lease lease(
+      accumulator_pool<Scalar>(), static_cast<size_t>(o.members * (most_participants - 1) * 2 * accumulator_values));
+  Scalar* partial = lease.data();
+  auto accumulators = [&members, partial, most_participants, n3, accumulator_values](int64_t member, int64_t participant) {
+    if (participant == 0) return std::make_pair(members[member].force, members[member].torque);
+    Scalar* base = partial + ((member * (most_participants - 1) + participant - 1) * 2) * accumulator_values;
+    return std::make_pair(Column<T>::over(base, n3), Column<T>::over(base + accumulator_values, n3));
   };
   std::vector<T> largest(static_cast<size_t>(o.members * most_participants), T(-1));
   run_items(pool, o.members * most_participants,
-            [n3, most_participants, &o, &partitions, &accumulators, &largest](int64_t item) {
+            [n3, most_participants, &members, &partitions, &accumulators, &largest](int64_t item) {
               const int64_t member = item / most_participants, participant = item % most_participants;
               if (participant >= partitions[member].participants) return;
               auto [force, torque] = accumulators(member, participant);
               if (participant == 0) {
-                std::fill(force, force + n3, T(0));
-                std::fill(torque, torque + n3, T(0));
+                fill(force, 0, n3, T(0));
+                fill(torque, 0, n3, T(0));
               }
-              largest[item] = run_participant(o, member, partitions[member], participant, force, torque);
+              largest[item] = run_participant(members[member], partitions[member], participant, force, torque);
             });
   for (int64_t member = 0; member < o.members; ++member) {
     const auto member_largest = largest.begin() + member * most_participants;
-    o.largest_overlap[member] = *std::max_element(member_largest, member_largest + most_participants);
+    members[member].largest_overlap.set(0, *std::max_element(member_largest, member_largest + most_participants));
   }
   if (most_participants == 1) return;
   const int64_t chunks = (n3 + kSumChunk - 1) / kSumChunk;
-  run_items(pool, o.members * chunks, [n3, chunks, &o, &partitions, &accumulators](int64_t item) {
+  run_items(pool, o.members * chunks, [n3, chunks, &members, &partitions, &accumulators](int64_t item) {
     const int64_t member = item / chunks, begin = (item % chunks) * kSumChunk, end = std::min(n3, begin + kSumChunk);
-    T* total_force = o.force + member * n3;
-    T* total_torque = o.torque + member * n3;
+    const Column<T>& total_force = members[member].force;
+    const Column<T>& total_torque = members[member].torque;
     for (int64_t participant = 1; participant < partitions[member].participants; ++participant) {
       auto [force, torque] = accumulators(member, participant);
       for (int64_t k = begin; k < end; ++k) {
-        total_force[k] += force[k], total_torque[k] += torque[k];
-        force[k] = T(0), torque[k] = T(0);
+        total_force.add(k, force.get(k)), total_torque.add(k, torque.get(k));
+        force.set(k, T(0)), torque.set(k, T(0));
       }
     }
   });
 }
 
-// A floating operand as an array of T: kValuesPer<T> values an element (a dual number's value and tangents).
-template <typename T>
-inline T* data_of(const ffi::AnyBuffer& buffer) {
-  return reinterpret_cast<T*>(buffer.untyped_data());
+// ---------------------------------------------------------------------------------------------
+// Tangent passes (JdemPairPassTangents, JdemWallsPassTangents): the same passes on dual numbers (dual.h),
+// float64, with K tangents (attribute tangent_count, 1 or 2): besides the pass's operands and results, each
+// floating operand's tangents (K, ...) after them (per member: (B, K, ...) for (B, ...)) and each floating
+// result's likewise; the results' directional derivatives along the operands' K tangents, in one pass
+// (jdem.simulate.pair_pass's forward mode). A pair tangent pass's operands are the pair pass's, then the
+// tangents of parameters, space, radius, position, velocity, angular_velocity, max_overlap, tangential_spring
+// and of the recorded overlap, normal_force and tangential_force (aliased to their results' tangents, not read);
+// its results the pair pass's, then the tangents of force, torque, overlap, normal_force, tangential_force,
+// max_overlap, tangential_spring and largest_overlap. A walls tangent pass's remaining operands are the W
+// max_overlap and W tangential_spring histories, then the tangents of parameters, walls, radius, position,
+// velocity and angular_velocity, then those of the 2 W histories; its remaining results likewise (the new
+// histories, the tangents of force, torque, force_by_wall, moving_moment, resting_moment and largest_overlap,
+// the new histories' tangents).
+
+// body(Dual<double, K>{}) for tangent_count = K in {1, 2} (more tangents take several passes); any other count,
+// or float32 (derivatives are taken in float64), is an error.
+template <typename Body>
+ffi::Error with_dual_type(ffi::DataType type, int64_t tangent_count, const char* pass, const Body& body) {
+  if (type != ffi::DataType::F64) return ffi::Error::InvalidArgument(std::string(pass) + ": float64 operands only");
+  switch (tangent_count) {
+    case 1:
+      return body(Dual<double, 1>{});
+    case 2:
+      return body(Dual<double, 2>{});
+    default:
+      return ffi::Error::InvalidArgument(std::string(pass) + ": tangent_count must be 1 or 2");
+  }
 }
 
-template <typename T>
-inline int64_t count_of(const ffi::AnyBuffer& buffer) {
-  return static_cast<int64_t>(buffer.element_count()) / kValuesPer<T>;
-}
+// A floating operand or result of a pass and, in a tangent pass, its tangents (K times as many values, the
+// tangent axis before the member's own: (B, K, ...) for values (B, ...)); `tangents` is null in a primal pass.
+struct Floating {
+  const ffi::AnyBuffer* values;
+  const ffi::AnyBuffer* tangents;
+};
 
-// True if every buffer holds ScalarOf<T> values, a whole number of T.
+// True if every floating buffer holds values of T's floating type and its tangents K times as many of them.
 template <typename T>
-bool whole_values(std::initializer_list<const ffi::AnyBuffer*> buffers) {
+bool floating_consistent(std::initializer_list<Floating> buffers) {
   constexpr ffi::DataType type = std::is_same_v<ScalarOf<T>, double> ? ffi::DataType::F64 : ffi::DataType::F32;
-  for (const ffi::AnyBuffer* buffer : buffers) {
-    if (buffer->element_type() != type || buffer->element_count() % kValuesPer<T> != 0) return false;
+  constexpr size_t tangents = kValuesPer<T> - 1;
+  for (const Floating& buffer : buffers) {
+    if (buffer.values->element_type() != type) return false;
+    if (tangents == 0) continue;
+    if (buffer.tangents == nullptr || buffer.tangents->element_type() != type ||
+        buffer.tangents->element_count() != tangents * buffer.values->element_count()) {
+      return false;
+    }
   }
   return true;
 }
 
 template <typename T>
-ffi::Error run(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
-               ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
-               ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring,
-               ffi::AnyBuffer record, ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
-               ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> normal_force,
-               ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
-               ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch,
-               ffi::Result<ffi::AnyBuffer> largest_overlap, int64_t space_kind, int64_t linear_spring,
+Column<T> column_of(const Floating& buffer) {
+  if constexpr (kValuesPer<T> == 1) {
+    return {static_cast<T*>(buffer.values->untyped_data())};
+  } else {
+    using V = ScalarOf<T>;
+    return {static_cast<V*>(buffer.values->untyped_data()), static_cast<V*>(buffer.tangents->untyped_data()), 0};
+  }
+}
+
+// The pair pass's floating operands and results (with their tangents in a tangent pass).
+struct PairFloating {
+  Floating parameters, space, radius, position, velocity, angular_velocity, max_overlap, spring;
+  Floating force, torque, overlap, normal_force, tangential_force, new_max_overlap, new_spring, largest_overlap;
+};
+
+template <typename T>
+ffi::Error run(ffi::ThreadPool& pool, const PairFloating& f, ffi::AnyBuffer pairs, ffi::AnyBuffer active,
+               ffi::AnyBuffer record, ffi::Result<ffi::AnyBuffer> branch, int64_t space_kind, int64_t linear_spring,
                int64_t absolute_normal) {
-  const int64_t members = count_of<T>(parameters) / kParameterCount;
-  const int64_t slots = active.element_count(), particles = count_of<T>(radius);
-  const bool whole = whole_values<T>({&parameters, &space, &radius, &position, &velocity, &angular_velocity, &max_overlap,
-                                      &spring, &*force, &*torque, &*overlap, &*normal_force, &*tangential_force,
-                                      &*new_max_overlap, &*new_spring, &*largest_overlap});
-  const bool consistent = whole && count_of<T>(parameters) == members * kParameterCount && members > 0 &&
-                          count_of<T>(space) == members * kSpaceParameterCount && slots % members == 0 &&
-                          particles % members == 0 && particles > 0 && pairs.element_count() == 2 * slots &&
-                          count_of<T>(position) == 3 * particles && count_of<T>(spring) == 3 * slots &&
-                          count_of<T>(*force) == 3 * particles && count_of<T>(*new_spring) == 3 * slots &&
-                          pairs.element_type() == ffi::DataType::S32 && active.element_type() == ffi::DataType::PRED &&
-                          branch->element_type() == ffi::DataType::S8 && record.element_count() == members &&
-                          record.element_type() == ffi::DataType::PRED && count_of<T>(*largest_overlap) == members &&
-                          space_kind >= 0 && space_kind <= 2;
+  const int64_t members = f.parameters.values->element_count() / kParameterCount;
+  const int64_t slots = active.element_count(), particles = f.radius.values->element_count();
+  const auto count = [](const Floating& buffer) { return static_cast<int64_t>(buffer.values->element_count()); };
+  const bool consistent =
+      floating_consistent<T>({f.parameters, f.space, f.radius, f.position, f.velocity, f.angular_velocity, f.max_overlap,
+                              f.spring, f.force, f.torque, f.overlap, f.normal_force, f.tangential_force,
+                              f.new_max_overlap, f.new_spring, f.largest_overlap}) &&
+      count(f.parameters) == members * kParameterCount && members > 0 &&
+      count(f.space) == members * kSpaceParameterCount && slots % members == 0 && particles % members == 0 &&
+      particles > 0 && pairs.element_count() == static_cast<size_t>(2 * slots) &&
+      count(f.position) == 3 * particles && count(f.velocity) == 3 * particles &&
+      count(f.angular_velocity) == 3 * particles && count(f.max_overlap) == slots && count(f.spring) == 3 * slots &&
+      count(f.force) == 3 * particles && count(f.torque) == 3 * particles && count(f.overlap) == slots &&
+      count(f.normal_force) == slots && count(f.tangential_force) == 3 * slots && count(f.new_max_overlap) == slots &&
+      count(f.new_spring) == 3 * slots && count(f.largest_overlap) == members &&
+      pairs.element_type() == ffi::DataType::S32 && active.element_type() == ffi::DataType::PRED &&
+      branch->element_type() == ffi::DataType::S8 && record.element_count() == static_cast<size_t>(members) &&
+      record.element_type() == ffi::DataType::PRED && space_kind >= 0 && space_kind <= 2;
   if (!consistent) return ffi::Error::InvalidArgument("jdem pair pass: inconsistent operand shapes or types");
-  Operands<T> o{data_of<T>(parameters),
-                data_of<T>(space),
-                pairs.typed_data<int32_t>(),
-                active.typed_data<bool>(),
-                data_of<T>(radius),
-                data_of<T>(position),
-                data_of<T>(velocity),
-                data_of<T>(angular_velocity),
-                data_of<T>(max_overlap),
-                data_of<T>(spring),
-                record.typed_data<bool>(),
-                data_of<T>(*force),
-                data_of<T>(*torque),
-                data_of<T>(*overlap),
-                data_of<T>(*normal_force),
-                data_of<T>(*tangential_force),
-                data_of<T>(*new_max_overlap),
-                data_of<T>(*new_spring),
-                branch->typed_data<int8_t>(),
-                data_of<T>(*largest_overlap),
-                members,
-                slots / members,
-                particles / members,
-                space_kind,
-                linear_spring != 0,
-                absolute_normal != 0};
+  const Operands<T> o{column_of<T>(f.parameters),
+                      column_of<T>(f.space),
+                      pairs.typed_data<int32_t>(),
+                      active.typed_data<bool>(),
+                      column_of<T>(f.radius),
+                      column_of<T>(f.position),
+                      column_of<T>(f.velocity),
+                      column_of<T>(f.angular_velocity),
+                      column_of<T>(f.max_overlap),
+                      column_of<T>(f.spring),
+                      record.typed_data<bool>(),
+                      column_of<T>(f.force),
+                      column_of<T>(f.torque),
+                      column_of<T>(f.overlap),
+                      column_of<T>(f.normal_force),
+                      column_of<T>(f.tangential_force),
+                      column_of<T>(f.new_max_overlap),
+                      column_of<T>(f.new_spring),
+                      branch->typed_data<int8_t>(),
+                      column_of<T>(f.largest_overlap),
+                      members,
+                      slots / members,
+                      particles / members,
+                      space_kind,
+                      linear_spring != 0,
+                      absolute_normal != 0};
   evaluate_all(pool, o);
   return ffi::Error::Success();
 }
@@ -638,11 +730,14 @@ ffi::Error dispatch(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuf
                     ffi::Result<ffi::AnyBuffer> largest_overlap, int64_t space_kind, int64_t linear_spring,
                     int64_t absolute_normal) {
   // The four unnamed operands are the slot record, aliased to the results of the same names: not read.
+  const PairFloating f{{&parameters, nullptr},   {&space, nullptr},        {&radius, nullptr},
+                       {&position, nullptr},     {&velocity, nullptr},     {&angular_velocity, nullptr},
+                       {&max_overlap, nullptr},  {&spring, nullptr},       {&*force, nullptr},
+                       {&*torque, nullptr},      {&*overlap, nullptr},     {&*normal_force, nullptr},
+                       {&*tangential_force, nullptr}, {&*new_max_overlap, nullptr}, {&*new_spring, nullptr},
+                       {&*largest_overlap, nullptr}};
   return with_float_type(parameters.element_type(), "jdem pair pass", [&](auto zero) {
-    return run<decltype(zero)>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
-                               max_overlap, spring, record, force, torque, overlap, normal_force, tangential_force,
-                               new_max_overlap, new_spring, branch, largest_overlap, space_kind, linear_spring,
-                               absolute_normal);
+    return run<decltype(zero)>(pool, f, pairs, active, record, branch, space_kind, linear_spring, absolute_normal);
   });
 }
 
@@ -741,23 +836,48 @@ inline bool may_touch(const WallGeometry<T>& w, const T* x, T a, T axis_distance
 
 template <typename T>
 struct WallsOperands {
-  const T* parameters;
-  const T* walls;
+  Column<T> parameters;
+  Column<T> walls;
   const bool* active;
-  const T* radius;
-  const T* position;
-  const T* velocity;
-  const T* angular_velocity;
-  std::vector<const T*> max_overlap, spring;  // per wall
-  T* force;
-  T* torque;
-  T* force_by_wall;
-  T* moving_moment;
-  T* resting_moment;
-  T* largest_overlap;
-  std::vector<T*> new_max_overlap, new_spring;  // per wall
+  Column<T> radius;
+  Column<T> position;
+  Column<T> velocity;
+  Column<T> angular_velocity;
+  std::vector<Column<T>> max_overlap, spring;  // per wall
+  Column<T> force;
+  Column<T> torque;
+  Column<T> force_by_wall;
+  Column<T> moving_moment;
+  Column<T> resting_moment;
+  Column<T> largest_overlap;
+  std::vector<Column<T>> new_max_overlap, new_spring;  // per wall
   int64_t members, walls_per_member, particles_per_member;
   bool linear_spring, absolute_normal;
+
+  // Member m alone (one member), indexed from its first particle.
+  WallsOperands member(int64_t m) const {
+    const int64_t n = particles_per_member, w = walls_per_member;
+    WallsOperands view = *this;
+    view.parameters = parameters.member(m, kParameterCount);
+    view.walls = walls.member(m, w * kWallParameterCount);
+    view.active = active + m * n;
+    view.radius = radius.member(m, n);
+    view.position = position.member(m, 3 * n);
+    view.velocity = velocity.member(m, 3 * n);
+    view.angular_velocity = angular_velocity.member(m, 3 * n);
+    view.force = force.member(m, 3 * n);
+    view.torque = torque.member(m, 3 * n);
+    view.force_by_wall = force_by_wall.member(m, 3 * w);
+    view.moving_moment = moving_moment.member(m, 1);
+    view.resting_moment = resting_moment.member(m, 1);
+    view.largest_overlap = largest_overlap.member(m, 1);
+    for (int64_t k = 0; k < w; ++k) {
+      view.max_overlap[k] = max_overlap[k].member(m, n), view.spring[k] = spring[k].member(m, 3 * n);
+      view.new_max_overlap[k] = new_max_overlap[k].member(m, n), view.new_spring[k] = new_spring[k].member(m, 3 * n);
+    }
+    view.members = 1;
+    return view;
+  }
 };
 
 // One block's sums over its particles: each wall's force (3 W), the moving and resting moments, the
@@ -768,21 +888,24 @@ struct WallSums {
   T moving_moment = T(0), resting_moment = T(0), largest_overlap = T(0);
 };
 
-// Particles [begin, end) of member `member`: their results, and the block's sums in `sums`.
+// Particles [begin, end) of a member (`o`, its operands): their results, and the block's sums in `sums`.
 template <typename T, bool kLinearSpring, bool kAbsoluteNormal>
-void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin, int64_t end, WallSums<T>& sums) {
+void run_walls_block_as(const WallsOperands<T>& o, int64_t begin, int64_t end, WallSums<T>& sums) {
   const int64_t walls = o.walls_per_member;
-  const T* p = o.parameters + member * kParameterCount;
+  T p[kParameterCount];
+  for (int q = 0; q < kParameterCount; ++q) p[q] = o.parameters.get(q);
   std::vector<WallGeometry<T>> geometry;
   std::vector<char> in_place;  // per wall: are the new histories the old ones' buffers (aliased)?
   for (int64_t w = 0; w < walls; ++w) {
-    geometry.emplace_back(o.walls + (member * walls + w) * kWallParameterCount);
-    in_place.push_back(o.new_spring[w] == o.spring[w] && o.new_max_overlap[w] == o.max_overlap[w]);
+    T row[kWallParameterCount];
+    for (int q = 0; q < kWallParameterCount; ++q) row[q] = o.walls.get(w * kWallParameterCount + q);
+    geometry.emplace_back(row);
+    in_place.push_back(o.new_spring[w].same_buffers(o.spring[w]) && o.new_max_overlap[w].same_buffers(o.max_overlap[w]));
   }
   sums.force_by_wall.assign(3 * walls, T(0));
   for (int64_t i = begin; i < end; ++i) {
-    const T a = o.radius[i];
-    const T* x = o.position + 3 * i;
+    const T a = o.radius.get(i);
+    const T x[3] = {o.position.get(3 * i), o.position.get(3 * i + 1), o.position.get(3 * i + 2)};
     const bool active = o.active[i];
     const T axis_distance_squared = x[0] * x[0] + x[1] * x[1];
     T force[3] = {T(0), T(0), T(0)}, torque[3] = {T(0), T(0), T(0)};
@@ -792,13 +915,13 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
       const bool candidate = active && may_touch(geometry[w], x, a, axis_distance_squared);
       if (candidate) wall_contact(geometry[w], x, distance, n, surface_velocity);
       const T overlap = a - distance;
-      T* new_max_overlap = o.new_max_overlap[w] + i;
-      T* new_spring = o.new_spring[w] + 3 * i;
+      const Column<T>& new_max_overlap = o.new_max_overlap[w];
+      const Column<T>& new_spring = o.new_spring[w];
       if (!candidate || !(overlap > T(0))) {  // what the law gives: no force or torque, a reset history
-        if (!in_place[w] || *new_max_overlap != T(0) || new_spring[0] != T(0) || new_spring[1] != T(0) ||
-            new_spring[2] != T(0)) {
-          *new_max_overlap = T(0);
-          new_spring[0] = new_spring[1] = new_spring[2] = T(0);
+        if (!in_place[w] || !all_zero(new_max_overlap.get(i)) || !all_zero(new_spring.get(3 * i)) ||
+            !all_zero(new_spring.get(3 * i + 1)) || !all_zero(new_spring.get(3 * i + 2))) {
+          new_max_overlap.set(i, T(0));
+          for (int k = 0; k < 3; ++k) new_spring.set(3 * i + k, T(0));
         }
         continue;
       }
@@ -806,8 +929,9 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
       // Kinematics (sphere_wall_kinematics): the relative velocity at the contact point (lever a − δ/2)
       // split into normal and tangential parts.
       const T lever = a - T(0.5) * overlap;
-      const T* v = o.velocity + 3 * i;
-      const T* omega = o.angular_velocity + 3 * i;
+      const T v[3] = {o.velocity.get(3 * i), o.velocity.get(3 * i + 1), o.velocity.get(3 * i + 2)};
+      const T omega[3] = {o.angular_velocity.get(3 * i), o.angular_velocity.get(3 * i + 1),
+                          o.angular_velocity.get(3 * i + 2)};
       T spin[3];
       cross(omega, n, spin);
       T relative[3];
@@ -817,10 +941,10 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
       T tangential_velocity[3];
       #pragma GCC unroll 3
       for (int k = 0; k < 3; ++k) tangential_velocity[k] = relative[k] - normal_velocity * n[k];
-      const T old_spring[3] = {o.spring[w][3 * i], o.spring[w][3 * i + 1], o.spring[w][3 * i + 2]};
+      const T old_spring[3] = {o.spring[w].get(3 * i), o.spring[w].get(3 * i + 1), o.spring[w].get(3 * i + 2)};
       LawResult<T> r;
       contact_law<T, kLinearSpring, kAbsoluteNormal>(p, overlap, n, T(2) * a, normal_velocity, tangential_velocity,
-                                                     o.max_overlap[w][i], old_spring, r);
+                                                     o.max_overlap[w].get(i), old_spring, r);
       T moment[3];
       cross(n, r.force_on_i, moment);
       T wall_torque[3];  // contact_torque: −(a − δ/2) n × F
@@ -830,80 +954,80 @@ void run_walls_block_as(const WallsOperands<T>& o, int64_t member, int64_t begin
         force[k] += r.force_on_i[k];
         torque[k] += wall_torque[k];
         sums.force_by_wall[3 * w + k] += r.force_on_i[k];
-        new_spring[k] = r.spring[k];
+        new_spring.set(3 * i + k, r.spring[k]);
       }
-      *new_max_overlap = r.max_overlap;
+      new_max_overlap.set(i, r.max_overlap);
       // The axial moment about z (jdem.contact.geometry.axial_moment_Nm), to the moving or the resting surface.
       const T axial = x[0] * r.force_on_i[1] - x[1] * r.force_on_i[0] + wall_torque[2];
       const bool moving = surface_velocity[0] != T(0) || surface_velocity[1] != T(0) || surface_velocity[2] != T(0);
       (moving ? sums.moving_moment : sums.resting_moment) += axial;
     }
-    for (int k = 0; k < 3; ++k) o.force[3 * i + k] = force[k], o.torque[3 * i + k] = torque[k];
+    for (int k = 0; k < 3; ++k) o.force.set(3 * i + k, force[k]), o.torque.set(3 * i + k, torque[k]);
   }
 }
 
+// The walls pass's buffers: the floating operands and results (with their tangents in a tangent pass), the walls'
+// old and new histories (W max_overlap, then W tangential_spring) likewise.
+struct WallsBuffers {
+  Floating parameters, walls, radius, position, velocity, angular_velocity;
+  Floating force, torque, force_by_wall, moving_moment, resting_moment, largest_overlap;
+  std::vector<Floating> histories, new_histories;
+};
+
 template <typename T>
-ffi::Error run_walls(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyBuffer walls, ffi::AnyBuffer active,
-                     ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity,
-                     ffi::AnyBuffer angular_velocity, ffi::RemainingArgs histories, ffi::Result<ffi::AnyBuffer> force,
-                     ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> force_by_wall,
-                     ffi::Result<ffi::AnyBuffer> moving_moment, ffi::Result<ffi::AnyBuffer> resting_moment,
-                     ffi::Result<ffi::AnyBuffer> largest_overlap, ffi::RemainingRets new_histories,
-                     int64_t linear_spring, int64_t absolute_normal) {
-  const int64_t members = count_of<T>(parameters) / kParameterCount;
-  const int64_t particles = count_of<T>(radius);
-  const int64_t wall_values = count_of<T>(walls);
+ffi::Error run_walls(ffi::ThreadPool& pool, const WallsBuffers& b, ffi::AnyBuffer active, int64_t linear_spring,
+                     int64_t absolute_normal) {
+  const auto count = [](const Floating& buffer) { return static_cast<int64_t>(buffer.values->element_count()); };
+  const int64_t members = count(b.parameters) / kParameterCount;
+  const int64_t particles = count(b.radius);
+  const int64_t wall_values = count(b.walls);
   const int64_t walls_per_member = members > 0 ? wall_values / (members * kWallParameterCount) : 0;
-  const bool whole = whole_values<T>({&parameters, &walls, &radius, &position, &velocity, &angular_velocity, &*force,
-                                      &*torque, &*force_by_wall, &*moving_moment, &*resting_moment, &*largest_overlap});
-  bool consistent = whole && count_of<T>(parameters) == members * kParameterCount && members > 0 &&
-                    particles % members == 0 && particles > 0 && walls_per_member > 0 &&
-                    wall_values == members * walls_per_member * kWallParameterCount &&
-                    active.element_count() == particles && active.element_type() == ffi::DataType::PRED &&
-                    count_of<T>(position) == 3 * particles && count_of<T>(velocity) == 3 * particles &&
-                    count_of<T>(angular_velocity) == 3 * particles && count_of<T>(*force) == 3 * particles &&
-                    count_of<T>(*torque) == 3 * particles &&
-                    histories.size() == static_cast<size_t>(2 * walls_per_member) &&
-                    new_histories.size() == static_cast<size_t>(2 * walls_per_member) &&
-                    count_of<T>(*force_by_wall) == 3 * members * walls_per_member &&
-                    count_of<T>(*moving_moment) == members && count_of<T>(*resting_moment) == members &&
-                    count_of<T>(*largest_overlap) == members;
-  WallsOperands<T> o{data_of<T>(parameters), data_of<T>(walls), active.typed_data<bool>(),
-                     data_of<T>(radius), data_of<T>(position), data_of<T>(velocity),
-                     data_of<T>(angular_velocity), {}, {}, data_of<T>(*force), data_of<T>(*torque),
-                     data_of<T>(*force_by_wall), data_of<T>(*moving_moment), data_of<T>(*resting_moment),
-                     data_of<T>(*largest_overlap), {}, {}, members, walls_per_member, particles / members,
-                     linear_spring != 0, absolute_normal != 0};
-  for (int64_t h = 0; consistent && h < 2 * walls_per_member; ++h) {
-    const auto old_history = histories.get<ffi::AnyBuffer>(h);
-    auto new_history = new_histories.get<ffi::AnyBuffer>(h);
-    const int64_t width = h < walls_per_member ? 1 : 3;
-    consistent = old_history.has_value() && new_history.has_value() && whole_values<T>({&*old_history}) &&
-                 count_of<T>(*old_history) == width * particles;
-    if (!consistent) break;
-    ffi::Result<ffi::AnyBuffer> result = *new_history;
-    consistent = whole_values<T>({&*result}) && count_of<T>(*result) == width * particles;
-    if (!consistent) break;
-    (h < walls_per_member ? o.max_overlap : o.spring).push_back(data_of<T>(*old_history));
-    (h < walls_per_member ? o.new_max_overlap : o.new_spring).push_back(data_of<T>(*result));
+  bool consistent =
+      floating_consistent<T>({b.parameters, b.walls, b.radius, b.position, b.velocity, b.angular_velocity, b.force,
+                              b.torque, b.force_by_wall, b.moving_moment, b.resting_moment, b.largest_overlap}) &&
+      count(b.parameters) == members * kParameterCount && members > 0 && particles % members == 0 && particles > 0 &&
+      walls_per_member > 0 && wall_values == members * walls_per_member * kWallParameterCount &&
+      active.element_count() == static_cast<size_t>(particles) && active.element_type() == ffi::DataType::PRED &&
+      count(b.position) == 3 * particles && count(b.velocity) == 3 * particles &&
+      count(b.angular_velocity) == 3 * particles && count(b.force) == 3 * particles &&
+      count(b.torque) == 3 * particles && b.histories.size() == static_cast<size_t>(2 * walls_per_member) &&
+      b.new_histories.size() == static_cast<size_t>(2 * walls_per_member) &&
+      count(b.force_by_wall) == 3 * members * walls_per_member && count(b.moving_moment) == members &&
+      count(b.resting_moment) == members && count(b.largest_overlap) == members;
+  for (size_t h = 0; consistent && h < b.histories.size(); ++h) {
+    const int64_t width = static_cast<int64_t>(h) < walls_per_member ? 1 : 3;
+    consistent = floating_consistent<T>({b.histories[h], b.new_histories[h]}) &&
+                 count(b.histories[h]) == width * particles && count(b.new_histories[h]) == width * particles;
   }
   if (!consistent) return ffi::Error::InvalidArgument("jdem walls pass: inconsistent operand shapes or types");
+  WallsOperands<T> o{column_of<T>(b.parameters), column_of<T>(b.walls), active.typed_data<bool>(),
+                     column_of<T>(b.radius), column_of<T>(b.position), column_of<T>(b.velocity),
+                     column_of<T>(b.angular_velocity), {}, {}, column_of<T>(b.force), column_of<T>(b.torque),
+                     column_of<T>(b.force_by_wall), column_of<T>(b.moving_moment), column_of<T>(b.resting_moment),
+                     column_of<T>(b.largest_overlap), {}, {}, members, walls_per_member, particles / members,
+                     linear_spring != 0, absolute_normal != 0};
+  for (int64_t h = 0; h < 2 * walls_per_member; ++h) {
+    (h < walls_per_member ? o.max_overlap : o.spring).push_back(column_of<T>(b.histories[h]));
+    (h < walls_per_member ? o.new_max_overlap : o.new_spring).push_back(column_of<T>(b.new_histories[h]));
+  }
   const int64_t per_member = o.particles_per_member;
   const int64_t blocks = (per_member + kWallBlockParticles - 1) / kWallBlockParticles;
+  std::vector<WallsOperands<T>> views;
+  for (int64_t member = 0; member < members; ++member) views.push_back(o.member(member));
   std::vector<WallSums<T>> sums(members * blocks);
-  run_items(pool, members * blocks, [&o, &sums, per_member, blocks](int64_t item) {
+  run_items(pool, members * blocks, [&views, &sums, per_member, blocks](int64_t item) {
     const int64_t member = item / blocks, block = item % blocks;
-    const int64_t begin = member * per_member + block * kWallBlockParticles;
-    const int64_t end = std::min((member + 1) * per_member, begin + kWallBlockParticles);
-    with_law_variant(o.linear_spring, o.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
-      run_walls_block_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(o, member, begin, end,
+    const int64_t begin = block * kWallBlockParticles, end = std::min(per_member, begin + kWallBlockParticles);
+    const WallsOperands<T>& view = views[member];
+    with_law_variant(view.linear_spring, view.absolute_normal, [&](auto linear_spring, auto absolute_normal) {
+      run_walls_block_as<T, decltype(linear_spring)::value, decltype(absolute_normal)::value>(view, begin, end,
                                                                                                  sums[item]);
     });
   });
   const int64_t walls_values = 3 * walls_per_member;
   for (int64_t member = 0; member < members; ++member) {
-    T* member_force = o.force_by_wall + member * walls_values;
-    std::fill(member_force, member_force + walls_values, T(0));
+    const WallsOperands<T>& view = views[member];
+    std::vector<T> member_force(static_cast<size_t>(walls_values), T(0));
     T moving = T(0), resting = T(0), largest = T(0);
     for (int64_t block = 0; block < blocks; ++block) {
       const WallSums<T>& s = sums[member * blocks + block];
@@ -911,9 +1035,72 @@ ffi::Error run_walls(ffi::ThreadPool& pool, ffi::AnyBuffer parameters, ffi::AnyB
       moving += s.moving_moment, resting += s.resting_moment;
       largest = s.largest_overlap > largest ? s.largest_overlap : largest;
     }
-    o.moving_moment[member] = moving, o.resting_moment[member] = resting, o.largest_overlap[member] = largest;
+    for (int64_t k = 0; k < walls_values; ++k) view.force_by_wall.set(k, member_force[k]);
+    view.moving_moment.set(0, moving), view.resting_moment.set(0, resting), view.largest_overlap.set(0, largest);
   }
   return ffi::Error::Success();
+}
+
+inline ffi::AnyBuffer as_buffer(const ffi::AnyBuffer& buffer) { return buffer; }
+inline ffi::AnyBuffer as_buffer(ffi::Result<ffi::AnyBuffer> result) { return *result; }
+
+// `count` buffers of `buffers` (remaining operands or results) from `first` into `keep`, then as many tangents
+// from `first + tangent_offset` (none if tangent_offset < 0: a primal pass); false if one is missing.
+template <typename Buffers>
+bool collect(Buffers& buffers, int64_t first, int64_t count, int64_t tangent_offset, std::vector<ffi::AnyBuffer>& keep) {
+  const int64_t parts = tangent_offset < 0 ? 1 : 2;
+  for (int64_t part = 0; part < parts; ++part) {
+    for (int64_t h = 0; h < count; ++h) {
+      auto buffer = buffers.template get<ffi::AnyBuffer>(first + h + part * tangent_offset);
+      if (!buffer.has_value()) return false;
+      keep.push_back(as_buffer(*buffer));
+    }
+  }
+  return true;
+}
+
+// The Floating histories of `keep` (as `collect` filled it with `count` buffers and, if `tangents`, theirs).
+inline std::vector<Floating> histories_of(const std::vector<ffi::AnyBuffer>& keep, int64_t count, bool tangents) {
+  std::vector<Floating> histories;
+  for (int64_t h = 0; h < count; ++h) histories.push_back({&keep[h], tangents ? &keep[count + h] : nullptr});
+  return histories;
+}
+
+// The walls pass (tangent_count 0) or its tangent pass: the histories (and the tangents) are the remaining
+// operands and results (module comment).
+ffi::Error walls_pass(ffi::ThreadPool pool, const ffi::AnyBuffer* primal[7], ffi::RemainingArgs arguments,
+                      ffi::Result<ffi::AnyBuffer>* results[6], ffi::RemainingRets returned, int64_t linear_spring,
+                      int64_t absolute_normal, int64_t tangent_count) {
+  const bool tangents = tangent_count > 0;
+  // remaining operands: 2W histories (+ 6 tangents of the fixed operands + 2W history tangents)
+  const int64_t remaining = static_cast<int64_t>(arguments.size());
+  const int64_t history_count = tangents ? (remaining - 6) / 2 : remaining;  // 2W
+  std::vector<ffi::AnyBuffer> old_histories, new_histories, fixed_tangents, result_tangents;
+  old_histories.reserve(2 * history_count), new_histories.reserve(2 * history_count);
+  bool found = collect(arguments, 0, history_count, tangents ? 6 + history_count : -1, old_histories) &&
+               collect(returned, 0, history_count, tangents ? 6 + history_count : -1, new_histories) &&
+               static_cast<int64_t>(returned.size()) == remaining;
+  if (tangents && found) {
+    fixed_tangents.reserve(6), result_tangents.reserve(6);
+    found = collect(arguments, history_count, 6, -1, fixed_tangents) &&
+            collect(returned, history_count, 6, -1, result_tangents);
+  }
+  if (!found || (tangents && history_count % 2 != 0)) {
+    return ffi::Error::InvalidArgument("jdem walls pass: inconsistent operands");
+  }
+  auto with = [&](int index, bool result) -> Floating {
+    const ffi::AnyBuffer* values = result ? &**results[index] : primal[index + 1];
+    const ffi::AnyBuffer* tangent = tangents ? &(result ? result_tangents : fixed_tangents)[index] : nullptr;
+    return {values, tangent};
+  };
+  const WallsBuffers b{with(0, false), with(1, false), with(2, false), with(3, false), with(4, false), with(5, false),
+                       with(0, true),  with(1, true),  with(2, true),  with(3, true),  with(4, true),  with(5, true),
+                       histories_of(old_histories, history_count, tangents),
+                       histories_of(new_histories, history_count, tangents)};
+  const ffi::AnyBuffer& active = *primal[0];
+  auto body = [&](auto zero) { return run_walls<decltype(zero)>(pool, b, active, linear_spring, absolute_normal); };
+  return tangents ? with_dual_type(primal[1]->element_type(), tangent_count, "jdem walls tangent pass", body)
+                  : with_float_type(primal[1]->element_type(), "jdem walls pass", body);
 }
 
 ffi::Error dispatch_walls(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer walls, ffi::AnyBuffer active,
@@ -923,67 +1110,62 @@ ffi::Error dispatch_walls(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::
                           ffi::Result<ffi::AnyBuffer> force_by_wall, ffi::Result<ffi::AnyBuffer> moving_moment,
                           ffi::Result<ffi::AnyBuffer> resting_moment, ffi::Result<ffi::AnyBuffer> largest_overlap,
                           ffi::RemainingRets new_histories, int64_t linear_spring, int64_t absolute_normal) {
-  return with_float_type(parameters.element_type(), "jdem walls pass", [&](auto zero) {
-    return run_walls<decltype(zero)>(pool, parameters, walls, active, radius, position, velocity, angular_velocity,
-                                     histories, force, torque, force_by_wall, moving_moment, resting_moment,
-                                     largest_overlap, new_histories, linear_spring, absolute_normal);
-  });
+  const ffi::AnyBuffer* primal[7] = {&active, &parameters, &walls, &radius, &position, &velocity, &angular_velocity};
+  ffi::Result<ffi::AnyBuffer>* results[6] = {&force, &torque, &force_by_wall, &moving_moment, &resting_moment,
+                                             &largest_overlap};
+  return walls_pass(pool, primal, histories, results, new_histories, linear_spring, absolute_normal, 0);
 }
 
-// ---------------------------------------------------------------------------------------------
-// Tangent passes (JdemPairPassTangents, JdemWallsPassTangents): the same passes on dual numbers
-// (dual.h), each float64 operand and result with a last axis of 1 + K, its value and K tangents
-// (attribute tangent_count = K, 1 or 2): the pass's results and their directional
-// derivatives along the operands' K tangents, in one pass (jdem.simulate.pair_pass's forward mode).
-
-// body(Dual<double, K>{}) for tangent_count = K in {1, 2} (more tangents take several passes); any other count,
-// or float32 (derivatives are taken in float64), is an error.
-template <typename Body>
-ffi::Error with_dual_type(ffi::DataType type, int64_t tangent_count, const char* pass, const Body& body) {
-  if (type != ffi::DataType::F64) return ffi::Error::InvalidArgument(std::string(pass) + ": float64 operands only");
-  switch (tangent_count) {
-    case 1:
-      return body(Dual<double, 1>{});
-    case 2:
-      return body(Dual<double, 2>{});
-    default:
-      return ffi::Error::InvalidArgument(std::string(pass) + ": tangent_count must be 1 or 2");
-  }
-}
-
-ffi::Error dispatch_tangents(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs,
-                             ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position,
-                             ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::AnyBuffer max_overlap,
-                             ffi::AnyBuffer spring, ffi::AnyBuffer record, ffi::AnyBuffer, ffi::AnyBuffer,
-                             ffi::AnyBuffer, ffi::AnyBuffer, ffi::Result<ffi::AnyBuffer> force,
-                             ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> overlap,
-                             ffi::Result<ffi::AnyBuffer> normal_force, ffi::Result<ffi::AnyBuffer> tangential_force,
-                             ffi::Result<ffi::AnyBuffer> new_max_overlap, ffi::Result<ffi::AnyBuffer> new_spring,
-                             ffi::Result<ffi::AnyBuffer> branch, ffi::Result<ffi::AnyBuffer> largest_overlap,
-                             int64_t space_kind, int64_t linear_spring, int64_t absolute_normal,
-                             int64_t tangent_count) {
+ffi::Error dispatch_tangents(
+    ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer space, ffi::AnyBuffer pairs, ffi::AnyBuffer active,
+    ffi::AnyBuffer radius, ffi::AnyBuffer position, ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity,
+    ffi::AnyBuffer max_overlap, ffi::AnyBuffer spring, ffi::AnyBuffer record, ffi::AnyBuffer, ffi::AnyBuffer,
+    ffi::AnyBuffer, ffi::AnyBuffer, ffi::AnyBuffer d_parameters, ffi::AnyBuffer d_space, ffi::AnyBuffer d_radius,
+    ffi::AnyBuffer d_position, ffi::AnyBuffer d_velocity, ffi::AnyBuffer d_angular_velocity, ffi::AnyBuffer d_max_overlap,
+    ffi::AnyBuffer d_spring, ffi::AnyBuffer, ffi::AnyBuffer, ffi::AnyBuffer, ffi::Result<ffi::AnyBuffer> force,
+    ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> overlap, ffi::Result<ffi::AnyBuffer> normal_force,
+    ffi::Result<ffi::AnyBuffer> tangential_force, ffi::Result<ffi::AnyBuffer> new_max_overlap,
+    ffi::Result<ffi::AnyBuffer> new_spring, ffi::Result<ffi::AnyBuffer> branch, ffi::Result<ffi::AnyBuffer> largest_overlap,
+    ffi::Result<ffi::AnyBuffer> d_force, ffi::Result<ffi::AnyBuffer> d_torque, ffi::Result<ffi::AnyBuffer> d_overlap,
+    ffi::Result<ffi::AnyBuffer> d_normal_force, ffi::Result<ffi::AnyBuffer> d_tangential_force,
+    ffi::Result<ffi::AnyBuffer> d_new_max_overlap, ffi::Result<ffi::AnyBuffer> d_new_spring,
+    ffi::Result<ffi::AnyBuffer> d_largest_overlap, int64_t space_kind, int64_t linear_spring, int64_t absolute_normal,
+    int64_t tangent_count) {
+  // The unnamed operands are the slot record and its tangents, aliased to the results of the same names: not read.
+  const PairFloating f{{&parameters, &d_parameters},
+                       {&space, &d_space},
+                       {&radius, &d_radius},
+                       {&position, &d_position},
+                       {&velocity, &d_velocity},
+                       {&angular_velocity, &d_angular_velocity},
+                       {&max_overlap, &d_max_overlap},
+                       {&spring, &d_spring},
+                       {&*force, &*d_force},
+                       {&*torque, &*d_torque},
+                       {&*overlap, &*d_overlap},
+                       {&*normal_force, &*d_normal_force},
+                       {&*tangential_force, &*d_tangential_force},
+                       {&*new_max_overlap, &*d_new_max_overlap},
+                       {&*new_spring, &*d_new_spring},
+                       {&*largest_overlap, &*d_largest_overlap}};
   return with_dual_type(parameters.element_type(), tangent_count, "jdem pair tangent pass", [&](auto zero) {
-    return run<decltype(zero)>(pool, parameters, space, pairs, active, radius, position, velocity, angular_velocity,
-                               max_overlap, spring, record, force, torque, overlap, normal_force, tangential_force,
-                               new_max_overlap, new_spring, branch, largest_overlap, space_kind, linear_spring,
-                               absolute_normal);
+    return run<decltype(zero)>(pool, f, pairs, active, record, branch, space_kind, linear_spring, absolute_normal);
   });
 }
 
 ffi::Error dispatch_walls_tangents(ffi::ThreadPool pool, ffi::AnyBuffer parameters, ffi::AnyBuffer walls,
                                    ffi::AnyBuffer active, ffi::AnyBuffer radius, ffi::AnyBuffer position,
-                                   ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity,
-                                   ffi::RemainingArgs histories, ffi::Result<ffi::AnyBuffer> force,
-                                   ffi::Result<ffi::AnyBuffer> torque, ffi::Result<ffi::AnyBuffer> force_by_wall,
-                                   ffi::Result<ffi::AnyBuffer> moving_moment,
+                                   ffi::AnyBuffer velocity, ffi::AnyBuffer angular_velocity, ffi::RemainingArgs remaining,
+                                   ffi::Result<ffi::AnyBuffer> force, ffi::Result<ffi::AnyBuffer> torque,
+                                   ffi::Result<ffi::AnyBuffer> force_by_wall, ffi::Result<ffi::AnyBuffer> moving_moment,
                                    ffi::Result<ffi::AnyBuffer> resting_moment,
-                                   ffi::Result<ffi::AnyBuffer> largest_overlap, ffi::RemainingRets new_histories,
+                                   ffi::Result<ffi::AnyBuffer> largest_overlap, ffi::RemainingRets returned,
                                    int64_t linear_spring, int64_t absolute_normal, int64_t tangent_count) {
-  return with_dual_type(parameters.element_type(), tangent_count, "jdem walls tangent pass", [&](auto zero) {
-    return run_walls<decltype(zero)>(pool, parameters, walls, active, radius, position, velocity, angular_velocity,
-                                     histories, force, torque, force_by_wall, moving_moment, resting_moment,
-                                     largest_overlap, new_histories, linear_spring, absolute_normal);
-  });
+  const ffi::AnyBuffer* primal[7] = {&active, &parameters, &walls, &radius, &position, &velocity, &angular_velocity};
+  ffi::Result<ffi::AnyBuffer>* results[6] = {&force, &torque, &force_by_wall, &moving_moment, &resting_moment,
+                                             &largest_overlap};
+  if (tangent_count <= 0) return ffi::Error::InvalidArgument("jdem walls tangent pass: tangent_count must be 1 or 2");
+  return walls_pass(pool, primal, remaining, results, returned, linear_spring, absolute_normal, tangent_count);
 }
 
 }  // namespace
@@ -1043,7 +1225,27 @@ ffi::Error dispatch_walls_tangents(ffi::ThreadPool pool, ffi::AnyBuffer paramete
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch, JDEM_PAIR_PASS_BINDING);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPass, dispatch_walls, JDEM_WALLS_PASS_BINDING);
+// The pair tangent pass: the pair pass's operands and results with tangents (the comment above dispatch_tangents'
+// helpers); its operands and results in the handler's order, so the binding is spelled out.
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPassTangents, dispatch_tangents,
-                              JDEM_PAIR_PASS_BINDING.Attr<int64_t>("tangent_count"));
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()  /* parameters, space, pairs */
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()  /* active, radius, position */
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()  /* velocity, angular_velocity, max_overlap */
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()  /* tangential_spring, record */
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()  /* recorded */
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()  /* tangents */
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>()  /* force, torque, overlap */
+                                  .Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>()  /* normal, tangential, max_overlap */
+                                  .Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>()  /* spring, branch, largest */
+                                  .Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>()  /* tangents */
+                                  .Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>().Ret<ffi::AnyBuffer>()
+                                  .Attr<int64_t>("space_kind")
+                                  .Attr<int64_t>("linear_spring")
+                                  .Attr<int64_t>("absolute_normal")
+                                  .Attr<int64_t>("tangent_count"));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPassTangents, dispatch_walls_tangents,
                               JDEM_WALLS_PASS_BINDING.Attr<int64_t>("tangent_count"));
