@@ -33,7 +33,7 @@ def jdem_location(tree: Path) -> Path:
     """The folder of the `jdem` package that a subprocess with `tree` first on the path imports."""
     done = subprocess.run(
         [sys.executable, "-c", "import jdem, pathlib; print(pathlib.Path(jdem.__file__).parent)"],
-        env=tree_environment(tree), capture_output=True, text=True, check=True,
+        env=tree_environment(tree), cwd=tree, capture_output=True, text=True, check=True,
     )
     return Path(done.stdout.strip())
 

@@ -33,6 +33,13 @@ lies s_low ≥ 1 standard errors from the estimate (the loop stopped beside the 
 is at most 1/s_low² (`profile_ratio`): the error along the direction reaches that point, and the verdict
 says so.
 
+**A poor fit.** The errors describe the misfit's shape around the estimate, not whether the model reproduces
+the targets there. Where the loop's loss at its last iteration (the mean squared standardised residual, about
+1 for a fit within the targets' errors and the samples' spread; 0.03–3.5 in the recovery runs of docs/calibration.md) exceeds `POOR_FIT_LOSS` (9: residuals of 3 errors
+and more), the verdict begins with POOR FIT (`poor_fit`): the point estimate and its errors are then no
+result, however small the errors, and the truth may lie on another branch of the response (a non-monotonic
+one, or the edge of the parameters' range).
+
 **Between samples.** Where the calibration ran its between-sample check (`calibration.sample_check`), its
 covariance C_sample is added to that of the corrected joint information before the errors and the verdict:
 the report's joint is then (F⁻¹ + C_sample)⁻¹ (`with_sample_covariance`, `joint_with_samples`), so a pair that
@@ -54,6 +61,7 @@ from calibration.settings import PARAMETERS
 DETERMINED_RELATIVE_ERROR = 0.10  # a parameter is fixed when its relative standard error is at most this
 PROFILE_STEPS = (-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0)  # the profile's points, in standard errors along v_w
 PROFILE_FLOOR = 1.0 / max(abs(step) for step in PROFILE_STEPS) ** 2  # the least information factor a profile can show
+POOR_FIT_LOSS = 9.0  # a loss (mean squared standardised residual) above this: the estimate does not fit its targets
 CONFIDENCE_CHI_SQUARED = 2.2957  # Δχ² of the 68.3 % region of two parameters (the confidence plot's ellipses)
 Z_NAMES = ("log(kc/k2)", "logit(mu)")
 
@@ -325,6 +333,16 @@ def report(
         "verdict": verdict(total, free_parameters, relative, ranking, missing_kinds) + off_minimum(profile_points),
     }
     return document
+
+
+def poor_fit(loss: float) -> str:
+    """The verdict's opening where the estimate does not fit its targets (`loss`, the last iteration's, above
+    `POOR_FIT_LOSS`, module doc), else ""."""
+    if not loss > POOR_FIT_LOSS:
+        return ""
+    return (f"POOR FIT (the targets' mean squared standardised residual at the last iteration is {loss:.3g}, rms "
+            f"{math.sqrt(loss):.2g} errors: the model does not reproduce the data near it, so neither the estimate nor its"
+            " errors are a result; another start, or the edge of the parameters' range, may hide the fit). ")
 
 
 def off_minimum(points: Sequence[ProfilePoint]) -> str:

@@ -9,9 +9,10 @@ The locus part of one **iteration** at parameters z (`calibration.objective.to_u
    residual vector r (B,) of its locus against the target (`calibration.objective.residuals`) for
    the P free parameters, by **forward-mode** differentiation
    (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
-   no checkpointing is needed; `python -m benchmarks.forward_mode` on the calibration cell,
-   W = 1,000, quiet machine: 4.78 s against 1.63 s for a forward window (2.9×), XLA buffers 12.0
-   against 10.9 MiB; the reverse-mode gradient of one scalar cost 6–9× a forward window);
+   no checkpointing is needed; the contacts' tangents on the native kernels' tangent passes;
+   `python -m benchmarks.forward_mode` on the calibration cell, W = 1,000: 0.97 s against 0.18 s
+   for a forward window, docs/performance.md; the reverse-mode gradient of one scalar cost 6–9× a
+   forward window);
 3. the residuals are those of the **average of all the iteration's windows** (forward and measured,
    `relaxation_windows` + `measured_windows` of them: their `BinSums` added, `Windows.pooled_locus`),
    on its locus: the bins occupied in that average with a valid γ̇ ≥ γ̇_c in a longer one, the

@@ -54,6 +54,7 @@ from calibration.identifiability import (
     errors_of_parameters,
     from_matrix,
     parameter_errors,
+    poor_fit,
     profile,
     region_boundary,
     report,
@@ -443,6 +444,7 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     identifiability["sample_check"] = None if between is None else between.as_dict()
     if not result.converged:
         identifiability["verdict"] = "NOT CONVERGED (the iteration limit ended the loop: the estimate is where it stopped). " + identifiability["verdict"]
+    identifiability["verdict"] = poor_fit(progress.history[-1].loss) + identifiability["verdict"]
     log(f"identifiability: {identifiability['verdict']}")
     run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s,
                     0 if between is None else between.particle_steps, 0.0 if between is None else between.wall_s)

@@ -10,6 +10,7 @@ import pytest
 
 from calibration.identifiability import (
     CONFIDENCE_CHI_SQUARED,
+    POOR_FIT_LOSS,
     PROFILE_STEPS,
     ProfilePoint,
     corrected_joint,
@@ -19,6 +20,7 @@ from calibration.identifiability import (
     joint,
     marginal_errors_z,
     parameter_errors,
+    poor_fit,
     profile,
     profile_curvature_ratio,
     profile_lowest_steps,
@@ -166,3 +168,10 @@ def test_an_estimate_beside_the_misfits_minimum_widens_its_errors_to_reach_it_an
     assert "lowest +2 standard errors" in document["verdict"] and "not at the misfit's minimum" in document["verdict"]
     centred = [ProfilePoint(s, 0.1, 0.2, 50.0 + 0.3 * s + s**2) for s in PROFILE_STEPS]  # lowest at 0
     assert profile_lowest_steps(centred) == 0.0 and "minimum" not in report([total], FREE, mu=0.2, profile_points=centred)["verdict"]
+
+
+def test_a_poor_fit_heads_the_verdict_and_a_fit_within_the_errors_does_not() -> None:
+    """The (0.05, 0.05) recovery ended at a loss of 33 (μ → 1); the others at 0.03–3.5."""
+    note = poor_fit(33.03)
+    assert note.startswith("POOR FIT") and "33" in note and "5.7 errors" in note
+    assert poor_fit(3.54) == "" and poor_fit(POOR_FIT_LOSS) == "" and poor_fit(math.nan) == ""

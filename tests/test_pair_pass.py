@@ -18,6 +18,10 @@
   whose lists differ in length are each split over the threads by their own list (the same bits as alone);
 - derivatives are the reference's: `jax.jvp` and `jax.grad` through the native paths (pairs and
   walls, the latter also with respect to the positions) equal those of the references;
+- the tangent passes: `jacfwd` with three tangents (kc, μ and a shift of the positions) takes the
+  native tangent pass (one of two tangents and one of one) and equals the reference's Jacobian of every
+  output to 1e-11 of its largest derivative, for every space and law and for the walls; under `vmap`
+  over laws (batched primals) member by member; in float32 the derivatives are the reference's;
 - the engine: the 200-sphere scene of tests/test_engine_reference.py (compressed, with random
   velocities, adhesion and a wall), 1,000 steps with `contact_implementation="native"` and `"jax"`:
   positions agree to 1e-12 of the box width, the contacts are the same;

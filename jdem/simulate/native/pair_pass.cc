@@ -1,6 +1,8 @@
 // One fused pass over the pair slots: gathers, nearest image, kinematics, contact law, torques and the
 // scatter of forces and torques onto the particles, for sphere-sphere contacts (JdemPairPass); and
-// every particle against all of a cell's analytic walls (JdemWallsPass, at the end).
+// every particle against all of a cell's analytic walls (JdemWallsPass, at the end). Both are templates
+// on their floating type: instantiated on the dual numbers of dual.h they are the tangent passes
+// (JdemPairPassTangents, JdemWallsPassTangents: the results and their forward-mode derivatives).
 //
 // The XLA FFI CPU kernel behind jdem.simulate.pair_pass.pair_pass (see that module). Per slot it does
 // what the JAX reference there does (the space's image and rotations of j's vectors,
@@ -1170,7 +1172,8 @@ ffi::Error dispatch_walls_tangents(ffi::ThreadPool pool, ffi::AnyBuffer paramete
 
 }  // namespace
 
-// The bindings of the passes (operands, results, attributes; the tangent passes add tangent_count).
+// The bindings of the passes: operands, results, attributes (the walls tangent pass adds tangent_count to the walls
+// pass's; the pair tangent pass's is spelled out below).
 #define JDEM_PAIR_PASS_BINDING \
   ffi::Ffi::Bind() \
   .Ctx<ffi::ThreadPool>() \
@@ -1225,8 +1228,7 @@ ffi::Error dispatch_walls_tangents(ffi::ThreadPool pool, ffi::AnyBuffer paramete
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPass, dispatch, JDEM_PAIR_PASS_BINDING);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemWallsPass, dispatch_walls, JDEM_WALLS_PASS_BINDING);
-// The pair tangent pass: the pair pass's operands and results with tangents (the comment above dispatch_tangents'
-// helpers); its operands and results in the handler's order, so the binding is spelled out.
+// The pair tangent pass: the pair pass's operands and results, then their tangents ("Tangent passes" above).
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JdemPairPassTangents, dispatch_tangents,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
