@@ -36,7 +36,8 @@ says so.
 **A poor fit.** The errors describe the misfit's shape around the estimate, not whether the model reproduces
 the targets there. Where the loop's loss at its last iteration (the mean squared standardised residual, about
 1 for a fit within the targets' errors and the samples' spread; 0.03–3.5 in the recovery runs of docs/calibration.md) exceeds `POOR_FIT_LOSS` (9: residuals of 3 errors
-and more), the verdict begins with POOR FIT (`poor_fit`): the point estimate and its errors are then no
+and more), the verdict begins with POOR FIT (`poor_fit`; after NOT CONVERGED where the iteration limit ended the
+loop): the point estimate and its errors are then no
 result, however small the errors, and the truth may lie on another branch of the response (a non-monotonic
 one, or the edge of the parameters' range).
 

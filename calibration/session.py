@@ -442,9 +442,9 @@ def _calibrate(job: CalibrationJob, resume: bool, show_progress: bool, log: Log)
     missing = [kind.replace("_", " ") for kind in KINDS if kind not in given]
     identifiability = report(information, settings.free_parameters, result.parameters["mu"].value, missing, points, sample_covariance)
     identifiability["sample_check"] = None if between is None else between.as_dict()
+    identifiability["verdict"] = poor_fit(progress.history[-1].loss) + identifiability["verdict"]
     if not result.converged:
         identifiability["verdict"] = "NOT CONVERGED (the iteration limit ended the loop: the estimate is where it stopped). " + identifiability["verdict"]
-    identifiability["verdict"] = poor_fit(progress.history[-1].loss) + identifiability["verdict"]
     log(f"identifiability: {identifiability['verdict']}")
     run_cost = cost(progress.history, 0 if parts.locus is None else int(parts.locus.particles.radius_m.shape[0]), start_steps, unit, profile_steps[0], profile_wall_s,
                     0 if between is None else between.particle_steps, 0.0 if between is None else between.wall_s)

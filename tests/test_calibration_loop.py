@@ -32,6 +32,7 @@ from jdem.forward import ring_window_spec
 from jdem.runs.restart import load_restart
 from jdem.runs.run_file import differing_datasets
 
+from calibration.identifiability import POOR_FIT_LOSS
 from calibration.objective import residuals, target_curve, with_relative_uncertainty
 from calibration.loop import IterationRecord, TargetEntry, is_quiet, to_z
 from calibration.loop import estimate as estimate_of
@@ -379,6 +380,8 @@ def test_jdem_calibrate_writes_its_results_and_resumes_bit_for_bit(cell: dict[st
     assert len({point["mu"] for point in report["profile"]}) == 7 and all(math.isfinite(point["chi_squared"]) for point in report["profile"])
     verdict = report["verdict"].removeprefix("NOT CONVERGED (the iteration limit ended the loop: the estimate is where it stopped). ")
     assert (verdict != report["verdict"]) == (not document["converged"])  # 2 iterations: the limit ended it, and it says so
+    assert verdict.startswith("POOR FIT") == (document["loss"] > POOR_FIT_LOSS)
+    verdict = verdict.split("). ", 1)[1] if verdict.startswith("POOR FIT") else verdict
     assert verdict.startswith("determined" if report["determined"] else "NOT DETERMINED")
     for key in ("adhesive_over_elastic", "friction_coefficient"):
         parts = document[key]

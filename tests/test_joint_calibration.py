@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import tomli_w
 
+from calibration.identifiability import POOR_FIT_LOSS
 from jdem.cli import main
 from jdem.runs.csv_files import YIELD_LOCUS_CSV_COLUMNS
 from jdem.runs.run_file import differing_datasets
@@ -89,6 +90,7 @@ def test_a_locus_a_yield_locus_and_a_density_calibrate_together_and_resume_bit_f
     assert [entry["label"] for entry in report["targets"]] == ["termination locus (locus.csv)", "yield locus (yield.csv)", "bulk density (density.csv)"]
     assert len(report["profile"]) == 7 and all(math.isfinite(point["chi_squared"]) for point in report["profile"])
     assert report["verdict"].startswith("NOT CONVERGED") and not document["converged"]  # 3 iterations: the limit ended it
+    assert ("POOR FIT" in report["verdict"]) == (document["loss"] > POOR_FIT_LOSS)  # these tiny cells fit poorly
     tester = document["tester"]
     assert tester["preshear_cells_Pa"] == [150.0, 300.5] and len(tester["responses"]) == 5
     assert [r["quantity"] for r in tester["responses"]] == ["preshear_shear", "yield_shear", "yield_shear", "bulk_density", "bulk_density"]
