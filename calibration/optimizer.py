@@ -10,8 +10,8 @@ The locus part of one **iteration** at parameters z (`calibration.objective.to_u
    the P free parameters, by **forward-mode** differentiation
    (`jax.jacfwd`: P tangents carried with the primal through the scan, no stored trajectory, so
    no checkpointing is needed; the contacts' tangents on the native kernels' tangent passes;
-   `python -m benchmarks.forward_mode` on the calibration cell, W = 1,000: 0.97 s against 0.18 s
-   for a forward window, docs/performance.md; the reverse-mode gradient of one scalar cost 6–9× a
+   `python -m benchmarks.forward_mode` on the calibration cell, W = 1,000: 0.48–0.59 s against
+   0.11–0.16 s for a forward window, docs/performance.md; the reverse-mode gradient of one scalar cost 6–9× a
    forward window);
 3. the residuals are those of the **average of all the iteration's windows** (forward and measured,
    `relaxation_windows` + `measured_windows` of them: their `BinSums` added, `Windows.pooled_locus`),
