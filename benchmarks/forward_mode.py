@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=1, help="with --baseline-tree: rounds of both trees (default 1)")
     args = parser.parse_args(argv)
     if args.baseline_tree is not None:
-        return compare_trees(args, sys.argv[1:] if argv is None else argv)
+        return compare_trees(args)
 
     restart = load_restart(args.checkpoint)
     target = with_relative_uncertainty(binned(read_target(args.target, drop_tensile=True), 8))
@@ -105,12 +105,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def compare_trees(args: argparse.Namespace, argv: list[str]) -> int:
-    """This tree's windows and the baseline tree's, each in a subprocess, `--rounds` times alternating."""
+def compare_trees(args: argparse.Namespace) -> int:
+    """This tree's windows and the baseline tree's, each in a subprocess with the same options (the files' paths
+    made absolute: the subprocess runs in its tree), `--rounds` times alternating."""
     from benchmarks.prepared import tree_environment  # not at the top: this file also runs under older trees
 
-    own = [argument for index, argument in enumerate(argv) if argument not in ("--baseline-tree", "--rounds")
-           and (index == 0 or argv[index - 1] not in ("--baseline-tree", "--rounds"))]
+    own = ["--checkpoint", str(Path(args.checkpoint).resolve()), "--target", str(Path(args.target).resolve()),
+           "--steps", str(args.steps), "--steps-per-frame", str(args.steps_per_frame),
+           "--repetitions", str(args.repetitions), "--finite-difference-step", str(args.finite_difference_step)]
     trees = {"this": Path(__file__).resolve().parents[1], "baseline": args.baseline_tree.resolve()}
     rows = []
     for round_index in range(args.rounds):

@@ -520,12 +520,8 @@ def _tangents_abstract(*arguments, native: NativePass, tree, floating) -> list:
     return [jax.core.ShapedArray(shape.shape, shape.dtype) for shape in shapes]
 
 
-def _tangents_lowering(platform_tangents: Callable):
-    def lower(*arguments, native: NativePass, tree, floating):
-        leaves, tangents = _split(arguments, floating)
-        return platform_tangents(native, tree, floating, leaves, tangents)
-
-    return lower
+def _tangents_lowering(*arguments, native: NativePass, tree, floating) -> list:
+    return _platform_tangents(native, tree, floating, *_split(arguments, floating))
 
 
 def _tangents_batch(arguments: Sequence, axes: Sequence, *, native: NativePass, tree, floating):
@@ -565,7 +561,7 @@ _tangents_primitive.def_impl(
     lambda *arguments, **parameters: jax.jit(functools.partial(_tangents_primitive.bind, **parameters))(*arguments)
 )
 _tangents_primitive.def_abstract_eval(_tangents_abstract)
-mlir.register_lowering(_tangents_primitive, mlir.lower_fun(_tangents_lowering(_platform_tangents), multiple_results=True))
+mlir.register_lowering(_tangents_primitive, mlir.lower_fun(_tangents_lowering, multiple_results=True))
 batching.primitive_batchers[_tangents_primitive] = _tangents_batch
 ad.primitive_transposes[_tangents_primitive] = _tangents_transpose
 
@@ -683,21 +679,20 @@ def _call_walls_kernel(
         velocity_m_per_s.astype(dtype),
         angular_velocity_rad_per_s.astype(dtype),
     ]
-    histories = [
-        *[wall_history.max_overlap_m.astype(dtype) for wall_history in history],
-        *[wall_history.tangential_spring_m.astype(dtype) for wall_history in history],
-    ]
+
+    def history_operands(histories: tuple[ContactHistory, ...]) -> list[Array]:  # W max_overlap, then W springs
+        return [*(entry.max_overlap_m.astype(dtype) for entry in histories),
+                *(entry.tangential_spring_m.astype(dtype) for entry in histories)]
+
     # The walls' new histories over the old ones (operands 7 .. 7 + 2W − 1 -> results 6 .. 6 + 2W − 1), as in
     # `_call_pair_kernel`: the step's loop carries them without a copy.
     aliases = {7 + index: 6 + index for index in range(2 * count)}
-    operands, result_shapes, attributes = [*fixed, *histories], [*fixed_shapes, *history_shapes], {}
+    operands, result_shapes, attributes = [*fixed, *history_operands(history)], [*fixed_shapes, *history_shapes], {}
     if tangents is not None:  # the remaining operands and results of the walls tangent pass (pair_pass.cc)
         d_parameters, d_radius, d_position, d_velocity, d_angular_velocity, _, d_history = tangents
         operands += [
             d_parameters, jnp.zeros((d_parameters.shape[0], *fixed[1].shape), dtype), d_radius.astype(dtype), d_position,
-            d_velocity.astype(dtype), d_angular_velocity.astype(dtype),
-            *[wall_history.max_overlap_m.astype(dtype) for wall_history in d_history],
-            *[wall_history.tangential_spring_m.astype(dtype) for wall_history in d_history],
+            d_velocity.astype(dtype), d_angular_velocity.astype(dtype), *history_operands(d_history),
         ]
         result_shapes += [_tangent_shape(shape, d_parameters) for shape in (*fixed_shapes, *history_shapes)]
         aliases.update({13 + 2 * count + index: 12 + 2 * count + index for index in range(2 * count)})

@@ -7,8 +7,9 @@
 // tangent pass is the same code as its primal pass, operation for operation, and its derivatives are
 // those of the JAX reference (which evaluates the same expressions) to round-off.
 //
-// Memory layout: a Dual<V, K> is 1 + K values of V, the value first, so an array of shape (..., 1 + K)
-// whose last axis holds a value and its K tangents is an array of Dual<V, K>.
+// Memory: in registers and in a kernel's own scratch a Dual<V, K> is 1 + K values of V, the value first; in a
+// tile, its lanes are structure of arrays (Lanes); in the operands and results, the values and the tangents are
+// apart, as XLA passes them (Column).
 
 #pragma once
 
