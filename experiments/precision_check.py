@@ -1,7 +1,8 @@
 """Does a ring cell's termination locus hold in float32? float32 against float64, measured against the seed spread.
 
     .venv/bin/python experiments/precision_check.py --out precision/ --seeds 1 2 3      # the calibration cell
-    .venv/bin/python experiments/precision_check.py --config experiments/ring_study.toml --duration 1.5 --out study_precision/
+    .venv/bin/python experiments/precision_check.py --config experiments/ring_study.toml --duration 1.5 --seeds 1 2 \
+        --set contact.adhesive_over_elastic=0.1 --jobs 2 --out study_precision/
 
 For each precision (`run.precision`) and seed (`run.seed`; a seed other than the config's fills the cell anew, as
 `experiments/joint_recovery.py` does), one `jdem run` of the config at `--set` parameters, then `jdem fields
@@ -27,6 +28,7 @@ import re
 import sys
 import time
 import tomllib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +86,7 @@ def one_run(config: Path, precision: str, seed: int, settings: list[str], durati
     stem = out / f"{precision}_seed{seed}"
     run_path = Path(f"{stem}.h5")
     began = time.perf_counter()
-    simulate(seed_config(config, seed, out), [f"run.precision={precision}", f"run.seed={seed}", f"run.duration_s={duration_s}", *settings],
+    simulate(config, [f"run.precision={precision}", f"run.seed={seed}", f"run.duration_s={duration_s}", *settings],
              run_path, duration_s, quiet=True)
     wall_s = time.perf_counter() - began
     log = run_path.with_name(run_path.stem + ".log")
@@ -150,14 +152,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=2.0, help="each run's duration (s; default 2.0)")
     parser.add_argument("--from", dest="from_s", type=float, default=0.4, help="average the fields from this time (s; default 0.4)")
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE", help="passed on to every run")
+    parser.add_argument("--jobs", type=int, default=1, help="runs side by side (default 1; each `jdem run` keeps about one core busy)")
     args = parser.parse_args(argv)
     if not 0.0 <= args.from_s < args.duration:
         parser.error(f"--from: {args.from_s:g} s is outside 0 <= t < --duration = {args.duration:g} s")
     if len(set(args.seeds)) < 2:
         parser.error("--seeds: at least two different seeds (the spread is between them)")
+    if args.jobs < 1:
+        parser.error(f"--jobs: {args.jobs} is below 1")
     args.out.mkdir(parents=True, exist_ok=True)
-    runs = [one_run(args.config, precision, seed, args.settings, args.duration, args.from_s, args.out)
-            for seed in args.seeds for precision in PRECISIONS]
+    configs = {seed: seed_config(args.config, seed, args.out) for seed in args.seeds}  # written before any run reads one
+    cases = [(precision, seed) for seed in args.seeds for precision in PRECISIONS]
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:  # each run is a `jdem run` process of its own
+        runs = list(pool.map(lambda case: one_run(configs[case[1]], case[0], case[1], args.settings, args.duration, args.from_s, args.out), cases))
     table, numbers = summary(runs, args.seeds)
     (args.out / "summary.md").write_text(table)
     (args.out / "summary.json").write_text(json.dumps({"config": str(args.config), "settings": args.settings, "runs": runs, **numbers}, indent=1, default=float) + "\n")
