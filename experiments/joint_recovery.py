@@ -2,8 +2,10 @@
 
 For each pair (kc/k2, μ) the targets are made by the forward model from its own runs:
 
-- the termination locus: `jdem run experiments/ring_calibration_g5.toml` at the pair for 2.0 s (snapshots every
-  0.05 s), `jdem fields --from 0.4`, `jdem locus` (the recovery table's targets in docs/calibration.md);
+- the termination locus: `jdem run` of the locus cell (`--locus-cell`, default experiments/ring_calibration_g5.toml)
+  at the pair for `--locus-duration` (default 2.0 s; snapshots every 0.05 s), `jdem fields --from 0.4`, `jdem locus`
+  (the recovery table's targets in docs/calibration.md; with `--scaled-threshold` the locus bins at the calibration
+  windows' γ̇_c, `jdem locus --scaled-paper-threshold`, instead of the paper's 0.08 1/s);
 - the tester's data set: `jdem shear-test experiments/shear_tester.toml` at the pair, at two pre-shear stresses
   (300 and 150 Pa, four yield points each at 0.2, 0.4, 0.6 and 0.8 of it), the two `yield_locus.csv` joined
   into one (yield points, pre-shear points and ρ_b, with their errors).
@@ -22,6 +24,8 @@ forward-run equivalents, the wall time, the condition number of the joint inform
 
     .venv/bin/python experiments/joint_recovery.py --out recovery/ --only 0.3,0.2 0.6,0.5 1.0,0.15 --jobs 2
     .venv/bin/python experiments/joint_recovery.py --out recovery_carried/ --tester-history carried --target-seed 1
+    .venv/bin/python experiments/joint_recovery.py --out recovery_study/ --locus-cell experiments/ring_calibration_study.toml \
+        --locus-duration 1.5 --scaled-threshold --methods locus_alone
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ import tomli_w
 from jdem.scenarios import load_config_table, parse_config
 
 REPOSITORY = Path(__file__).resolve().parents[1]
-LOCUS_CELL = REPOSITORY / "experiments" / "ring_calibration_g5.toml"
+LOCUS_CELL = REPOSITORY / "experiments" / "ring_calibration_g5.toml"  # the default locus cell
 TESTER = REPOSITORY / "experiments" / "shear_tester.toml"
 PAIRS = ((0.3, 0.2), (0.6, 0.5), (1.0, 0.15), (0.1, 0.3), (0.4, 0.1), (0.05, 0.05))
 PRESHEAR_STRESSES_PA = (300.0, 150.0)
@@ -62,30 +66,32 @@ def contact(pair: tuple[float, float], seed: int) -> list[str]:
             "--set", f"run.seed={seed}"]
 
 
-def target_locus_cell(out: Path, seed: int) -> Path:
+def target_locus_cell(locus_cell: Path, out: Path, seed: int) -> Path:
     """The locus cell's config for the targets: the calibration cell's, filled anew for `seed` unless it is the
     seed its shipped packing (`[filling] file`) was settled with."""
-    if seed == parse_config(load_config_table(LOCUS_CELL)).run.seed:
-        return LOCUS_CELL
-    table = load_config_table(LOCUS_CELL)
-    table["filling"] = {key: value for key, value in table["filling"].items() if key != "file"}
+    if seed == parse_config(load_config_table(locus_cell)).run.seed:
+        return locus_cell
+    table = load_config_table(locus_cell)
+    table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
     path = out / f"target_cell_seed{seed}.toml"
     path.write_text(tomli_w.dumps(table))
     return path
 
 
-def targets(folder: Path, pair: tuple[float, float], seed: int, log: Path) -> tuple[Path, Path]:
-    """The pair's termination locus and joined yield locus (module doc)."""
+def targets(folder: Path, pair: tuple[float, float], args: argparse.Namespace, log: Path) -> tuple[Path, Path]:
+    """The pair's termination locus and, where the joint calibration is run, its joined yield locus (module doc)."""
+    seed = args.target_seed
     locus = folder / "locus.csv"
     if not locus.exists():
         run = folder / "locus_run.h5"
         if not run.exists():
-            jdem("run", str(target_locus_cell(folder.parent, seed)), *contact(pair, seed), "--set", "run.duration_s=2.0", "--set", "run.snapshot_interval_s=0.05",
-                 "--out", str(run), "--no-progress", "--force", log=log)
+            jdem("run", str(target_locus_cell(args.locus_cell, folder.parent, seed)), *contact(pair, seed), "--set", f"run.duration_s={args.locus_duration:g}",
+                 "--set", "run.snapshot_interval_s=0.05", "--out", str(run), "--no-progress", "--force", log=log)
         jdem("fields", str(run), "--from", "0.4", "--out", str(folder / "locus_fields.h5"), "--no-progress", "--force", log=log)
-        jdem("locus", str(folder / "locus_fields.h5"), "--out", str(locus), log=log)
+        threshold = ["--scaled-paper-threshold"] if args.scaled_threshold else []
+        jdem("locus", str(folder / "locus_fields.h5"), *threshold, "--out", str(locus), log=log)
     joined = folder / "yield.csv"
-    if not joined.exists():
+    if "joint" in args.methods and not joined.exists():
         lines: list[str] = []
         for stress in PRESHEAR_STRESSES_PA:
             test = folder / f"tester_{stress:g}"
@@ -103,7 +109,7 @@ def calibrate(folder: Path, name: str, target_files: list[Path], start: tuple[fl
     out = folder / name
     result = out / "result.json"
     if not result.exists():
-        arguments = ["calibrate", "--config", str(LOCUS_CELL), "--out", str(out), "--drop-tensile", "--no-progress",
+        arguments = ["calibrate", "--config", str(args.locus_cell), "--out", str(out), "--drop-tensile", "--no-progress",
                      "--start", f"kc_over_k2={start[0]},mu={start[1]}", "--iterations", str(args.iterations)]
         for target in target_files:
             arguments += ["--target", str(target)]
@@ -120,7 +126,7 @@ def study(out: Path, pair: tuple[float, float], args: argparse.Namespace) -> dic
     folder.mkdir(parents=True, exist_ok=True)
     log = folder / "log.txt"
     began = time.monotonic()
-    locus, joined = targets(folder, pair, args.target_seed, log)
+    locus, joined = targets(folder, pair, args, log)
     start = tuple(float(v) for v in args.start.split(","))
     rows = {}
     for name, files in (("joint", [locus, joined]), ("locus_alone", [locus])):
@@ -157,14 +163,21 @@ def main() -> int:
     parser.add_argument("--tester-samples", type=int, default=1, help="fresh samples from this many fills in turn (default 1)")
     parser.add_argument("--sample-checks", type=int, default=2, help="other samples for the between-sample error (default 2)")
     parser.add_argument("--methods", nargs="+", choices=("joint", "locus_alone"), default=["joint", "locus_alone"])
+    parser.add_argument("--locus-cell", type=Path, default=LOCUS_CELL, help="the termination locus's cell, its targets' and the calibrations' (default %(default)s)")
+    parser.add_argument("--locus-duration", type=float, default=2.0, help="the locus targets' runs (s, default 2.0; averaged from 0.4 s)")
+    parser.add_argument("--scaled-threshold", action="store_true",
+                        help="the locus targets' bins at the windows' γ̇_c (`jdem locus --scaled-paper-threshold`), not the paper's 0.08 1/s")
     args = parser.parse_args()
+    args.locus_cell = args.locus_cell.resolve()
+    if args.locus_duration <= 0.4:
+        parser.error(f"--locus-duration: {args.locus_duration:g} s is not above the 0.4 s the fields are averaged from")
     pairs = [tuple(float(v) for v in text.split(",")) for text in args.only] if args.only else list(PAIRS)
     args.out.mkdir(parents=True, exist_ok=True)
     # the calibrations share the locus cell's cached pre-shear: made once here, before they run side by side
     from calibration.start import default_cache_folder, presheared_start
 
-    presheared_start(parse_config(load_config_table(LOCUS_CELL)), default_cache_folder(), False, print)
-    target_locus_cell(args.out, args.target_seed)  # written once, before the pairs run side by side
+    presheared_start(parse_config(load_config_table(args.locus_cell)), default_cache_folder(), False, print)
+    target_locus_cell(args.locus_cell, args.out, args.target_seed)  # written once, before the pairs run side by side
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda pair: study(args.out, pair, args), pairs))
     lines = [
