@@ -15,6 +15,10 @@ parameter (`--finite-difference-step` h, default 1e-6; 0 skips it): per paramete
     python -m benchmarks.forward_mode --checkpoint preshear.checkpoint.h5 --target locus.csv --steps 1000
     python -m benchmarks.forward_mode --checkpoint ... --target ... --baseline-tree BEFORE_DIR --rounds 3
 
+`--float32-forward` also times the forward window in float32 (`CalibrationSettings.forward_precision`: the state
+cast to float32 and back, as `jdem calibrate --forward-precision float32` runs its relaxation windows), alternating
+with the float64 one call by call, and gives float64's time over float32's.
+
 `--baseline-tree PATH` also times the same windows with the jdem of that source tree (a checkout of an
 earlier commit), this file run in a subprocess with that tree on the path, `--rounds` times alternating
 with this tree's (default 1): the before and after of a change in one command. Only APIs that the
@@ -24,6 +28,7 @@ earlier trees have are imported at the top.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import subprocess
@@ -56,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps-per-frame", type=int, default=50)
     parser.add_argument("--repetitions", type=int, default=3)
     parser.add_argument("--finite-difference-step", type=float, default=1e-7, help="h in z (default 1e-7; 0: no check)")
+    parser.add_argument("--float32-forward", action="store_true", help="also time the forward window in float32")
     parser.add_argument("--baseline-tree", type=Path, help="also time the windows with the jdem of this source tree")
     parser.add_argument("--rounds", type=int, default=1, help="with --baseline-tree: rounds of both trees (default 1)")
     args = parser.parse_args(argv)
@@ -74,16 +80,24 @@ def main(argv: list[str] | None = None) -> int:
     windows = compile_windows(problem, restart.system, restart.state, z)
     compile_s = time.perf_counter() - started
 
-    def timed(function) -> float:
-        jax.block_until_ready(function(restart.state, z, restart.particles))  # warm-up
-        times = []
-        for _ in range(args.repetitions):
-            begun = time.perf_counter()
+    def timed(*functions) -> list[float]:
+        """The median time of each of `functions`, called in turn `--repetitions` times after a warm-up call each."""
+        for function in functions:
             jax.block_until_ready(function(restart.state, z, restart.particles))
-            times.append(time.perf_counter() - begun)
-        return statistics.median(times)
+        times = [[] for _ in functions]
+        for _ in range(args.repetitions):
+            for function, taken in zip(functions, times):
+                begun = time.perf_counter()
+                jax.block_until_ready(function(restart.state, z, restart.particles))
+                taken.append(time.perf_counter() - begun)
+        return [statistics.median(taken) for taken in times]
 
-    forward_s, measured_s = timed(windows.forward), timed(windows.measured)
+    if args.float32_forward:
+        single = dataclasses.replace(problem, settings=dataclasses.replace(settings, forward_precision="float32"))
+        forward_s, forward_float32_s = timed(windows.forward, compile_windows(single, restart.system, restart.state, z).forward)
+    else:
+        (forward_s,), forward_float32_s = timed(windows.forward), None
+    (measured_s,) = timed(windows.measured)
     differences = finite_difference_errors(windows, problem, restart, z, args.finite_difference_step)
     row = {
         "particles": int(restart.particles.radius_m.shape[0]), "steps": args.steps, "compile_s": compile_s,
@@ -92,12 +106,15 @@ def main(argv: list[str] | None = None) -> int:
         "peak_rss_MiB": peak_rss_MiB(), "load_average_start": load_start, "load_average_end": load_average(),
         "jdem_tree": str(Path(jdem.__file__).resolve().parents[1]),
         "finite_difference_step": args.finite_difference_step, "relative_error_against_finite_differences": differences,
+        "forward_float32_s": forward_float32_s,
     }
     print(
         f"N = {row['particles']}, W = {args.steps}: forward {forward_s:.2f} s, forward + Jacobian (2 tangents) "
         f"{measured_s:.2f} s, ratio {row['jacobian_over_forward']:.2f}; XLA buffers {row['forward_MiB']:.1f} / "
         f"{row['jacobian_MiB']:.1f} MiB; both compiled in {compile_s:.0f} s; load {load_start} -> {row['load_average_end']}"
     )
+    if forward_float32_s is not None:
+        print(f"forward in float32 {forward_float32_s:.3f} s against {forward_s:.3f} s in float64: {forward_s / forward_float32_s:.2f}x faster")
     if differences:
         print(f"Jacobian against central differences (h = {args.finite_difference_step:g} in z): relative errors "
               + ", ".join(f"{error:.2g}" for error in differences))

@@ -4,7 +4,8 @@ The locus part of one **iteration** at parameters z (`calibration.objective.to_u
 
 1. `relaxation_windows` windows of W steps run forward only (`jdem.forward`), so that the packing,
    which carries the previous parameters' structure, relaxes towards the current ones (each
-   window continues the state of the last: the simulation never restarts);
+   window continues the state of the last: the simulation never restarts), in float64 or, with
+   `forward_precision = "float32"`, in float32 (the state cast in and back);
 2. `measured_windows` windows of W steps, each giving the Jacobian J = ∂r/∂z (B, P) of the per-bin
    residual vector r (B,) of its locus against the target (`calibration.objective.residuals`) for
    the P free parameters, by **forward-mode** differentiation
@@ -84,7 +85,8 @@ from jdem.analysis.coarse_graining import BinSums, Kernel, combine
 from jdem.analysis.locus import fit_parabolic_locus_weighted, locus_bins
 from jdem.contact.law import ContactLaw
 from jdem.forward import WindowResult, WindowSpec, make_window_map, redo_until_fits, window_fields
-from jdem.simulate.engine import SimulationState, System
+from jdem.pytree import with_floats_as
+from jdem.simulate.engine import SimulationState, System, with_float_type
 from jdem.simulate.particles import Particles
 
 from calibration.objective import TargetCurve, bin_weights, from_unconstrained, residuals, target_curve
@@ -209,9 +211,15 @@ def compile_windows(problem: Problem, system: System, state: SimulationState, z:
     """`forward(state, z, particles)` and `measured(state, z, particles)` (module doc) for `system`'s capacities."""
     window = make_window_map(system, problem.spec, problem.kernel)
     free = jnp.asarray(problem.settings.free_index)
+    forward_type = jnp.dtype(problem.settings.forward_precision)
 
     def forward(state: SimulationState, z: Array, particles: Particles) -> WindowResult:
-        return window(state, problem.law_at(z), particles)
+        if forward_type == jnp.float64:
+            return window(state, problem.law_at(z), particles)
+        # as a run of that precision: the state, the law and the particles in it; the result back in float64
+        result = window(with_float_type(state, forward_type), with_floats_as(problem.law_at(z), forward_type),
+                        with_floats_as(particles, forward_type))
+        return with_floats_as(result, jnp.float64)
 
     def measured(state: SimulationState, z: Array, particles: Particles, target: TargetCurve) -> Measured:
         def residual_of(z_free: Array):
@@ -359,12 +367,13 @@ _COMPILED_SIZE = 8
 
 def _compile_key(problem: Problem, system: System) -> tuple:
     """What the compiled windows depend on: the system, the window, the kernel, the target's number of points
-    and whether it has standard deviations (not its values: an argument), the scale, the law's constants."""
+    and whether it has standard deviations (not its values: an argument), the scale, the law's constants, the
+    free parameters and the forward windows' precision."""
     target = problem.target
     kernel = (problem.kernel.shape, float(problem.kernel.radial_width_m), float(problem.kernel.height_width_m))
     return (
         system, problem.spec, kernel, target.count, target.shear_stress_sd_Pa is None,
-        problem.scale_Pa, repr(problem.law), problem.settings.free_index,
+        problem.scale_Pa, repr(problem.law), problem.settings.free_index, problem.settings.forward_precision,
     )
 
 

@@ -12,6 +12,7 @@ import math
 from jdem.errors import ConfigError
 
 PARAMETERS = ("kc", "mu")  # z₀ = log kc/k2, z₁ = logit μ
+FORWARD_PRECISIONS = ("float64", "float32")  # the locus cell's forward windows (the differentiated ones: float64)
 TESTER_HISTORIES = ("fresh", "carried")  # calibration.tester_block's samples: a new one per iteration, or the last one
 PARAMETER_KEYS = {"kc": "adhesive_over_elastic", "mu": "friction_coefficient"}  # the config's and result.json's names
 
@@ -27,6 +28,9 @@ class CalibrationSettings:
         relaxation_windows: forward-only windows at the start of each iteration (>= 1: they also time
             the forward map for the cost accounting).
         measured_windows: windows with residuals and Jacobian per iteration (>= 1).
+        forward_precision: the float type of the locus cell's forward windows (the relaxation windows, the
+            profile's and the between-sample check's), "float64" or "float32"; the state goes into such a window
+            as a float32 run carries it and comes out in float64. The differentiated windows are float64.
         max_iterations: the most iterations.
         damping: λ of the Levenberg–Marquardt step, relative to diag A (>= 0).
         max_step: the largest step, global norm in z (> 0).
@@ -65,6 +69,7 @@ class CalibrationSettings:
     steps_per_frame: int = 50
     relaxation_windows: int = 40
     measured_windows: int = 1
+    forward_precision: str = "float64"
     max_iterations: int = 15
     damping: float = 0.01
     max_step: float = 0.5
@@ -108,6 +113,8 @@ class CalibrationSettings:
         for name, value in positive:
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(name, value, "a finite number > 0")
+        if self.forward_precision not in FORWARD_PRECISIONS:
+            raise ConfigError("forward_precision", self.forward_precision, " or ".join(FORWARD_PRECISIONS))
         if self.tester_history not in TESTER_HISTORIES:
             raise ConfigError("tester_history", self.tester_history, " or ".join(TESTER_HISTORIES))
         if self.tester_samples > 1 and self.tester_history != "fresh":

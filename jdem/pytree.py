@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any, TypeVar
 
 import jax
+import jax.numpy as jnp
 
 T = TypeVar("T")
 
@@ -35,3 +36,9 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
 def replace(obj: T, **changes: Any) -> T:
     """`dataclasses.replace` for pytree dataclasses."""
     return dataclasses.replace(obj, **changes)
+
+
+def with_floats_as(tree: T, dtype: jnp.dtype) -> T:
+    """`tree` with every floating array leaf cast to `dtype`; the other leaves as they are (Python numbers too: JAX
+    takes them in the arrays' type)."""
+    return jax.tree.map(lambda leaf: leaf.astype(dtype) if jnp.issubdtype(jnp.result_type(leaf), jnp.floating) and hasattr(leaf, "dtype") else leaf, tree)

@@ -17,6 +17,7 @@ import shutil
 from pathlib import Path
 
 import h5py
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -31,6 +32,8 @@ from jdem.analysis.locus import locus_bins
 from jdem.forward import ring_window_spec
 from jdem.runs.restart import load_restart
 from jdem.runs.run_file import differing_datasets
+from jdem.pytree import with_floats_as
+from jdem.simulate.engine import initialize, with_float_type
 
 from calibration.identifiability import POOR_FIT_LOSS
 from calibration.objective import residuals, target_curve, with_relative_uncertainty
@@ -50,7 +53,7 @@ from calibration.optimizer import (
 from calibration.regression import ResponseHistory, regressed_jacobian
 from calibration.report import ForwardRun, cost
 from calibration.session import forward_run
-from calibration.settings import CalibrationSettings
+from calibration.settings import FORWARD_PRECISIONS, CalibrationSettings
 from calibration.targets import Target, binned, read_target
 
 from small_ring import sheared_small_ring
@@ -248,6 +251,7 @@ def test_a_strong_kc_mu_correlation_is_pointed_out_and_a_weak_or_undefined_one_i
         ({"tolerance": 0.0}, "tolerance"),
         ({"selection_memory": 1.0}, "selection_memory"),
         ({"selection_memory": -0.1}, "selection_memory"),
+        ({"forward_precision": "float16"}, "forward_precision"),
     ],
 )
 def test_bad_settings_name_the_setting(options: dict, name: str) -> None:
@@ -344,6 +348,33 @@ def test_the_forward_mode_jacobian_of_the_residuals_matches_central_finite_diffe
     assert np.asarray(own.selected).sum() >= 5 and not np.asarray(still.selected).any()
     np.testing.assert_array_equal(np.asarray(own.residuals), np.asarray(still.residuals))
     np.testing.assert_allclose(np.asarray(own.residuals), residuals(locus_bins(measured.result.fields, 0.0), target, problem.scale_Pa), rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("calibration")
+def test_a_float32_forward_window_carries_the_state_as_a_float32_run_and_gives_float64_results(cell: dict[str, Path]) -> None:
+    restart = load_restart(cell["checkpoint"])
+    single = with_float_type(restart.state, jnp.float32)  # as `initialize` makes a float32 run's state
+    fresh = initialize(restart.system, restart.law, with_floats_as(restart.particles, jnp.float32),
+                       restart.state.motion.position_m.astype(jnp.float32), dtype=jnp.float32)
+    dtypes = lambda tree: jax.tree.map(lambda leaf: leaf.dtype, tree)  # noqa: E731
+    assert dtypes(single) == dtypes(fresh) and single.time_s.dtype == jnp.float64
+    spec, kernel = ring_window_spec(restart.config, restart.state, restart.particles, WINDOW_STEPS, 50)
+    target = with_relative_uncertainty(read_target(cell["target"]))
+    z = jnp.asarray(to_z(0.2, 0.01))
+    results = {}
+    for precision in FORWARD_PRECISIONS:
+        settings = CalibrationSettings(window_steps=WINDOW_STEPS, steps_per_frame=50, forward_precision=precision)
+        problem = Problem(spec, kernel, target, None, restart.law, restart.particles, settings, measured_sd=False)
+        results[precision] = Windows(problem).for_system(restart.system, restart.state, z).forward(restart.state, z, restart.particles)
+    double, single_result = results["float64"], results["float32"]
+    assert dtypes(single_result) == dtypes(double)  # back in float64, leaf for leaf
+    moved = np.abs(np.asarray(single_result.state.motion.position_m) - np.asarray(double.state.motion.position_m))
+    radius = float(np.mean(np.asarray(restart.particles.radius_m)))
+    # float32's round-off (2e-4 of a radius and of the largest stress over these 500 steps), not another law or state
+    assert 0.0 < moved.max() < 1e-3 * radius, moved.max() / radius
+    stress = lambda result: np.asarray(result.fields.stress_Pa)  # noqa: E731
+    np.testing.assert_allclose(stress(single_result), stress(double), rtol=0.0, atol=1e-3 * np.abs(stress(double)).max())
 
 
 def _calibrate(cell: dict[str, Path], out: Path, *extra: str) -> int:

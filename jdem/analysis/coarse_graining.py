@@ -476,8 +476,8 @@ def _kernel_sums(
     chunk = min(chunk_size, count)
     chunks = -(-count // chunk)
     pad = chunks * chunk - count
-    radial_edges = jnp.asarray(grid.radial_edges_m)
-    height_edges = jnp.asarray(grid.height_edges_m)
+    radial_edges = jnp.asarray(grid.radial_edges_m, values.dtype)  # the sums in the values' float type
+    height_edges = jnp.asarray(grid.height_edges_m, values.dtype)
 
     def chunked(array: Array) -> Array:
         padding = ((0, pad),) + ((0, 0),) * (array.ndim - 1)

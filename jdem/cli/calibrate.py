@@ -27,7 +27,7 @@ Options beyond the files:
 - `--target-bins N` (default 8): a target of more than 2N points (e.g. the CSV of `jdem locus`,
   one row per coarse-graining bin) is averaged into N pressure bins first; 0 never.
 - The loop: `--iterations`, `--window-steps`, `--steps-per-frame`, `--relaxation-windows`,
-  `--measured-windows`, `--damping`, `--max-step`, `--tolerance`, `--patience`,
+  `--measured-windows`, `--forward-precision`, `--damping`, `--max-step`, `--tolerance`, `--patience`,
   `--selection-memory`, `--pressure-scale`, `--profile-windows` (`calibration.settings.CalibrationSettings`).
 - The identifiability report (`calibration.identifiability`) follows the loop: the information's
   eigen decomposition, the best- and worst-fixed combinations of (log kc/k2, logit μ), a misfit
@@ -65,7 +65,7 @@ STRONG_CORRELATION = 0.9  # |kc-mu correlation| from which the output says that 
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from calibration.settings import TESTER_HISTORIES, CalibrationSettings
+    from calibration.settings import FORWARD_PRECISIONS, TESTER_HISTORIES, CalibrationSettings
 
     defaults = CalibrationSettings()
     parser = subparsers.add_parser(
@@ -92,6 +92,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--steps-per-frame", type=int, default=defaults.steps_per_frame, help=f"steps between averaged frames (default {defaults.steps_per_frame})")
     parser.add_argument("--relaxation-windows", type=int, default=defaults.relaxation_windows, help=f"forward windows per iteration (default {defaults.relaxation_windows})")
     parser.add_argument("--measured-windows", type=int, default=defaults.measured_windows, help=f"differentiated windows per iteration (default {defaults.measured_windows})")
+    parser.add_argument(
+        "--forward-precision", choices=FORWARD_PRECISIONS, default=defaults.forward_precision,
+        help=f"float type of the locus cell's forward windows (relaxation, profile, check; default {defaults.forward_precision}); the differentiated ones are float64",
+    )
     parser.add_argument("--damping", type=float, default=defaults.damping, help=f"Levenberg-Marquardt damping (default {defaults.damping})")
     parser.add_argument("--max-step", type=float, default=defaults.max_step, help=f"largest step in (log kc/k2, logit mu) (default {defaults.max_step})")
     parser.add_argument("--tolerance", type=float, default=defaults.tolerance, help=f"quiet when every step <= this x its standard error (default {defaults.tolerance})")
@@ -196,6 +200,7 @@ def handle(args: argparse.Namespace) -> int:
         relaxation_windows=args.relaxation_windows,
         selection_memory=args.selection_memory,
         measured_windows=args.measured_windows,
+        forward_precision=args.forward_precision,
         max_iterations=args.iterations,
         damping=args.damping,
         max_step=args.max_step,

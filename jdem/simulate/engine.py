@@ -40,7 +40,7 @@ from jdem.errors import SimulationError
 from jdem.simulate.integrator import Motion, velocity_verlet_step
 from jdem.simulate.pair_pass import ContactImplementation, SlotRecord, WallsPass, pair_pass, walls_pass
 from jdem.simulate.particles import Particles
-from jdem.pytree import pytree_dataclass, replace
+from jdem.pytree import pytree_dataclass, replace, with_floats_as
 from jdem.simulate.servo_lid import LidLoad, LidState, ServoLid, lid_acceleration_m_per_s2, lid_load, lid_velocity_m_per_s, no_load
 from jdem.simulate.space import PeriodicSector, Space
 from jdem.simulate.walls import Wall
@@ -430,6 +430,15 @@ def initialize(
     )
     motion, _ = _wrap_motion(system.space, motion)
     return _initial_state(system, law, particles, motion, lid)
+
+
+def with_float_type(state: SimulationState, dtype: jnp.dtype) -> SimulationState:
+    """`state` as a run of float type `dtype` carries it (`initialize`'s `dtype`): the motion, the contact list's and
+    the walls' histories in `dtype`; the time (float64), the step and the servo's state as they are."""
+    return dataclasses.replace(
+        state, motion=with_floats_as(state.motion, dtype), contacts=with_floats_as(state.contacts, dtype),
+        wall_history=with_floats_as(state.wall_history, dtype),
+    )
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
