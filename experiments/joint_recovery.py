@@ -38,9 +38,10 @@ import sys
 import time
 from pathlib import Path
 
-import tomli_w
-
 from jdem.scenarios import load_config_table, parse_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper_study import seed_config  # noqa: E402
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 LOCUS_CELL = REPOSITORY / "experiments" / "ring_calibration_g5.toml"  # the default locus cell
@@ -66,18 +67,6 @@ def contact(pair: tuple[float, float], seed: int) -> list[str]:
             "--set", f"run.seed={seed}"]
 
 
-def target_locus_cell(locus_cell: Path, out: Path, seed: int) -> Path:
-    """The locus cell's config for the targets: the calibration cell's, filled anew for `seed` unless it is the
-    seed its shipped packing (`[filling] file`) was settled with."""
-    if seed == parse_config(load_config_table(locus_cell)).run.seed:
-        return locus_cell
-    table = load_config_table(locus_cell)
-    table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
-    path = out / f"target_cell_seed{seed}.toml"
-    path.write_text(tomli_w.dumps(table))
-    return path
-
-
 def targets(folder: Path, pair: tuple[float, float], args: argparse.Namespace, log: Path) -> tuple[Path, Path]:
     """The pair's termination locus and, where the joint calibration is run, its joined yield locus (module doc)."""
     seed = args.target_seed
@@ -85,7 +74,7 @@ def targets(folder: Path, pair: tuple[float, float], args: argparse.Namespace, l
     if not locus.exists():
         run = folder / "locus_run.h5"
         if not run.exists():
-            jdem("run", str(target_locus_cell(args.locus_cell, folder.parent, seed)), *contact(pair, seed), "--set", f"run.duration_s={args.locus_duration:g}",
+            jdem("run", str(seed_config(args.locus_cell, seed, folder.parent)), *contact(pair, seed), "--set", f"run.duration_s={args.locus_duration:g}",
                  "--set", "run.snapshot_interval_s=0.05", "--out", str(run), "--no-progress", "--force", log=log)
         jdem("fields", str(run), "--from", "0.4", "--out", str(folder / "locus_fields.h5"), "--no-progress", "--force", log=log)
         threshold = ["--scaled-paper-threshold"] if args.scaled_threshold else []
@@ -177,7 +166,7 @@ def main() -> int:
     from calibration.start import default_cache_folder, presheared_start
 
     presheared_start(parse_config(load_config_table(args.locus_cell)), default_cache_folder(), False, print)
-    target_locus_cell(args.locus_cell, args.out, args.target_seed)  # written once, before the pairs run side by side
+    seed_config(args.locus_cell, args.target_seed, args.out)  # written once, before the pairs run side by side
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda pair: study(args.out, pair, args), pairs))
     lines = [

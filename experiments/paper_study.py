@@ -38,6 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -57,12 +58,24 @@ from jdem.analysis.locus import (
     select_locus_points,
 )
 from jdem.plots.locus import PAPER_COHESION_PA, PAPER_FRICTION
-from jdem.scenarios import parse_config
+from jdem.scenarios import load_config_table, parse_config
 from jdem.scenarios.ring_cell import geometry_of
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 PAPER_COHESION_SCALE_PA = 150.0  # c_f above p_f (Sect. 3.3)
 PAPER_COHESION_AT_ZERO_ADHESION_PA = 12.0  # Fig. 5a: tau_max + 12 N/m^2
+
+
+def seed_config(config: Path, seed: int, out: Path) -> Path:
+    """`config`, or for a seed other than its own a copy in `out` without its `[filling] file` (a packing settled for the
+    config's seed: the copy fills the cell anew for `seed`)."""
+    if seed == parse_config(load_config_table(config)).run.seed:
+        return config
+    table = load_config_table(config)
+    table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
+    path = out / f"{config.stem}_seed{seed}.toml"
+    path.write_text(tomli_w.dumps(table))
+    return path
 
 
 def jdem(*arguments: str, log: Path | None = None) -> None:

@@ -32,30 +32,18 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import tomli_w
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_study import REPOSITORY, analyse, jdem, simulate  # noqa: E402
+from paper_study import REPOSITORY, analyse, jdem, seed_config, simulate  # noqa: E402
 
 from jdem.analysis.locus import scaled_min_strain_rate_per_s, select_locus_points  # noqa: E402
 from jdem.analysis.coarse_graining import ToroidalFields  # noqa: E402
 from jdem.runs.fields_file import read_fields  # noqa: E402
-from jdem.scenarios import load_config_table, parse_config  # noqa: E402
+from jdem.scenarios import parse_config  # noqa: E402
 from jdem.scenarios.ring_cell import geometry_of  # noqa: E402
 
 PRECISIONS = ("float64", "float32")
 PRESSURE_CLASSES = 6
-
-
-def seed_config(config: Path, seed: int, out: Path) -> Path:
-    """`config`, or for a seed other than its own a copy without its `[filling] file` (filled anew for that seed)."""
-    if seed == parse_config(load_config_table(config)).run.seed:
-        return config
-    table = load_config_table(config)
-    table["filling"] = {key: value for key, value in table.get("filling", {}).items() if key != "file"}
-    path = out / f"{config.stem}_seed{seed}.toml"
-    path.write_text(tomli_w.dumps(table))
-    return path
 
 
 def locus_points(fields_path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -41,4 +41,4 @@ def replace(obj: T, **changes: Any) -> T:
 def with_floats_as(tree: T, dtype: jnp.dtype) -> T:
     """`tree` with every floating array leaf cast to `dtype`; the other leaves as they are (Python numbers too: JAX
     takes them in the arrays' type)."""
-    return jax.tree.map(lambda leaf: leaf.astype(dtype) if jnp.issubdtype(jnp.result_type(leaf), jnp.floating) and hasattr(leaf, "dtype") else leaf, tree)
+    return jax.tree.map(lambda leaf: leaf.astype(dtype) if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.floating) else leaf, tree)
